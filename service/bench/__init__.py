@@ -1,0 +1,1 @@
+"""Benchmarks run as ``lowfc bench NAME``: each prints a table and can write JSON."""

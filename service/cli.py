@@ -1,0 +1,103 @@
+"""The ``lowfc`` command."""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(help="lowfc: coronagraphic low-order wavefront control from the science camera.",
+                  no_args_is_help=True, add_completion=False)
+bench_app = typer.Typer(help="Benchmarks: print a table, optionally write JSON.", no_args_is_help=True)
+presets_app = typer.Typer(help="Instrument presets.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+app.add_typer(presets_app, name="presets")
+
+PresetOpt = Annotated[str, typer.Option("--preset", "-p", help="preset name or a .yaml/.json instrument file")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override a field, e.g. coronagraph.fpm=corona300")]
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def demo(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
+         rms: Annotated[float, typer.Option(help="injected aberration, rad rms over the corrected modes")] = 0.3,
+         seed: Annotated[int, typer.Option(help="seed of the aberration and the detector noise")] = 1,
+         out: Annotated[str, typer.Option(help="PNG to write")] = "lowfc-demo.png"):
+    """Render the default instrument with an injected aberration; print Strehl and raw contrast."""
+    from .demo import run_demo
+
+    if rms < 0:
+        _fail(f"--rms must be >= 0, got {rms}")
+    try:
+        run_demo(preset, set_, rms_rad=rms, seed=seed, out=out)
+    except ValueError as e:
+        _fail(str(e))
+
+
+@bench_app.command("propagate")
+def bench_propagate(
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
+    pupils: Annotated[str, typer.Option(help="comma-separated pupil sizes (px)")] = "128,256",
+    wavelengths: Annotated[str, typer.Option(help="comma-separated numbers of wavelengths")] = "1,5",
+    coronagraphs: Annotated[str, typer.Option(help="comma-separated: none,lyot,vortex")] = "none,lyot,vortex",
+    batch: Annotated[int, typer.Option(help="phase screens per batched call")] = 64,
+    repeats: Annotated[int, typer.Option(help="timed repeats; the best is kept")] = 3,
+    threads: Annotated[Optional[int], typer.Option(help="torch threads (default: all cores)")] = None,
+):
+    """Batched torch propagator vs hcipy one at a time: PSF/s and largest difference."""
+    from .bench import propagate
+
+    try:
+        cgs = tuple(c.strip() for c in coronagraphs.split(","))
+        bad = [c for c in cgs if c not in propagate.CORONAGRAPHS]
+        if bad:
+            _fail(f"unknown coronagraph(s) {bad}; choose from {', '.join(propagate.CORONAGRAPHS)}")
+        propagate.run(json_path, pupils=tuple(int(p) for p in pupils.split(",")),
+                      wavelengths=tuple(int(w) for w in wavelengths.split(",")), coronagraphs=cgs, batch=batch,
+                      repeats=repeats, torch_threads=threads)
+    except ValueError as e:
+        _fail(str(e))
+
+
+@presets_app.command("list")
+def presets_list():
+    """List the instrument presets."""
+    from .optics.presets import PRESETS
+
+    for name, cfg in sorted(PRESETS.items()):
+        typer.echo(f"{name:24s} {cfg.description}")
+
+
+@presets_app.command("show")
+def presets_show(name: Annotated[str, typer.Argument(help="preset name or instrument file")], set_: SetOpt = None,
+                 fmt: Annotated[str, typer.Option("--format", help="yaml or json")] = "yaml"):
+    """Print a preset (with overrides) as YAML or JSON: a starting point for an instrument file."""
+    from .files import resolve_instrument_config
+
+    try:
+        cfg = resolve_instrument_config(name, set_)
+    except ValueError as e:
+        _fail(str(e))
+    data = cfg.model_dump(mode="json")
+    if fmt == "json":
+        typer.echo(json.dumps(data, indent=2))
+    elif fmt == "yaml":
+        import yaml
+
+        sys.stdout.write(yaml.safe_dump(data, sort_keys=False))
+    else:
+        _fail(f"--format must be yaml or json, got {fmt!r}")
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,13 @@
+"""File I/O at the edge of the pure layers: instrument files, user pupils, overrides."""
+
+from .instrument_files import (
+    apply_overrides,
+    instrument_from_spec,
+    load_instrument_config,
+    load_instrument_file,
+    read_pupil_file,
+    resolve_instrument_config,
+)
+
+__all__ = ["apply_overrides", "instrument_from_spec", "load_instrument_config", "load_instrument_file",
+           "read_pupil_file", "resolve_instrument_config"]

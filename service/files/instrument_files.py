@@ -1,0 +1,138 @@
+"""Reading instrument configurations (YAML / JSON) and user pupils (FITS / .npy).
+
+Errors name the file and the field: a preset file with a wrong field is refused with
+pydantic's location of the field, e.g. ``coronagraph.fpm_radius_lod: Input should be
+greater than 0``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import ValidationError
+
+from ..optics.instrument import Instrument
+from ..optics.presets import PRESETS, InstrumentConfig, get_preset
+
+__all__ = ["load_instrument_file", "load_instrument_config", "apply_overrides", "read_pupil_file",
+           "resolve_instrument_config", "instrument_from_spec", "InstrumentFileError"]
+
+
+class InstrumentFileError(ValueError):
+    """An instrument file or override that cannot be used; the message says why."""
+
+
+def _format_validation(err: ValidationError, where: str) -> str:
+    lines = [f"{where}: {err.error_count()} invalid field(s)"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"  {loc}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def load_instrument_config(data: dict, where: str = "instrument") -> InstrumentConfig:
+    """Validate a mapping as an ``InstrumentConfig``; a 'preset' key starts from that preset."""
+    if not isinstance(data, dict):
+        raise InstrumentFileError(f"{where}: expected a mapping of instrument fields, got {type(data).__name__}")
+    data = dict(data)
+    base = data.pop("preset", None)
+    if base is not None:
+        try:
+            merged = _deep_merge(get_preset(base).model_dump(), data)
+        except ValueError as e:
+            raise InstrumentFileError(f"{where}: {e}") from None
+        data = merged
+    try:
+        return InstrumentConfig.model_validate(data)
+    except ValidationError as e:
+        raise InstrumentFileError(_format_validation(e, where)) from None
+
+
+def load_instrument_file(path: str | Path) -> InstrumentConfig:
+    """Read an instrument configuration from a .yaml/.yml or .json file.
+
+    A relative ``pupil.path`` is taken relative to the file's folder.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InstrumentFileError(f"instrument file {p} does not exist")
+    text = p.read_text()
+    try:
+        data = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as e:
+        raise InstrumentFileError(f"{p}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'}: {e}") from None
+    config = load_instrument_config(data, where=str(p))
+    if config.pupil.path and not Path(config.pupil.path).is_absolute():
+        config = InstrumentConfig.model_validate(
+            _deep_merge(config.model_dump(), {"pupil": {"path": str((p.parent / config.pupil.path).resolve())}}))
+    return config
+
+
+def _deep_merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def apply_overrides(config: InstrumentConfig, overrides: list[str] | None) -> InstrumentConfig:
+    """Apply ``field.sub=value`` overrides (values parsed as YAML scalars) and re-validate."""
+    if not overrides:
+        return config
+    data = config.model_dump()
+    for item in overrides:
+        if "=" not in item:
+            raise InstrumentFileError(f"override {item!r} is not of the form field.sub=value")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw) if raw.strip() else None
+        node = data
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise InstrumentFileError(f"override {item!r}: {part!r} is not a section of the instrument")
+            node = node[part]
+        node[parts[-1]] = value
+    return load_instrument_config(data, where="instrument overrides")
+
+
+def read_pupil_file(path: str | Path) -> np.ndarray:
+    """A square pupil transmission map from a FITS (primary HDU) or .npy file."""
+    p = Path(path)
+    if not p.is_file():
+        raise InstrumentFileError(f"pupil file {p} does not exist")
+    suffix = p.suffix.lower()
+    if suffix == ".npy":
+        a = np.load(p, allow_pickle=False)
+    elif suffix in (".fits", ".fit", ".fts"):
+        from astropy.io import fits
+
+        with fits.open(p) as hdul:
+            a = np.asarray(hdul[0].data, dtype=np.float64)
+    else:
+        raise InstrumentFileError(f"pupil file {p}: expected .fits or .npy, got {suffix or 'no suffix'}")
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise InstrumentFileError(f"pupil file {p}: expected a square 2-D map, got shape {a.shape}")
+    return a
+
+
+def resolve_instrument_config(spec: str, overrides: list[str] | None = None) -> InstrumentConfig:
+    """A preset name or a path to a YAML/JSON file, with overrides applied."""
+    if spec in PRESETS:
+        config = get_preset(spec)
+    elif Path(spec).suffix.lower() in (".yaml", ".yml", ".json"):
+        config = load_instrument_file(spec)
+    else:
+        raise InstrumentFileError(f"{spec!r} is neither a preset ({', '.join(sorted(PRESETS))}) "
+                                  "nor a .yaml/.json instrument file")
+    return apply_overrides(config, overrides)
+
+
+def instrument_from_spec(spec: str, overrides: list[str] | None = None, *, seed: int | None = None) -> Instrument:
+    """Build an ``Instrument`` from a preset or file, reading a user pupil if it has one."""
+    config = resolve_instrument_config(spec, overrides)
+    user = read_pupil_file(config.pupil.path) if config.pupil.kind == "user" else None
+    return Instrument(config, seed=seed, user_pupil=user)

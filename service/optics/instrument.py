@@ -1,0 +1,162 @@
+"""The Instrument: optics, true aberration and DM state, returning camera frames.
+
+This is the object the simulator client, the evaluation campaigns and the training-data
+generator all use. It is pure computation: no clock, no network, no file I/O (a user pupil
+arrives as an array, see ``service.files.read_pupil_file``).
+
+Sign convention: the residual phase is ``aberration + dm_command`` (both Zernike
+coefficients in rad rms at lambda_0), so the perfect correction is ``-aberration``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .detector import Detector
+from .dm import ModalDM, StrokeReport
+from .grids import make_camera_grid, make_symmetric_pupil_grid
+from .presets import InstrumentConfig
+from .propagator import BatchedPropagator
+from .pupils import make_lyot_stop, make_pupil
+from .system import OpticalSystem, band_wavelengths
+from .zernike import make_zernike_modes, modal_rms_rad
+
+__all__ = ["Instrument", "build_optical_system"]
+
+
+def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None = None) -> OpticalSystem:
+    """Arrays and grids of an instrument configuration."""
+    pg = make_symmetric_pupil_grid(config.pupil_px)
+    p = config.pupil
+    if p.kind == "user" and user_pupil is None:
+        raise ValueError(f"instrument {config.name!r} has a user pupil ({p.path}); pass its array as user_pupil")
+    pupil = make_pupil(p.kind, pg, obstruction_ratio=p.obstruction_ratio, num_spiders=p.num_spiders,
+                       spider_width=p.spider_width, keck_gap_padding=p.keck_gap_padding, user_array=user_pupil)
+    c = config.coronagraph
+    stop = make_lyot_stop(c.lyot_stop.kind, pg, pupil, outer_diameter_fraction=c.lyot_stop.outer_diameter_fraction,
+                          inner_diameter_fraction=c.lyot_stop.inner_diameter_fraction)
+    wavelengths, weights = band_wavelengths(config.bandwidth_fraction, config.band.num_wavelengths)
+    camera = make_camera_grid(config.detector.num_px, config.px_per_lod)
+    return OpticalSystem(pupil_grid=pg, pupil=pupil, camera_grid=camera, wavelengths=wavelengths, weights=weights,
+                         coronagraph=c.kind, fpm_radius_lod=config.fpm_radius_lod, charge=c.charge,
+                         vvc_leakage=c.vvc_leakage, lyot_stop=stop, vortex_q=c.vortex_q)
+
+
+class Instrument:
+    """A simulated instrument that returns a science-camera frame for a DM command.
+
+    Parameters
+    ----------
+    config : InstrumentConfig
+    seed : int or None
+        Seed of the detector noise.
+    user_pupil : ndarray, optional
+        Transmission map for a pupil of kind 'user'.
+    chunk_fields : int
+        Passed to the batched propagator.
+    """
+
+    def __init__(self, config: InstrumentConfig, *, seed: int | None = None, user_pupil: np.ndarray | None = None,
+                 chunk_fields: int = 16):
+        self.config = config
+        self.system = build_optical_system(config, user_pupil)
+        self.modes = make_zernike_modes(config.dm.num_modes, self.system.pupil_grid, config.dm.first_noll)
+        self._modes_t = torch.as_tensor(self.modes, dtype=torch.float32)
+        self.propagator = BatchedPropagator(self.system, chunk_fields=chunk_fields)
+        self.dm = ModalDM(config.dm.num_modes, config.dm.stroke_limit_rad, config.dm.total_stroke_rad)
+        self.detector = Detector.from_config(config.detector, rng=np.random.default_rng(seed))
+        self.aberration_rad = np.zeros(self.num_modes)
+        self.extra_phase_rad: np.ndarray | None = None
+        self.dm_command_rad = np.zeros(self.num_modes)
+        self.last_stroke_report = StrokeReport((), False)
+        flat = np.zeros((1, self.num_modes))
+        self.unocculted_peak = float(self.images(flat, coronagraph=False, include_extra=False)[0].max())
+
+    # -- description ---------------------------------------------------------------------
+    @property
+    def num_modes(self) -> int:
+        return int(self.config.dm.num_modes)
+
+    @property
+    def first_noll(self) -> int:
+        return int(self.config.dm.first_noll)
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        return self.system.camera_shape
+
+    # -- state ---------------------------------------------------------------------------
+    def set_aberration(self, coefficients_rad, extra_phase_rad: np.ndarray | None = None) -> None:
+        """Set the true aberration: modal coefficients, plus an optional pupil phase outside them."""
+        c = np.asarray(coefficients_rad, dtype=np.float64)
+        if c.shape != (self.num_modes,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"an aberration has {self.num_modes} finite coefficients, got shape {c.shape}")
+        if extra_phase_rad is not None:
+            extra_phase_rad = np.asarray(extra_phase_rad, dtype=np.float64).ravel()
+            if extra_phase_rad.size != self.system.pupil_grid.size:
+                raise ValueError(f"extra_phase_rad must have {self.system.pupil_grid.size} pupil samples")
+        self.aberration_rad = c
+        self.extra_phase_rad = extra_phase_rad
+
+    def apply_dm(self, command_rad) -> StrokeReport:
+        """Set the DM to a command (clipped to its strokes); returns what the limits did."""
+        self.dm_command_rad, self.last_stroke_report = self.dm.clip(command_rad)
+        return self.last_stroke_report
+
+    @property
+    def residual_rad(self) -> np.ndarray:
+        """Residual modal coefficients (aberration + DM), rad rms."""
+        return self.aberration_rad + self.dm_command_rad
+
+    @property
+    def residual_rms_rad(self) -> float:
+        """rms of the residual over the corrected modes (rad)."""
+        return float(modal_rms_rad(self.residual_rad))
+
+    # -- images --------------------------------------------------------------------------
+    def phases(self, residual_rad, include_extra: bool = True) -> torch.Tensor:
+        """Pupil phases (B, n_pupil**2) of a batch of residual coefficients (B, num_modes)."""
+        c = torch.as_tensor(np.atleast_2d(residual_rad), dtype=torch.float32)
+        ph = c @ self._modes_t
+        if include_extra and self.extra_phase_rad is not None:
+            ph = ph + torch.as_tensor(self.extra_phase_rad, dtype=torch.float32)
+        return ph
+
+    def images(self, residual_rad, coronagraph: bool = True, include_extra: bool = True) -> np.ndarray:
+        """Noise-free images (pixel power) of a batch of residuals (B, num_modes)."""
+        return self.propagator.images(self.phases(residual_rad, include_extra), coronagraph=coronagraph).numpy()
+
+    def image(self, dm_command_rad=None, coronagraph: bool = True) -> np.ndarray:
+        """Noise-free image for a DM command (default: the current one); does not move the DM."""
+        cmd = self.dm_command_rad if dm_command_rad is None else self.dm.clip(dm_command_rad)[0]
+        return self.images(self.aberration_rad + cmd, coronagraph=coronagraph)[0]
+
+    def frame(self, dm_command_rad=None) -> np.ndarray:
+        """Apply a DM command (if given) and read one noisy camera frame in the camera dtype."""
+        if dm_command_rad is not None:
+            self.apply_dm(dm_command_rad)
+        return self.detector.expose(self.image())
+
+    # -- figures of merit ----------------------------------------------------------------
+    def strehl(self, dm_command_rad=None) -> float:
+        """Peak of the unocculted image over that of the unaberrated one."""
+        return float(self.image(dm_command_rad, coronagraph=False).max() / self.unocculted_peak)
+
+    def raw_contrast(self, dm_command_rad=None, r_in_lod: float = 3.0, r_out_lod: float = 8.0) -> float:
+        """Mean coronagraphic intensity in an annulus, over the unocculted unaberrated peak.
+
+        Radii in lambda_0/D; the annulus is clipped to the frame.
+        """
+        img = self.image(dm_command_rad, coronagraph=True)
+        grid = self.system.camera_grid
+        r = np.hypot(np.asarray(grid.x), np.asarray(grid.y)).reshape(self.frame_shape)
+        sel = (r >= r_in_lod) & (r <= r_out_lod)
+        if not sel.any():
+            raise ValueError(f"no camera pixel between {r_in_lod} and {r_out_lod} lambda/D")
+        return float(img[sel].mean() / self.unocculted_peak)
+
+    def random_aberration(self, rms_rad: float, rng: np.random.Generator) -> np.ndarray:
+        """Random coefficients over the corrected modes with a total rms of ``rms_rad``."""
+        c = rng.normal(size=self.num_modes)
+        return c * (rms_rad / np.sqrt(np.sum(c * c)))

@@ -1,0 +1,296 @@
+"""Instrument configurations: validated pydantic models and the named presets.
+
+A configuration is plain data. It can be written in YAML or JSON with the same field names
+(``service.files.load_instrument_file`` reads one; the optics layer does no file I/O), and
+every field is checked with a message that names it.
+
+Units: wavelengths in micrometres, angles on the sky in milliarcseconds (mas), focal-plane
+sizes in lambda_0/D (lambda_0 the band centre, D the circumscribed pupil diameter), pupil
+sizes as fractions of D, phases and DM strokes in radians rms at lambda_0.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = [
+    "PupilConfig", "LyotStopConfig", "CoronagraphConfig", "BandConfig", "DetectorConfig", "DMConfig",
+    "InstrumentConfig", "PRESETS", "get_preset", "list_presets", "RAD_TO_MAS",
+    "NIRC2_FOCAL_PLANE_MASKS_MAS", "NIRC2_FILTERS_UM", "VAMPIRES_FILTERS_UM",
+]
+
+RAD_TO_MAS = 180.0 / 3.141592653589793 * 3600e3
+
+# NIRC2 coronagraphic focal-plane masks by catalogue name -> spot DIAMETER in mas.
+# Source: the W. M. Keck Observatory NIRC2 documentation (coronagraph page), whose masks are
+# named "coronaNNN" after the occulting-spot diameter NNN in milliarcseconds. The reading as
+# a diameter matches the paper's Fig. 6/7: the 100 mas spot in K is about 2.4 lambda/D across.
+NIRC2_FOCAL_PLANE_MASKS_MAS = {
+    "corona100": 100.0, "corona150": 150.0, "corona200": 200.0, "corona300": 300.0, "corona400": 400.0,
+    "corona600": 600.0, "corona800": 800.0, "corona1000": 1000.0, "corona1500": 1500.0, "corona2000": 2000.0,
+}
+NIRC2_FPM_SOURCE = ("W. M. Keck Observatory NIRC2 documentation: masks coronaNNN, NNN = occulting-spot "
+                    "diameter in mas")
+# NIRC2 filters: name -> (central wavelength um, FWHM um); Keck NIRC2 filter table.
+NIRC2_FILTERS_UM = {
+    "J": (1.248, 0.163), "H": (1.633, 0.296), "Kp": (2.124, 0.351), "Ks": (2.146, 0.311),
+    "K": (2.196, 0.336), "Lp": (3.776, 0.700), "Ms": (4.670, 0.241),
+}
+# VAMPIRES (SCExAO, Subaru) filters used by the paper's bench test.
+# F760: 760 nm with a 4.2 % band (../shared/design/science.md); F750: 750 nm, 50 nm wide.
+VAMPIRES_FILTERS_UM = {"F760": (0.760, 0.760 * 0.042), "F750": (0.750, 0.050)}
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PupilConfig(_Strict):
+    """Telescope pupil. Sizes in units of the pupil diameter D."""
+
+    kind: Literal["circular", "obstructed", "keck", "subaru", "user"] = "circular"
+    obstruction_ratio: float = Field(0.0, ge=0.0, lt=1.0, description="central obstruction diameter / D")
+    num_spiders: int = Field(0, ge=0, le=12)
+    spider_width: float = Field(0.0, ge=0.0, lt=0.2, description="spider width / D")
+    keck_gap_padding: float = Field(1.0, ge=1.0, le=20.0, description="widening of the 3 mm Keck segment gaps")
+    path: str | None = Field(None, description="FITS or .npy transmission map for kind 'user'")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.kind == "user" and not self.path:
+            raise ValueError("pupil.path is required when pupil.kind is 'user' (a FITS or .npy file)")
+        if self.kind != "user" and self.path:
+            raise ValueError(f"pupil.path is only used with pupil.kind 'user', not {self.kind!r}")
+        return self
+
+
+class LyotStopConfig(_Strict):
+    """Lyot stop: 'circular' annulus or undersized 'pupil'-shaped stop (fractions of D)."""
+
+    kind: Literal["none", "circular", "pupil"] = "none"
+    outer_diameter_fraction: float = Field(1.0, gt=0.0, le=1.0)
+    inner_diameter_fraction: float = Field(0.0, ge=0.0, lt=1.0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.inner_diameter_fraction >= self.outer_diameter_fraction:
+            raise ValueError("lyot_stop.inner_diameter_fraction must be smaller than outer_diameter_fraction")
+        return self
+
+
+class CoronagraphConfig(_Strict):
+    """Focal-plane coronagraph and its Lyot stop.
+
+    A classical Lyot spot is given by exactly one of: ``fpm`` (a name in the instrument's
+    mask catalogue), ``fpm_radius_lod`` (radius in lambda_0/D) or ``fpm_diameter_mas``.
+    """
+
+    kind: Literal["none", "lyot", "vortex", "vector-vortex"] = "none"
+    fpm: str | None = None
+    fpm_radius_lod: float | None = Field(None, gt=0.0, le=64.0)
+    fpm_diameter_mas: float | None = Field(None, gt=0.0)
+    charge: int = Field(2, ge=2, le=8, description="vortex topological charge (even)")
+    vvc_leakage: float = Field(0.0, ge=0.0, lt=0.5, description="unconverted fraction of a vector vortex")
+    vortex_q: int | None = Field(None, ge=8, le=2048, description="finest multi-scale sampling, px per lambda/D")
+    lyot_stop: LyotStopConfig = LyotStopConfig()
+
+    @model_validator(mode="after")
+    def _check(self):
+        given = [k for k in ("fpm", "fpm_radius_lod", "fpm_diameter_mas") if getattr(self, k) is not None]
+        if self.kind == "lyot" and len(given) != 1:
+            raise ValueError("a 'lyot' coronagraph needs exactly one of coronagraph.fpm, coronagraph.fpm_radius_lod "
+                             f"or coronagraph.fpm_diameter_mas; got {given or 'none'}")
+        if self.kind != "lyot" and given:
+            raise ValueError(f"coronagraph.{given[0]} is only used with kind 'lyot', not {self.kind!r}")
+        if self.charge % 2:
+            raise ValueError(f"coronagraph.charge must be even (2, 4, ...), got {self.charge}")
+        return self
+
+
+class BandConfig(_Strict):
+    """Spectral band. A ``name`` from the instrument's filter catalogue fills in the rest."""
+
+    name: str = "mono"
+    center_um: float | None = Field(None, gt=0.1, lt=30.0)
+    bandwidth_fraction: float | None = Field(None, ge=0.0, lt=0.5, description="FWHM / centre")
+    num_wavelengths: int = Field(1, ge=1, le=21)
+
+
+class DetectorConfig(_Strict):
+    """Science camera: sampling, field, noise, saturation and output data type."""
+
+    num_px: int = Field(64, ge=8, le=512, description="frame is num_px x num_px")
+    pixel_scale_mas: float = Field(..., gt=0.0)
+    binning: int = Field(1, ge=1, le=8, description="pixels per side summed into one read-out pixel")
+    photons_per_frame: float = Field(1e8, gt=0.0, description="photons entering the pupil per frame")
+    photon_noise: bool = True
+    read_noise_e: float = Field(0.0, ge=0.0)
+    background_e_per_px: float = Field(0.0, ge=0.0)
+    full_well_e: float | None = Field(None, gt=0.0, description="saturation level; None: never saturates")
+    gain_e_per_adu: float = Field(1.0, gt=0.0)
+    dtype: Literal["uint16", "float32"] = "float32"
+
+
+class DMConfig(_Strict):
+    """Modal deformable mirror: Zernike modes from ``first_noll`` with stroke limits."""
+
+    num_modes: int = Field(20, ge=10, le=35, description="corrected Zernike modes, 10 to 35")
+    first_noll: int = Field(2, ge=2, le=4, description="Noll index of the first mode (2: tip)")
+    stroke_limit_rad: float = Field(3.0, gt=0.0, description="largest coefficient of any mode, rad rms")
+    total_stroke_rad: float = Field(6.0, gt=0.0, description="largest rms of the whole command, rad")
+
+
+class InstrumentConfig(_Strict):
+    """One instrument: telescope pupil, coronagraph, band, camera and DM."""
+
+    name: str
+    description: str = ""
+    telescope_diameter_m: float = Field(..., gt=0.0)
+    pupil_px: int = Field(128, ge=32, le=1024, description="pupil grid samples across D (even)")
+    pupil: PupilConfig = PupilConfig()
+    coronagraph: CoronagraphConfig = CoronagraphConfig()
+    band: BandConfig
+    detector: DetectorConfig
+    dm: DMConfig = DMConfig()
+    fpm_catalogue_mas: dict[str, float] = Field(default_factory=dict, description="mask name -> spot diameter, mas")
+    fpm_catalogue_source: str = ""
+    filter_catalogue_um: dict[str, tuple[float, float]] = Field(default_factory=dict,
+                                                                  description="filter -> (centre, FWHM), um")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.pupil_px % 2:
+            raise ValueError(f"pupil_px must be even (a flip-symmetric grid), got {self.pupil_px}")
+        b = self.band
+        if (b.center_um is None or b.bandwidth_fraction is None) and b.name not in self.filter_catalogue_um:
+            raise ValueError(f"band.name {b.name!r} is not in this instrument's filter catalogue "
+                             f"{sorted(self.filter_catalogue_um)}; give band.center_um and band.bandwidth_fraction")
+        fpm = self.coronagraph.fpm
+        if fpm is not None and fpm not in self.fpm_catalogue_mas:
+            raise ValueError(f"coronagraph.fpm {fpm!r} is not in this instrument's mask catalogue "
+                             f"{sorted(self.fpm_catalogue_mas)}")
+        return self
+
+    # -- derived quantities --------------------------------------------------------------
+    @property
+    def wavelength_um(self) -> float:
+        """Band centre lambda_0 in um: the wavelength at which phases are quoted."""
+        if self.band.center_um is not None:
+            return float(self.band.center_um)
+        return float(self.filter_catalogue_um[self.band.name][0])
+
+    @property
+    def bandwidth_fraction(self) -> float:
+        """Band FWHM / centre."""
+        if self.band.bandwidth_fraction is not None:
+            return float(self.band.bandwidth_fraction)
+        centre, fwhm = self.filter_catalogue_um[self.band.name]
+        return float(fwhm / centre)
+
+    @property
+    def lod_mas(self) -> float:
+        """lambda_0 / D in milliarcseconds."""
+        return self.wavelength_um * 1e-6 / self.telescope_diameter_m * RAD_TO_MAS
+
+    @property
+    def px_per_lod(self) -> float:
+        """Read-out pixels per lambda_0 / D."""
+        return self.lod_mas / (self.detector.pixel_scale_mas * self.detector.binning)
+
+    @property
+    def fpm_radius_lod(self) -> float | None:
+        """Classical Lyot spot radius in lambda_0/D, or None without a Lyot spot."""
+        c = self.coronagraph
+        if c.kind != "lyot":
+            return None
+        if c.fpm_radius_lod is not None:
+            return float(c.fpm_radius_lod)
+        diameter = c.fpm_diameter_mas if c.fpm_diameter_mas is not None else self.fpm_catalogue_mas[c.fpm]
+        return 0.5 * diameter / self.lod_mas
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        return (self.detector.num_px, self.detector.num_px)
+
+
+_NIRC2 = dict(fpm_catalogue_mas=NIRC2_FOCAL_PLANE_MASKS_MAS, fpm_catalogue_source=NIRC2_FPM_SOURCE,
+              filter_catalogue_um=NIRC2_FILTERS_UM, telescope_diameter_m=10.95)
+# NIRC2 narrow camera: 9.942 mas per pixel. Detector noise figures are assumptions of a
+# co-added, multi-read frame, not a calibration; set them from the real camera.
+_NIRC2_CAMERA = dict(pixel_scale_mas=9.942, photons_per_frame=1e7, read_noise_e=10.0, background_e_per_px=5.0,
+                     full_well_e=1.0e5, gain_e_per_adu=4.0, dtype="uint16")
+
+PRESETS: dict[str, InstrumentConfig] = {
+    "keck-nirc2-k": InstrumentConfig(
+        name="keck-nirc2-k",
+        description="Keck II / NIRC2 narrow camera, K band, classical Lyot (corona100 by default), 20 Zernike modes",
+        pupil=PupilConfig(kind="keck", keck_gap_padding=1.0),
+        coronagraph=CoronagraphConfig(kind="lyot", fpm="corona100",
+                                      lyot_stop=LyotStopConfig(kind="pupil", outer_diameter_fraction=0.9)),
+        band=BandConfig(name="K", num_wavelengths=1),
+        detector=DetectorConfig(num_px=64, **_NIRC2_CAMERA),
+        dm=DMConfig(num_modes=20),
+        **_NIRC2,
+    ),
+    "keck-nirc2-lp-vortex": InstrumentConfig(
+        name="keck-nirc2-lp-vortex",
+        description="Keck II / NIRC2 L' band with the charge-2 vortex, inscribed-circle Lyot stop, 2x2-binned frames, "
+                    "20 Zernike modes",
+        pupil=PupilConfig(kind="keck", keck_gap_padding=1.0),
+        coronagraph=CoronagraphConfig(kind="vortex", charge=2,
+                                      lyot_stop=LyotStopConfig(kind="circular", outer_diameter_fraction=0.8,
+                                                               inner_diameter_fraction=0.3)),
+        band=BandConfig(name="Lp", num_wavelengths=1),
+        detector=DetectorConfig(num_px=64, binning=2, **{**_NIRC2_CAMERA, "photons_per_frame": 2e7}),
+        dm=DMConfig(num_modes=20),
+        **_NIRC2,
+    ),
+    "subaru-vampires": InstrumentConfig(
+        name="subaru-vampires",
+        description="Subaru / SCExAO VAMPIRES, F760, no coronagraph (the paper's bench test), 10 Zernike modes; "
+                    "set coronagraph.kind to lyot or vector-vortex (charge 4) for the coronagraphic modes",
+        telescope_diameter_m=7.95,
+        pupil=PupilConfig(kind="subaru"),
+        coronagraph=CoronagraphConfig(kind="none"),
+        band=BandConfig(name="F760", num_wavelengths=1),
+        # VAMPIRES after its 2023 upgrade: about 5.9 mas per pixel; noise figures are assumptions.
+        detector=DetectorConfig(num_px=64, pixel_scale_mas=5.9, photons_per_frame=5e5, read_noise_e=0.5,
+                                full_well_e=6.0e4, dtype="uint16"),
+        dm=DMConfig(num_modes=10),
+        filter_catalogue_um=VAMPIRES_FILTERS_UM,
+    ),
+}
+
+
+def _variant(base: InstrumentConfig, **update) -> InstrumentConfig:
+    """A validated copy of ``base`` with top-level fields replaced."""
+    return InstrumentConfig.model_validate({**base.model_dump(), **update})
+
+
+_VAMPIRES = PRESETS["subaru-vampires"]
+PRESETS["subaru-vampires-lyot"] = _variant(
+    _VAMPIRES, name="subaru-vampires-lyot",
+    description="Subaru / SCExAO VAMPIRES, F760, classical Lyot spot of 3 lambda/D radius, 10 Zernike modes",
+    coronagraph={"kind": "lyot", "fpm_radius_lod": 3.0,
+                 "lyot_stop": {"kind": "pupil", "outer_diameter_fraction": 0.9}},
+)
+PRESETS["subaru-vampires-vvc"] = _variant(
+    _VAMPIRES, name="subaru-vampires-vvc",
+    description="Subaru / SCExAO VAMPIRES, F760, vector vortex of charge 4 (0.5 % leakage), 10 Zernike modes",
+    coronagraph={"kind": "vector-vortex", "charge": 4, "vvc_leakage": 0.005,
+                 "lyot_stop": {"kind": "circular", "outer_diameter_fraction": 0.9, "inner_diameter_fraction": 0.35}},
+)
+
+
+def list_presets() -> list[str]:
+    return sorted(PRESETS)
+
+
+def get_preset(name: str) -> InstrumentConfig:
+    """The named preset; a ValueError lists the known names otherwise."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown instrument preset {name!r}; known presets: {', '.join(list_presets())}") from None
