@@ -13,7 +13,9 @@ The same physics as ``service.optics.reference`` (hcipy, one wavefront at a time
   source gives their mean intensity, plus the unconverted (leaked) fraction unocculted.
 
 How it is fast on a CPU: the batch is folded into the rows of each GEMM, so every matrix
-Fourier transform is two large complex64 GEMMs; the pupil field is built from cos and sin
+Fourier transform is a few large complex64 GEMMs; transforms onto small focal grids (the
+Lyot spot, the fine vortex levels, a camera of a few lambda/D) go through low-rank factors of
+their matrices (``_SeparableMFT``), exact to 1e-7; the pupil field is built from cos and sin
 (torch.polar is 5x slower); the vortex FFT level runs in scipy's threaded pocketfft. All
 matrices are built in the constructor; a call allocates only its batch.
 """
@@ -45,18 +47,86 @@ def _mft_pair(in_grid, out_grid, scale: float, weight: float, sign: int = -1):
     return my, mx
 
 
-def _sep_mft(field: torch.Tensor, my: torch.Tensor, mx: torch.Tensor) -> torch.Tensor:
-    """``my @ field @ mx`` for a batch, as two large GEMMs per leading index.
+def _gemm2(x: torch.Tensor, a_t: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(a @ x @ b) transposed, for a batch, as two large GEMMs.
 
-    field (L, M, n, m), my (L, ky, n), mx (L, m, kx) -> (L, M, ky, kx). Folding the batch
-    into the GEMM rows keeps the matrices large, which is what makes a batch fast on a CPU.
+    x (L, M, p, q) contiguous, a_t = a^T (L, p, s), b (L, q, t) -> contiguous (L, M, t, s)
+    holding (a x b)^T. Folding the batch into the GEMM rows keeps the matrices large, which
+    is what makes a batch fast on a CPU; returning the transpose saves a copy per transform.
     """
-    L, M, n, m = field.shape
-    a = torch.bmm(field.reshape(L, M * n, m), mx)  # (L, M*n, kx)
-    kx = a.shape[-1]
-    a = a.view(L, M, n, kx).transpose(-1, -2).reshape(L, M * kx, n)
-    b = torch.bmm(a, my.transpose(-1, -2))  # (L, M*kx, ky)
-    return b.view(L, M, kx, -1).transpose(-1, -2)
+    L, M, p, q = x.shape
+    y = torch.bmm(x.reshape(L, M * p, q), b)
+    t = y.shape[-1]
+    y = y.view(L, M, p, t).transpose(-1, -2).reshape(L, M * t, p)
+    return torch.bmm(y, a_t).view(L, M, t, -1)
+
+
+class _Step:
+    """One separable transform y = a @ x @ b on arrays stored either way round.
+
+    A stored array X holds x itself or its transpose (``transposed``); each step flips the
+    storage order, never copying to restore it: with x^T stored, y = (b^T x^T a^T)^T is the
+    same two GEMMs with the roles of the matrices exchanged.
+    """
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, tensor):
+        self.a_t = tensor(np.swapaxes(a, -1, -2))  # (L, p, s)
+        self.b = tensor(b)  # (L, q, t)
+
+    def __call__(self, x: torch.Tensor, transposed: bool) -> tuple[torch.Tensor, bool]:
+        if transposed:
+            return _gemm2(x, self.b, self.a_t), False
+        return _gemm2(x, self.a_t, self.b), True
+
+
+def _low_rank(m: np.ndarray, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+    """m ~= a @ b with the singular values above ``rtol`` of the largest kept."""
+    u, sv, vh = np.linalg.svd(m, full_matrices=False)
+    r = max(1, int(np.sum(sv > rtol * sv[0])))
+    return u[:, :r] * sv[:r], vh[:r]
+
+
+def _pad_rank(factors):
+    """Stack per-wavelength factors (a_i, b_i) whose ranks differ, padding with zeros."""
+    r = max(a.shape[1] for a, _ in factors)
+    return (np.stack([np.pad(a, [(0, 0), (0, r - a.shape[1])]) for a, _ in factors]),
+            np.stack([np.pad(b, [(0, r - b.shape[0]), (0, 0)]) for _, b in factors]))
+
+
+class _SeparableMFT:
+    """``My @ E @ Mx`` for a batch, directly or through low-rank factors when cheaper.
+
+    A matrix Fourier transform between two finite grids has a space-bandwidth product
+    (extent_in x extent_out) that bounds its numerical rank: the transform onto a small focal
+    grid (a Lyot spot, a fine vortex level, a camera of a few lambda/D) is of low rank. With
+    My = Ay By and Mx = Ax Bx (SVD truncated at ``rtol``), E -> Ay (By E Ax) Bx costs far fewer
+    multiplications and is exact to the truncation (1e-7 of the largest singular value by
+    default, below the float32 round-off of the result).
+
+    Called with a stored array and its storage order (see ``_Step``), it returns the result
+    and its storage order.
+    """
+
+    def __init__(self, my: np.ndarray, mx: np.ndarray, tensor, rtol: float = 1e-7):
+        # my: (L, ky, ny), mx: (L, nx, kx)
+        ky, ny = my.shape[1:]
+        nx, kx = mx.shape[1:]
+        ay, by = _pad_rank([_low_rank(m, rtol) for m in my])  # ay (L, ky, ry), by (L, ry, ny)
+        ax, bx = _pad_rank([_low_rank(m, rtol) for m in mx])  # ax (L, nx, rx), bx (L, rx, kx)
+        ry, rx = by.shape[1], ax.shape[2]
+        full_cost = ny * nx * kx + ky * ny * kx
+        factored_cost = ny * nx * rx + ry * ny * rx + ry * rx * kx + ky * ry * kx
+        self.factored = factored_cost < 0.8 * full_cost
+        self._steps = [_Step(by, ax, tensor), _Step(ay, bx, tensor)] if self.factored else [_Step(my, mx, tensor)]
+
+    def __call__(self, x: torch.Tensor, transposed: bool = False) -> tuple[torch.Tensor, bool]:
+        for step in self._steps:
+            x, transposed = step(x, transposed)
+        return x, transposed
+
+
+def _natural(x: torch.Tensor, transposed: bool) -> torch.Tensor:
+    return x.transpose(-1, -2) if transposed else x
 
 
 class BatchedPropagator:
@@ -91,16 +161,17 @@ class BatchedPropagator:
         # Camera: the 1/(i s) factor of the Fraunhofer integral is a global phase; only its
         # modulus 1/s matters for the power.
         pairs = [_mft_pair(system.pupil_grid, system.camera_grid, sk, dA_pupil * np.sqrt(dA_cam) / sk) for sk in s]
-        self._cam_y, self._cam_x = self._stack(pairs)
+        self._to_camera = self._separable(pairs)
         self._lyot_stop = None if system.lyot_stop is None else self._tensor(system.lyot_stop.reshape(n, n), torch.float32)
         if system.coronagraph == "lyot":
             mask = make_lyot_mask_transmission(system.fpm_radius_lod, system.fpm_px_per_lod)
             dA_mask = float(np.prod(mask.grid.delta))
-            self._to_mask = self._stack([_mft_pair(system.pupil_grid, mask.grid, sk, dA_pupil) for sk in s])
+            self._to_mask = self._separable([_mft_pair(system.pupil_grid, mask.grid, sk, dA_pupil) for sk in s])
             # Inverse transform, exp(+2 pi i k.x / s) weighted by the mask cell area / s^2.
             back = [_mft_pair(mask.grid, system.pupil_grid, sk, dA_mask / sk**2, sign=+1) for sk in s]
-            self._from_mask = self._stack(back)
-            self._spot = self._tensor(1.0 - np.asarray(mask).reshape(mask.grid.shape), torch.float32)
+            self._from_mask = self._separable(back)
+            spot = 1.0 - np.asarray(mask).reshape(mask.grid.shape)
+            self._spot = {False: self._tensor(spot, torch.float32), True: self._tensor(spot.T, torch.float32)}
         elif system.coronagraph in ("vortex", "vector-vortex"):
             charges = [system.charge] if system.coronagraph == "vortex" else [system.charge, -system.charge]
             self._vortex = [self._vortex_levels(c, dA_pupil) for c in charges]
@@ -109,8 +180,8 @@ class BatchedPropagator:
     def _tensor(self, a, dtype=torch.complex64) -> torch.Tensor:
         return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=self.device)
 
-    def _stack(self, pairs):
-        return self._tensor(np.stack([p[0] for p in pairs])), self._tensor(np.stack([p[1] for p in pairs]))
+    def _separable(self, pairs) -> _SeparableMFT:
+        return _SeparableMFT(np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs]), self._tensor)
 
     def _vortex_levels(self, charge: int, dA_pupil: float):
         sysm = self.system
@@ -123,24 +194,31 @@ class BatchedPropagator:
         for mask in vc.focal_masks[1:]:
             grid = mask.grid
             dA = float(np.prod(grid.delta))
-            fwd = self._stack([_mft_pair(sysm.pupil_grid, grid, 1.0, dA_pupil)])
-            bwd = self._stack([_mft_pair(grid, sysm.pupil_grid, 1.0, dA, sign=+1)])
-            levels.append((fwd, bwd, self._tensor(np.asarray(mask).reshape(grid.shape))))
+            fwd = self._separable([_mft_pair(sysm.pupil_grid, grid, 1.0, dA_pupil)])
+            bwd = self._separable([_mft_pair(grid, sysm.pupil_grid, 1.0, dA, sign=+1)])
+            m = np.asarray(mask).reshape(grid.shape)
+            levels.append((fwd, bwd, {False: self._tensor(m), True: self._tensor(m.T)}))
         return (shape, tf0, self._tensor(tf0)), levels
 
     # -- propagation --------------------------------------------------------------------
     def _fft_filter(self, field: torch.Tensor, shape, tf_np: np.ndarray, tf_t: torch.Tensor) -> torch.Tensor:
-        # A circular convolution on the zero-padded grid commutes with circular shifts, so
-        # the pupil may sit at the origin of the padded grid instead of hcipy's centred
-        # cutout: the cropped result is identical.
+        """hcipy's FourierFilter level: zero-pad, FFT, multiply by the mask, inverse FFT, crop.
+
+        A circular convolution on the padded grid commutes with circular shifts, so the pupil
+        may sit at the origin of the padded grid instead of hcipy's centred cutout: the cropped
+        result is identical. On the CPU the padding is pruned: columns are transformed only
+        where the pupil has data, and the inverse row transform only keeps the pupil columns
+        (a quarter fewer 1-D FFTs than a full 2-D FFT pair), in scipy's threaded pocketfft.
+        """
         n = self._n
-        if self.device.type == "cpu":  # scipy's pocketfft with threads beats torch's CPU FFT here
+        ny, nx = shape
+        if self.device.type == "cpu":
             workers = self.fft_workers or torch.get_num_threads()
-            padded = np.zeros(field.shape[:-2] + shape, dtype=np.complex64)
-            padded[..., :n, :n] = field.numpy()
-            spec = scipy.fft.fft2(padded, workers=workers, overwrite_x=True)
-            spec *= tf_np
-            return torch.from_numpy(scipy.fft.ifft2(spec, workers=workers, overwrite_x=True)[..., :n, :n])
+            a = scipy.fft.fft(field.numpy(), n=ny, axis=-2, workers=workers)
+            a = scipy.fft.fft(a, n=nx, axis=-1, workers=workers, overwrite_x=True)
+            np.multiply(a, tf_np, out=a)
+            a = scipy.fft.ifft(a, axis=-1, workers=workers, overwrite_x=True)[..., :n]
+            return torch.from_numpy(scipy.fft.ifft(a, axis=-2, workers=workers)[..., :n, :])
         padded = field.new_zeros(field.shape[:-2] + shape)
         padded[..., :n, :n] = field
         return torch.fft.ifft2(torch.fft.fft2(padded) * tf_t)[..., :n, :n]
@@ -149,16 +227,17 @@ class BatchedPropagator:
         (shape, tf_np, tf_t), levels = vortex
         W, B, n, _ = field.shape
         flat = field.reshape(1, W * B, n, n)  # achromatic: all wavelengths share the masks
-        lyot = self._fft_filter(flat, shape, tf_np, tf_t)
-        for (fy, fx), (by, bx), m in levels:
-            lyot = lyot + _sep_mft(_sep_mft(flat, fy, fx) * m, by, bx)
-        return lyot.reshape(W, B, n, n)
+        lyot = self._fft_filter(flat, shape, tf_np, tf_t).contiguous()
+        for fwd, bwd, m in levels:
+            f, t = fwd(flat)
+            lyot.add_(_natural(*bwd(f * m[t], t)))
+        return lyot.view(W, B, n, n)
 
     def _camera_power(self, field: torch.Tensor) -> torch.Tensor:
         if self._lyot_stop is not None:
             field = field * self._lyot_stop
-        e = _sep_mft(field, self._cam_y, self._cam_x)
-        return e.real.square() + e.imag.square()
+        e, t = self._to_camera(field)
+        return _natural(e.real.square() + e.imag.square(), t)
 
     def _propagate_chunk(self, phase: torch.Tensor, coronagraph: bool) -> torch.Tensor:
         # phase (B, n, n), rad at lambda_0 -> fields (W, B, n, n); cos/sin beat torch.polar.
@@ -166,8 +245,8 @@ class BatchedPropagator:
         field = torch.complex(self._amplitude * torch.cos(arg), self._amplitude * torch.sin(arg))
         kind = self.system.coronagraph if coronagraph else "none"
         if kind == "lyot":
-            (fy, fx), (by, bx) = self._to_mask, self._from_mask
-            power = self._camera_power(field - _sep_mft(_sep_mft(field, fy, fx) * self._spot, by, bx))
+            m, t = self._to_mask(field)
+            power = self._camera_power(field - _natural(*self._from_mask(m * self._spot[t], t)))
         elif kind == "vortex":
             power = self._camera_power(self._apply_vortex(field, self._vortex[0]))
         elif kind == "vector-vortex":

@@ -1,4 +1,4 @@
-"""Zernike modes in Noll order, normalised to 1 rad rms on the circular pupil of diameter D.
+"""Zernike modes in Noll order, orthonormal (1 rad rms each) on the circular pupil of diameter D.
 
 Coefficients everywhere in lowfc are radians rms of wavefront phase at the reference
 wavelength lambda_0, one per mode, starting at Noll index ``first_noll`` (2, tip, by
@@ -64,7 +64,14 @@ def make_zernike_modes(num_modes: int, pupil_grid, first_noll: int = 2) -> np.nd
     if num_modes < 1:
         raise ValueError(f"num_modes must be positive, got {num_modes}")
     basis = make_zernike_basis(num_modes, 1.0, pupil_grid, starting_mode=first_noll)
-    return np.array(basis.transformation_matrix.T, dtype=np.float64)
+    modes = np.array(basis.transformation_matrix.T, dtype=np.float64)
+    # The analytic normalisation is exact on the continuous disk only; on a sampled disk the
+    # norms are off by up to ~1 % at 256 px. Re-orthonormalise on the sampled disk in Noll
+    # order (Gram-Schmidt via Cholesky), so that rms phase == norm of the coefficients exactly.
+    inside = np.hypot(np.asarray(pupil_grid.x), np.asarray(pupil_grid.y)) <= 0.5
+    sampled = modes[:, inside]
+    gram = sampled @ sampled.T / inside.sum()
+    return np.linalg.solve(np.linalg.cholesky(gram), modes)
 
 
 def modal_rms_rad(coefficients) -> np.ndarray:

@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+
+from service.optics.instrument import Instrument
+from service.optics.presets import get_preset
+from service.optics.reference import HcipyReference
+
+
+@pytest.fixture(scope="module")
+def nirc2():
+    return Instrument(get_preset("keck-nirc2-k"), seed=3)
+
+
+def test_the_residual_is_aberration_plus_dm_and_correction_restores_the_psf(nirc2):
+    rng = np.random.default_rng(0)
+    ab = nirc2.random_aberration(0.4, rng)
+    nirc2.set_aberration(ab)
+    nirc2.apply_dm(np.zeros(20))
+    assert nirc2.residual_rms_rad == pytest.approx(0.4)
+    aberrated_contrast = nirc2.raw_contrast()
+    assert nirc2.strehl() < 0.99
+    nirc2.apply_dm(-ab)
+    assert nirc2.residual_rms_rad == pytest.approx(0.0, abs=1e-12)
+    assert nirc2.strehl() == pytest.approx(1.0, abs=1e-5)
+    assert nirc2.raw_contrast() < aberrated_contrast
+
+
+def test_the_frame_is_the_image_seen_by_the_detector(nirc2):
+    nirc2.set_aberration(np.zeros(20))
+    frames = np.array([nirc2.frame(np.zeros(20)) for _ in range(20)], dtype=np.float64)
+    det = nirc2.detector
+    expected_adu = det.expected_electrons(nirc2.image()) / det.gain_e_per_adu
+    bright = expected_adu > 50
+    np.testing.assert_allclose(frames.mean(axis=0)[bright], expected_adu[bright], rtol=0.1)
+
+
+def test_the_instrument_image_matches_hcipy(nirc2):
+    ab = nirc2.random_aberration(0.7, np.random.default_rng(5))
+    nirc2.set_aberration(ab)
+    ref = HcipyReference(nirc2.system)
+    expected = ref.image(ab @ nirc2.modes)
+    assert np.abs(nirc2.image(np.zeros(20)) - expected).max() < 1e-5 * nirc2.unocculted_peak
+
+
+def test_bad_commands_are_refused_and_lose_nothing(nirc2):
+    nirc2.set_aberration(np.full(20, 0.01))
+    good = np.full(20, 0.02)
+    nirc2.apply_dm(good)
+    for bad, msg in [(np.zeros(19), "20 modal coefficients"), (np.full(20, np.inf), "NaN or infinite")]:
+        with pytest.raises(ValueError, match=msg):
+            nirc2.apply_dm(bad)
+        with pytest.raises(ValueError, match=msg):
+            nirc2.frame(bad)
+    np.testing.assert_array_equal(nirc2.dm_command_rad, good)
+    with pytest.raises(ValueError, match="20 finite coefficients"):
+        nirc2.set_aberration(np.zeros(3))
+    np.testing.assert_array_equal(nirc2.aberration_rad, np.full(20, 0.01))
+
+
+def test_strokes_are_clipped_and_reported(nirc2):
+    report = nirc2.apply_dm(np.r_[10.0, np.zeros(19)])
+    assert report.clipped_modes == (0,) and nirc2.dm_command_rad[0] == nirc2.config.dm.stroke_limit_rad
+
+
+def test_aberration_outside_the_corrected_modes_changes_the_image(nirc2):
+    nirc2.set_aberration(np.zeros(20))
+    nirc2.apply_dm(np.zeros(20))
+    clean = nirc2.image()
+    from service.optics.zernike import make_zernike_modes
+
+    high = make_zernike_modes(40, nirc2.system.pupil_grid)[-1] * 0.2  # Noll 41
+    nirc2.set_aberration(np.zeros(20), extra_phase_rad=high)
+    assert np.abs(nirc2.image() - clean).max() > 1e-4 * nirc2.unocculted_peak
+    assert nirc2.residual_rms_rad == 0.0  # the corrected-mode residual does not see it

@@ -1,0 +1,59 @@
+"""The ``lowfc`` command, run as a user runs it (a subprocess of the installed script)."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def lowfc(*args, timeout=300):
+    exe = shutil.which("lowfc") or str(Path(sys.executable).with_name("lowfc"))
+    return subprocess.run([exe, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                          env={**os.environ, "COLUMNS": "120"})
+
+
+def test_demo_writes_a_png_and_prints_strehl_and_contrast(tmp_path):
+    out = tmp_path / "demo.png"
+    res = lowfc("demo", "--out", str(out), "--rms", "0.5")
+    assert res.returncode == 0, res.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "Strehl ratio" in res.stdout and "raw contrast" in res.stdout and str(out) in res.stdout
+
+
+def test_demo_refuses_bad_input_with_a_clear_message(tmp_path):
+    res = lowfc("demo", "--set", "coronagraph.fpm=corona7", "--out", str(tmp_path / "x.png"))
+    assert res.returncode == 2 and "coronagraph.fpm 'corona7' is not in" in res.stderr
+    res = lowfc("demo", "--rms", "-1", "--out", str(tmp_path / "x.png"))
+    assert res.returncode == 2 and "--rms must be >= 0" in res.stderr
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_bench_propagate_writes_the_documented_json(tmp_path):
+    out = tmp_path / "bench.json"
+    res = lowfc("bench", "propagate", "--pupils", "64", "--wavelengths", "1,2", "--coronagraphs", "none,lyot",
+                "--batch", "4", "--repeats", "1", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    data = json.loads(out.read_text())
+    assert len(data["cases"]) == 4
+    keys = {"coronagraph", "pupil_px", "wavelengths", "batch", "psf_per_s", "hcipy_psf_per_s", "max_err_rel_peak"}
+    for case in data["cases"]:
+        assert keys <= set(case)
+        assert case["psf_per_s"] > 0 and case["hcipy_psf_per_s"] > 0
+        assert case["max_err_rel_peak"] <= 1e-5
+    assert data["settings"]["hcipy_blas_threads"] == 1
+
+
+def test_presets_show_is_a_loadable_instrument_file(tmp_path):
+    res = lowfc("presets", "show", "subaru-vampires", "--set", "band.name=F750")
+    assert res.returncode == 0, res.stderr
+    path = tmp_path / "inst.yaml"
+    path.write_text(res.stdout)
+    from service.files import load_instrument_file
+
+    assert load_instrument_file(path).wavelength_um == pytest.approx(0.750)
