@@ -47,7 +47,7 @@ def bench_propagate(
     wavelengths: Annotated[str, typer.Option(help="comma-separated numbers of wavelengths")] = "1,5",
     coronagraphs: Annotated[str, typer.Option(help="comma-separated: none,lyot,vortex")] = "none,lyot,vortex",
     batch: Annotated[int, typer.Option(help="phase screens per batched call")] = 64,
-    repeats: Annotated[int, typer.Option(help="timed repeats; the best is kept")] = 3,
+    repeats: Annotated[int, typer.Option(help="timed repeats; the best is kept")] = 5,
     threads: Annotated[Optional[int], typer.Option(help="torch threads (default: all cores)")] = None,
 ):
     """Batched torch propagator vs hcipy one at a time: PSF/s and largest difference."""

@@ -45,7 +45,7 @@ def bench_config(coronagraph: str, pupil_px: int, wavelengths: int) -> Instrumen
 
 
 def run_case(coronagraph: str, pupil_px: int, wavelengths: int, *, batch: int = 64, hcipy_screens: int = 16,
-             repeats: int = 3, rms_rad: float = 0.5, seed: int = 0) -> dict:
+             repeats: int = 5, rms_rad: float = 0.5, seed: int = 0) -> dict:
     from threadpoolctl import threadpool_limits
 
     config = bench_config(coronagraph, pupil_px, wavelengths)
@@ -77,7 +77,7 @@ def run_case(coronagraph: str, pupil_px: int, wavelengths: int, *, batch: int = 
 
 
 def run(json_path: str | None = None, *, pupils=(128, 256), wavelengths=(1, 5), coronagraphs=CORONAGRAPHS,
-        batch: int = 64, repeats: int = 3, torch_threads: int | None = None, console=None) -> dict:
+        batch: int = 64, repeats: int = 5, torch_threads: int | None = None, console=None) -> dict:
     from rich.console import Console
     from rich.table import Table
 

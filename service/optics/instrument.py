@@ -58,7 +58,7 @@ class Instrument:
     """
 
     def __init__(self, config: InstrumentConfig, *, seed: int | None = None, user_pupil: np.ndarray | None = None,
-                 chunk_fields: int = 16):
+                 chunk_fields: int | None = None):
         self.config = config
         self.system = build_optical_system(config, user_pupil)
         self.modes = make_zernike_modes(config.dm.num_modes, self.system.pupil_grid, config.dm.first_noll)

@@ -32,6 +32,8 @@ from .system import OpticalSystem
 
 __all__ = ["BatchedPropagator"]
 
+_CHUNK_PUPIL_SAMPLES = 32 * 128 * 128
+
 
 def _coords(grid) -> tuple[np.ndarray, np.ndarray]:
     x, y = grid.separated_coords
@@ -135,18 +137,22 @@ class BatchedPropagator:
     Parameters
     ----------
     system : OpticalSystem
-    chunk_fields : int
+    chunk_fields : int or None
         Monochromatic fields (phase screens x wavelengths) propagated together; bounds the
-        memory of a call and keeps the working set in cache.
+        memory of a call and keeps the working set in cache. None: 32 fields of 128 x 128
+        pupil samples, fewer for larger pupils (measured best on 2 cores, see
+        ``lowfc bench propagate``).
     device : str
         torch device ('cpu' here; any device torch offers).
     fft_workers : int or None
         Threads of the vortex FFT level on the CPU (scipy.fft); None: torch's thread count.
     """
 
-    def __init__(self, system: OpticalSystem, chunk_fields: int = 16, device: str = "cpu",
+    def __init__(self, system: OpticalSystem, chunk_fields: int | None = None, device: str = "cpu",
                  fft_workers: int | None = None):
         self.system = system
+        if chunk_fields is None:
+            chunk_fields = max(1, _CHUNK_PUPIL_SAMPLES // system.pupil_grid.size)
         self.chunk_size = max(1, int(chunk_fields) // len(system.wavelengths))
         self.device = torch.device(device)
         self.fft_workers = fft_workers
