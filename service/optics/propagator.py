@@ -239,30 +239,76 @@ class BatchedPropagator:
             lyot.add_(_natural(*bwd(f * m[t], t)))
         return lyot.view(W, B, n, n)
 
+    def _camera_field(self, field: torch.Tensor) -> torch.Tensor:
+        if self._lyot_stop is not None:
+            field = field * self._lyot_stop
+        return _natural(*self._to_camera(field))
+
     def _camera_power(self, field: torch.Tensor) -> torch.Tensor:
         if self._lyot_stop is not None:
             field = field * self._lyot_stop
         e, t = self._to_camera(field)
         return _natural(e.real.square() + e.imag.square(), t)
 
+    def _lyot_plane(self, field: torch.Tensor, kind: str) -> torch.Tensor:
+        """Field after a scalar coronagraph ('none', 'lyot' or 'vortex'), before the stop."""
+        if kind == "lyot":
+            m, t = self._to_mask(field)
+            return field - _natural(*self._from_mask(m * self._spot[t], t))
+        if kind == "vortex":
+            return self._apply_vortex(field, self._vortex[0])
+        return field
+
     def _propagate_chunk(self, phase: torch.Tensor, coronagraph: bool) -> torch.Tensor:
         # phase (B, n, n), rad at lambda_0 -> fields (W, B, n, n); cos/sin beat torch.polar.
         arg = phase[None] * self._inv_s
         field = torch.complex(self._amplitude * torch.cos(arg), self._amplitude * torch.sin(arg))
         kind = self.system.coronagraph if coronagraph else "none"
-        if kind == "lyot":
-            m, t = self._to_mask(field)
-            power = self._camera_power(field - _natural(*self._from_mask(m * self._spot[t], t)))
-        elif kind == "vortex":
-            power = self._camera_power(self._apply_vortex(field, self._vortex[0]))
-        elif kind == "vector-vortex":
+        if kind == "vector-vortex":
             leak = self.system.vvc_leakage
             power = sum(self._camera_power(self._apply_vortex(field, v)) for v in self._vortex) * (0.5 * (1 - leak))
             if leak > 0:
                 power = power + leak * self._camera_power(field)
         else:
-            power = self._camera_power(field)
+            power = self._camera_power(self._lyot_plane(field, kind))
         return (power * self._weights).sum(dim=0)
+
+    @torch.no_grad()
+    def lyot_fields(self, pupil_fields) -> torch.Tensor:
+        """Complex Lyot-plane fields, after the focal-plane mask and before the Lyot stop."""
+        kind = self.system.coronagraph
+        if kind == "vector-vortex":
+            raise ValueError("a vector vortex has two polarisation channels: it has no single Lyot-plane field")
+        n = self._n
+        f = torch.as_tensor(pupil_fields, dtype=torch.complex64, device=self.device).reshape(-1, n, n)
+        return torch.cat([self._lyot_plane(f[i:i + self.chunk_size][None].contiguous(), kind)[0]
+                          for i in range(0, f.shape[0], self.chunk_size)], dim=0)
+
+    @torch.no_grad()
+    def fields(self, pupil_fields, coronagraph: bool = True) -> torch.Tensor:
+        """Complex camera fields for complex pupil fields (monochromatic, scalar coronagraphs).
+
+        The propagation is linear in the pupil field: this is what the estimators use to build
+        exact linear responses (a mode's field response is ``fields(1j * pupil * Z_k)``).
+        Fields are normalised like ``images``: |E|^2 is pixel power when the pupil field is
+        ``system.pupil_field`` times a phasor.
+
+        Parameters
+        ----------
+        pupil_fields : array-like or Tensor, complex, (B, num_pupil_px**2) or (B, n, n)
+        """
+        if len(self.system.wavelengths) != 1:
+            raise ValueError("fields() needs a monochromatic system; build one at lambda_0")
+        kind = self.system.coronagraph if coronagraph else "none"
+        if kind == "vector-vortex":
+            raise ValueError("a vector vortex has two polarisation channels: it has no single camera field")
+        n = self._n
+        f = torch.as_tensor(pupil_fields, dtype=torch.complex64, device=self.device).reshape(-1, n, n)
+        out = []
+        for i in range(0, f.shape[0], self.chunk_size):
+            chunk = f[i:i + self.chunk_size][None].contiguous()
+            out.append(self._camera_field(self._lyot_plane(chunk, kind))[0])
+        return torch.cat(out, dim=0)
 
     @torch.no_grad()
     def images(self, phase, coronagraph: bool = True) -> torch.Tensor:

@@ -1,0 +1,147 @@
+"""The estimator interface, its result, and frame validation.
+
+An estimator receives the current frame, the previous frame and the DM change between them
+(the Fast and Furious diversity) and returns the modal coefficients of the residual
+aberration present in the current frame: radians rms at lambda_0, Zernike modes in Noll order
+from ``first_noll``. The DM convention is the Instrument's: residual = aberration + command, so
+the correction is to *subtract* the estimate (times a gain) from the command.
+
+Frames given to ``estimate`` are in pixel power (fraction of the pupil power, as the
+propagators return it); ``FrameCalibration`` converts camera ADU to that.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Estimator", "FrameCalibration", "FrameError", "ModalEstimate", "validate_frame"]
+
+
+class FrameError(ValueError):
+    """A frame that cannot be used; ``reason`` is a short code, the message says why."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def validate_frame(frame, shape: tuple[int, int], what: str = "frame") -> np.ndarray:
+    """The frame as float64, or a FrameError naming what is wrong (shape, NaN, empty)."""
+    try:
+        a = np.asarray(frame, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FrameError("not-numeric", f"{what} is not a numeric array") from None
+    if a.shape != tuple(shape):
+        raise FrameError("shape", f"{what} has shape {a.shape}, the estimator expects {tuple(shape)}")
+    bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+    if bad:
+        raise FrameError("non-finite", f"{what} contains {bad} NaN or infinite pixel(s)")
+    if not np.any(a > 0):
+        raise FrameError("empty", f"{what} has no positive pixel (no light)")
+    return a
+
+
+@dataclass(frozen=True)
+class FrameCalibration:
+    """Camera ADU -> pixel power: (ADU * gain - background) / photons per frame.
+
+    ``saturation_adu``: pixels at or above it are flagged as saturated (None: never).
+    """
+
+    photons_per_frame: float
+    gain_e_per_adu: float = 1.0
+    background_e_per_px: float = 0.0
+    saturation_adu: float | None = None
+
+    @classmethod
+    def from_detector_config(cls, det) -> "FrameCalibration":
+        sat = None
+        if det.full_well_e is not None:
+            sat = det.full_well_e / det.gain_e_per_adu
+        if det.dtype == "uint16":
+            sat = min(sat, 65535.0) if sat is not None else 65535.0
+        return cls(det.photons_per_frame, det.gain_e_per_adu, det.background_e_per_px,
+                   None if sat is None else 0.999 * sat)
+
+    def to_power(self, frame_adu: np.ndarray) -> np.ndarray:
+        a = np.asarray(frame_adu, dtype=np.float64)
+        return (a * self.gain_e_per_adu - self.background_e_per_px) / self.photons_per_frame
+
+    def saturated(self, frame_adu: np.ndarray) -> np.ndarray:
+        if self.saturation_adu is None:
+            return np.zeros(np.shape(frame_adu), dtype=bool)
+        return np.asarray(frame_adu) >= self.saturation_adu
+
+
+@dataclass(frozen=True)
+class ModalEstimate:
+    """What an estimator measured in one frame.
+
+    Attributes
+    ----------
+    coefficients_rad : ndarray
+        Residual aberration in the current frame, rad rms per mode (Noll from first_noll).
+    quality : float
+        Fraction of the frame's signal the estimator's model explains, in [0, 1].
+    sign_resolved : bool
+        False when the even-mode signs could not be resolved (first frame, no even
+        diversity): the even part then carries an arbitrary global sign.
+    algorithm : str
+    info : dict
+        Estimator-specific diagnostics (iterations, pixels used, ...).
+    """
+
+    coefficients_rad: np.ndarray
+    quality: float
+    sign_resolved: bool
+    algorithm: str
+    info: dict = field(default_factory=dict)
+
+    @property
+    def residual_rms_rad(self) -> float:
+        """Estimated residual rms over the corrected modes (rad)."""
+        return float(np.sqrt(np.sum(self.coefficients_rad**2)))
+
+
+class Estimator(ABC):
+    """Common interface of the sequential wavefront estimators."""
+
+    name: str = "estimator"
+
+    def __init__(self, frame_shape: tuple[int, int], num_modes: int, first_noll: int = 2):
+        self.frame_shape = tuple(int(n) for n in frame_shape)
+        self.num_modes = int(num_modes)
+        self.first_noll = int(first_noll)
+
+    def check_inputs(self, frame, previous, dm_change_rad):
+        """Validate the three inputs; returns them as float64 arrays (previous/change may be None)."""
+        p = validate_frame(frame, self.frame_shape, "frame")
+        prev = None if previous is None else validate_frame(previous, self.frame_shape, "previous frame")
+        d = None
+        if dm_change_rad is not None:
+            d = np.asarray(dm_change_rad, dtype=np.float64)
+            if d.shape != (self.num_modes,):
+                raise FrameError("dm-change", f"the DM change has shape {d.shape}, expected ({self.num_modes},)")
+            if not np.all(np.isfinite(d)):
+                raise FrameError("dm-change", "the DM change contains NaN or infinite coefficients")
+        if (prev is None) != (d is None):
+            raise FrameError("pairing", "a previous frame and the DM change since it come together, or neither")
+        return p, prev, d
+
+    @abstractmethod
+    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
+        """Estimate the residual in ``frame`` (pixel power).
+
+        Parameters
+        ----------
+        frame : ndarray (ny, nx)
+        previous : ndarray (ny, nx) or None
+            The frame before it.
+        dm_change_rad : ndarray (num_modes,) or None
+            DM command during ``frame`` minus the command during ``previous`` (rad).
+        mask : ndarray of bool or None
+            Pixels to ignore (saturated, bad) in either frame.
+        """

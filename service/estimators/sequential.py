@@ -1,0 +1,162 @@
+"""The machinery shared by F&F and 2F2F: even/odd split, sign equation, modal fits.
+
+Notation (Korkiakoski et al. 2014; the paper's section 2): the image is split into its even
+and odd parts under the point reflection of the flip-symmetric camera grid,
+p_e = (p + p~)/2, p_o = (p - p~)/2. With E = x + Y + iV (x real-even reference field,
+Y = sum_odd c_k y_k real-odd, V = sum_even c_k v_k real-even):
+
+    p_o = 2 x Y                      (odd image equation)
+    p_e = x^2 + Y^2 + V^2            (even image equation: V only up to its sign)
+    p'_e - p_e = 2 Y Y_d + Y_d^2 + 2 V V_d + V_d^2   (sign equation, diffp)
+
+where p' is the previous frame, taken with the phase phi + phi_d; with the Instrument's
+convention (residual = aberration + command) phi_d = -(DM change) between the two frames.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import LinearFieldModel
+
+__all__ = ["SequentialCore"]
+
+
+class SequentialCore:
+    """Precomputed operators on a LinearFieldModel, and the solves both estimators use."""
+
+    def __init__(self, model: LinearFieldModel, regularisation: float = 1e-3, sign_threshold: float = 0.05):
+        self.model = model
+        self.flip = model.flip
+        self.x = model.x
+        self.x2 = model.x**2
+        self.io = np.flatnonzero(model.odd)
+        self.ie = np.flatnonzero(~model.odd)
+        self.Y_modes = np.ascontiguousarray(model.y[:, self.io])
+        self.V_modes = np.ascontiguousarray(model.v[:, self.ie])
+        self.eps = regularisation * float(self.x2.max())
+        self.sign_threshold = sign_threshold
+        # Least-squares operators for the unmasked case, computed once.
+        self.pinv_Y = np.linalg.pinv(self.Y_modes)
+        self.pinv_V = np.linalg.pinv(self.V_modes)
+        self.odd_design = 2.0 * self.x[:, None] * self.Y_modes
+        self.pinv_odd = np.linalg.pinv(self.odd_design)
+
+    # -- pieces ------------------------------------------------------------------------
+    def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pf = p[self.flip]
+        return 0.5 * (p + pf), 0.5 * (p - pf)
+
+    def diversity_fields(self, dm_change: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Y_d, V_d) of the phase diversity phi_d = -(DM change)."""
+        d = -dm_change
+        return self.Y_modes @ d[self.io], self.V_modes @ d[self.ie]
+
+    def has_even_diversity(self, V_d: np.ndarray) -> bool:
+        return float(np.max(np.abs(V_d))) > 1e-6 * max(float(np.sqrt(self.x2.max())), 1e-30)
+
+    @staticmethod
+    def lstsq(design: np.ndarray, target: np.ndarray, keep: np.ndarray | None, pinv: np.ndarray | None = None):
+        if keep is None and pinv is not None:
+            return pinv @ target
+        if keep is not None:
+            design, target = design[keep], target[keep]
+        return np.linalg.lstsq(design, target, rcond=None)[0]
+
+    def even_from_quadratic(self, S: np.ndarray, keep: np.ndarray | None, iterations: int = 6) -> np.ndarray:
+        """Even coefficients from V^2 = S alone (one frame): the global sign is arbitrary.
+
+        Start from the leading eigenvector of V_modes^T diag(S) V_modes (exact when S is the
+        square of one modal field), then Gauss-Newton on the even equation. The sign is set
+        so that the largest coefficient is positive: a convention, not a measurement.
+        """
+        Vm = self.V_modes if keep is None else self.V_modes[keep]
+        s = S if keep is None else S[keep]
+        m = Vm.T @ (np.clip(s, 0, None)[:, None] * Vm)
+        w, u = np.linalg.eigh(m)
+        u = u[:, -1]
+        f = Vm @ u
+        denom = float(np.sum(f**4))
+        c = u * np.sqrt(max(float(np.sum(s * f**2)), 0.0) / denom) if denom > 0 else np.zeros(len(self.ie))
+        c = self.gauss_newton_even(s, Vm, c, iterations)
+        k = int(np.argmax(np.abs(c))) if c.size else 0
+        return -c if c.size and c[k] < 0 else c
+
+    @staticmethod
+    def gauss_newton_even(s: np.ndarray, Vm: np.ndarray, c: np.ndarray, iterations: int) -> np.ndarray:
+        """Minimise sum (s - (Vm c)^2)^2 by damped Gauss-Newton from c."""
+        lam = 1e-3
+        f = Vm @ c
+        cost = float(np.sum((s - f * f) ** 2))
+        for _ in range(iterations):
+            J = 2.0 * f[:, None] * Vm
+            H = J.T @ J
+            g = J.T @ (s - f * f)
+            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-30), g)
+            c_new = c + step
+            f_new = Vm @ c_new
+            cost_new = float(np.sum((s - f_new * f_new) ** 2))
+            if cost_new < cost:
+                c, f, cost, lam = c_new, f_new, cost_new, lam / 3
+            else:
+                lam *= 4
+        return c
+
+    def assemble(self, c_odd: np.ndarray, c_even: np.ndarray) -> np.ndarray:
+        c = np.zeros(self.model.num_modes)
+        c[self.io] = c_odd
+        c[self.ie] = c_even
+        return c
+
+    def model_image(self, c: np.ndarray) -> np.ndarray:
+        e = self.x + self.model.R @ c
+        return e.real**2 + e.imag**2
+
+    def quality(self, p: np.ndarray, c: np.ndarray, keep: np.ndarray | None) -> float:
+        r = p - self.model_image(c)
+        if keep is not None:
+            r, p = r[keep], p[keep]
+        return float(max(0.0, 1.0 - np.sum(r * r) / max(np.sum(p * p), 1e-300)))
+
+    def levenberg_marquardt(self, frames, c: np.ndarray, keep: np.ndarray | None, iterations: int) -> tuple[np.ndarray, int]:
+        """Fit c to one or two frames with the linear field model |x + R (c + offset)|^2.
+
+        ``frames`` is a list of (image, modal offset of that frame's phase from the current).
+        """
+        R = self.model.R
+        if keep is not None:
+            R = R[keep]
+            x = self.x[keep]
+            frames = [(p[keep], off) for p, off in frames]
+        else:
+            x = self.x
+
+        def residuals(cc):
+            out = []
+            for p, off in frames:
+                e = x + R @ (cc + off)
+                out.append((p - (e.real**2 + e.imag**2), e))
+            return out
+
+        lam = 1e-3
+        state = residuals(c)
+        cost = sum(float(np.sum(r * r)) for r, _ in state)
+        done = 0
+        for done in range(1, iterations + 1):
+            H = np.zeros((len(c), len(c)))
+            g = np.zeros(len(c))
+            for (r, e) in state:
+                J = 2.0 * (e.real[:, None] * R.real + e.imag[:, None] * R.imag)
+                H += J.T @ J
+                g += J.T @ r
+            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-30), g)
+            trial = residuals(c + step)
+            trial_cost = sum(float(np.sum(r * r)) for r, _ in trial)
+            if trial_cost < cost:
+                converged = cost - trial_cost < 1e-10 * cost
+                c, state, cost, lam = c + step, trial, trial_cost, lam / 3
+                if converged:
+                    break
+            else:
+                lam *= 4
+        return c, done
