@@ -40,6 +40,31 @@ def demo(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
         _fail(str(e))
 
 
+@app.command()
+def evaluate(
+    name: Annotated[str, typer.Argument(help="campaign: 2f2f-vs-rms, 2f2f-vs-mask, 2f2f-variants, ff-vs-rms")],
+    trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's, 100)")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
+    photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
+    iterations: Annotated[int, typer.Option(help="closed-loop iterations per trial")] = 20,
+    out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
+):
+    """Closed-loop campaigns that reproduce the paper's figures (JSON table + PNG plot)."""
+    from threadpoolctl import threadpool_limits
+
+    from .evaluation import run_campaign
+
+    if iterations < 1:
+        _fail(f"--iterations must be at least 1, got {iterations}")
+    if photons is not None and photons <= 0:
+        _fail(f"--photons must be positive, got {photons}")
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
+            run_campaign(name, out, trials=trials, seed=seed, photons=photons, iterations=iterations)
+    except ValueError as e:
+        _fail(str(e))
+
+
 @bench_app.command("propagate")
 def bench_propagate(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,

@@ -41,6 +41,9 @@ class SequentialCore:
         self.pinv_V = np.linalg.pinv(self.V_modes)
         self.odd_design = 2.0 * self.x[:, None] * self.Y_modes
         self.pinv_odd = np.linalg.pinv(self.odd_design)
+        self.Rr = np.ascontiguousarray(model.R.real)
+        self.Ri = np.ascontiguousarray(model.R.imag)
+        self.Rr32, self.Ri32 = self.Rr.astype(np.float32), self.Ri.astype(np.float32)
 
     # -- pieces ------------------------------------------------------------------------
     def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,8 +112,8 @@ class SequentialCore:
         return c
 
     def model_image(self, c: np.ndarray) -> np.ndarray:
-        e = self.x + self.model.R @ c
-        return e.real**2 + e.imag**2
+        er, ei = self.x + self.Rr @ c, self.Ri @ c
+        return er * er + ei * ei
 
     def quality(self, p: np.ndarray, c: np.ndarray, keep: np.ndarray | None) -> float:
         r = p - self.model_image(c)
@@ -122,38 +125,39 @@ class SequentialCore:
         """Fit c to one or two frames with the linear field model |x + R (c + offset)|^2.
 
         ``frames`` is a list of (image, modal offset of that frame's phase from the current).
+        Damped Gauss-Newton (Levenberg-Marquardt) from c; returns the fit and its iterations.
         """
-        R = self.model.R
+        Rr, Ri, x = self.Rr, self.Ri, self.x
         if keep is not None:
-            R = R[keep]
-            x = self.x[keep]
+            Rr, Ri, x = Rr[keep], Ri[keep], x[keep]
             frames = [(p[keep], off) for p, off in frames]
-        else:
-            x = self.x
 
         def residuals(cc):
             out = []
             for p, off in frames:
-                e = x + R @ (cc + off)
-                out.append((p - (e.real**2 + e.imag**2), e))
+                a = cc + off
+                er, ei = x + Rr @ a, Ri @ a
+                out.append((p - (er * er + ei * ei), er, ei))
             return out
 
         lam = 1e-3
         state = residuals(c)
-        cost = sum(float(np.sum(r * r)) for r, _ in state)
+        cost = sum(float(r @ r) for r, _, _ in state)
+        Rr32, Ri32 = (Rr.astype(np.float32), Ri.astype(np.float32)) if keep is not None else (self.Rr32, self.Ri32)
         done = 0
         for done in range(1, iterations + 1):
-            H = np.zeros((len(c), len(c)))
-            g = np.zeros(len(c))
-            for (r, e) in state:
-                J = 2.0 * (e.real[:, None] * R.real + e.imag[:, None] * R.imag)
-                H += J.T @ J
-                g += J.T @ r
+            # Jacobian of |E|^2 for the frames stacked, in float32 (the step only needs a
+            # well-conditioned direction; costs and residuals stay float64).
+            J = np.concatenate([er.astype(np.float32)[:, None] * Rr32 + ei.astype(np.float32)[:, None] * Ri32
+                                for _, er, ei in state])
+            r = np.concatenate([r for r, _, _ in state]).astype(np.float32)
+            H = 4.0 * (J.T @ J).astype(np.float64)
+            g = 2.0 * (J.T @ r).astype(np.float64)
             step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-30), g)
             trial = residuals(c + step)
-            trial_cost = sum(float(np.sum(r * r)) for r, _ in trial)
+            trial_cost = sum(float(r @ r) for r, _, _ in trial)
             if trial_cost < cost:
-                converged = cost - trial_cost < 1e-10 * cost
+                converged = cost - trial_cost < 1e-8 * cost
                 c, state, cost, lam = c + step, trial, trial_cost, lam / 3
                 if converged:
                     break

@@ -1,0 +1,239 @@
+"""The paper's campaigns: ``lowfc evaluate NAME`` writes a JSON table and a PNG plot.
+
+* ``2f2f-vs-rms``: Keck/NIRC2 K band, corona100, initial rms 0.5 to 1.5 rad (paper: reliable
+  below 1.1 rad).
+* ``2f2f-vs-mask``: every NIRC2 mask in K at 0.5 rad (paper: good up to about 4 lambda/D).
+  Frames are read 2x2-binned-equivalent at 2 px per lambda/D and sized to cover 1.5 spot
+  radii (at least 64 px), so that light outside the largest spots still reaches the camera.
+* ``2f2f-variants``: the literal (R_k = i F{X Z_k}) and exact linear responses side by side.
+* ``ff-vs-rms``: F&F without coronagraph on the Keck pupil, with the public pripy
+  FastAndFurious run from the same initial states on the same instrument beside it.
+
+Every campaign is seeded; a row is ``{"x", "trials", "converged_fraction", "final_rms_mean",
+"final_rms_sem", "final_rms_median"}`` (x the initial rms in rad or the spot radius in
+lambda/D); converged means a final residual <= 0.1 rad rms over the corrected modes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..estimators import make_estimator
+from ..files import apply_overrides
+from ..optics.instrument import Instrument
+from ..optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS, InstrumentConfig, get_preset
+from .closed_loop import CONVERGED_RMS_RAD, LoopSettings, run_trials, summarise
+
+__all__ = ["CAMPAIGNS", "run_campaign"]
+
+_NO_CORONAGRAPH = ["coronagraph.kind=none", "coronagraph.fpm=null", "coronagraph.lyot_stop.kind=none"]
+
+
+def _rms_levels(lo=0.5, hi=1.5, step=0.1):
+    return [round(v, 3) for v in np.arange(lo, hi + step / 2, step)]
+
+
+def _initial_states(inst: Instrument, rms: float, trials: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.array([inst.random_aberration(rms, rng) for _ in range(trials)])
+
+
+def _noise_overrides(photons: float | None) -> list[str]:
+    return [] if photons is None else [f"detector.photons_per_frame={photons:g}"]
+
+
+def _header(config: InstrumentConfig, settings: LoopSettings, algorithm: str, extra: dict) -> dict:
+    d = config.detector
+    return {
+        "preset": config.name,
+        "algorithm": algorithm,
+        "iterations": settings.iterations,
+        "gain": settings.gain,
+        "first_step_gain": settings.first_step_gain,
+        "leak": settings.leak,
+        "noise": ({"photons_per_frame": d.photons_per_frame, "read_noise_e": d.read_noise_e,
+                   "background_e_per_px": d.background_e_per_px, "full_well_e": d.full_well_e, "dtype": d.dtype}
+                  if settings.noise else "noise-free (no photon, read or ADC noise)"),
+        "band": config.band.name,
+        "wavelength_um": config.wavelength_um,
+        "bandwidth_fraction": config.bandwidth_fraction,
+        "num_wavelengths": config.band.num_wavelengths,
+        "modes": config.dm.num_modes,
+        "frame_px": config.detector.num_px,
+        "px_per_lod": config.px_per_lod,
+        "converged_threshold_rad": CONVERGED_RMS_RAD,
+        **extra,
+    }
+
+
+def _rms_sweep(config, algorithm, levels, trials, seed, settings, est_options, progress):
+    inst = Instrument(config, seed=seed)
+    est = make_estimator(algorithm, inst, **est_options)
+    rows, times = [], []
+    for k, rms in enumerate(levels):
+        res = run_trials(inst, est, _initial_states(inst, rms, trials, seed + k), settings, progress)
+        rows.append(summarise(rms, res))
+        times.append(res.estimate_ms)
+    return rows, np.concatenate(times), inst
+
+
+def campaign_2f2f_vs_rms(trials=100, seed=0, photons=None, variant="exact", iterations=20, progress=None):
+    config = apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons))
+    settings = LoopSettings(iterations=iterations, noise=photons is not None)
+    rows, t, _ = _rms_sweep(config, "2f2f", _rms_levels(), trials, seed, settings, {"variant": variant}, progress)
+    return _header(config, settings, f"2f2f ({variant})", {"mask": "corona100", "x": "initial rms (rad)",
+                                                           "estimate_ms_median": float(np.median(t))}), rows
+
+
+def campaign_2f2f_variants(trials=50, seed=0, photons=None, iterations=20, progress=None):
+    config = apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons))
+    settings = LoopSettings(iterations=iterations, noise=photons is not None)
+    levels = [0.1, 0.3, 0.5, 0.8, 1.1]
+    rows = []
+    for variant in ("exact", "literal"):
+        vrows, _, _ = _rms_sweep(config, "2f2f", levels, trials, seed, settings, {"variant": variant}, progress)
+        rows += [{**r, "variant": variant} for r in vrows]
+    return _header(config, settings, "2f2f (exact and literal)", {"mask": "corona100", "x": "initial rms (rad)"}), rows
+
+
+def mask_config(mask: str, photons=None) -> InstrumentConfig:
+    base = get_preset("keck-nirc2-k")
+    radius = NIRC2_FOCAL_PLANE_MASKS_MAS[mask] / 2 / base.lod_mas
+    q = 2.0  # px per lambda/D
+    num_px = int(max(64, 2 * np.ceil(1.5 * radius * q / 2) * 2))
+    scale = base.lod_mas / q
+    return apply_overrides(base, [f"coronagraph.fpm={mask}", f"detector.num_px={num_px}",
+                                  f"detector.pixel_scale_mas={scale:.6f}"] + _noise_overrides(photons))
+
+
+def campaign_2f2f_vs_mask(trials=100, seed=0, photons=None, rms=0.5, iterations=20, progress=None):
+    settings = LoopSettings(iterations=iterations, noise=photons is not None)
+    rows = []
+    config = None
+    for k, mask in enumerate(sorted(NIRC2_FOCAL_PLANE_MASKS_MAS, key=NIRC2_FOCAL_PLANE_MASKS_MAS.get)):
+        config = mask_config(mask, photons)
+        inst = Instrument(config, seed=seed)
+        est = make_estimator("2f2f", inst)
+        res = run_trials(inst, est, _initial_states(inst, rms, trials, seed + k), settings, progress)
+        rows.append({**summarise(config.fpm_radius_lod, res), "mask": mask, "spot_diameter_mas":
+                     NIRC2_FOCAL_PLANE_MASKS_MAS[mask], "frame_px": config.detector.num_px})
+    return _header(config, settings, "2f2f (exact)", {"initial_rms_rad": rms, "x": "spot radius (lambda/D)",
+                                                      "px_per_lod": 2.0, "frame_px": "per row"}), rows
+
+
+def ff_config(photons=None) -> InstrumentConfig:
+    # pripy works on FFT-sampled images: an integer number of px per lambda/D (here 4, with a
+    # 4x zero-padded FFT of the 128 px pupil), centred on 2x2 pixels like lowfc's camera grid.
+    base = get_preset("keck-nirc2-k")
+    return apply_overrides(base, _NO_CORONAGRAPH + [f"detector.pixel_scale_mas={base.lod_mas / 4:.8f}"]
+                           + _noise_overrides(photons))
+
+
+def campaign_ff_vs_rms(trials=100, seed=0, photons=None, iterations=20, progress=None, peer=True):
+    from .pripy_peer import run_pripy_trials
+
+    config = ff_config(photons)
+    settings = LoopSettings(iterations=iterations, noise=photons is not None)
+    inst = Instrument(config, seed=seed)
+    est = make_estimator("ff", inst)
+    levels = _rms_levels()
+    initials = [_initial_states(inst, rms, trials, seed + k) for k, rms in enumerate(levels)]
+    rows = [summarise(rms, run_trials(inst, est, initial, settings, progress)) for rms, initial in zip(levels, initials)]
+    extra = {"x": "initial rms (rad)", "peer": None}
+    if peer:
+        try:
+            for row, res in zip(rows, run_pripy_trials(config, initials, settings, seed=seed)):
+                p = summarise(row["x"], res)
+                row.update(pripy_converged_fraction=p["converged_fraction"], pripy_final_rms_median=p["final_rms_median"],
+                           pripy_final_rms_mean=p["final_rms_mean"])
+            extra["peer"] = "pripy 0.1.8 FastAndFurious, same initial states and instrument, its own process"
+        except RuntimeError as e:  # pripy not installed: say so in the header, keep our rows
+            extra["peer_error"] = str(e)
+    return _header(config, settings, "ff", extra), rows
+
+
+CAMPAIGNS = {
+    "2f2f-vs-rms": campaign_2f2f_vs_rms,
+    "2f2f-vs-mask": campaign_2f2f_vs_mask,
+    "2f2f-variants": campaign_2f2f_variants,
+    "ff-vs-rms": campaign_ff_vs_rms,
+}
+
+
+def _plot(name: str, header: dict, rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, axc) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    groups = {}
+    for r in rows:
+        groups.setdefault(r.get("variant", header["algorithm"]), []).append(r)
+    for label, g in groups.items():
+        x = np.array([r["x"] for r in g])
+        ax.errorbar(x, [r["final_rms_mean"] for r in g], yerr=[r["final_rms_sem"] for r in g], marker="o",
+                    capsize=3, label=f"{label}: mean +- s.e.")
+        ax.plot(x, [r["final_rms_median"] for r in g], ls="--", marker=".", label=f"{label}: median")
+        axc.plot(x, [r["converged_fraction"] for r in g], marker="o", label=label)
+        if "pripy_final_rms_median" in g[0]:
+            ax.plot(x, [r["pripy_final_rms_median"] for r in g], ls=":", marker="s", label="pripy F&F: median")
+            axc.plot(x, [r["pripy_converged_fraction"] for r in g], ls=":", marker="s", label="pripy F&F")
+    ax.axhline(CONVERGED_RMS_RAD, color="grey", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel(header["x"])
+    ax.set_ylabel(f"final residual rms after {header['iterations']} iterations (rad)")
+    axc.set_xlabel(header["x"])
+    axc.set_ylabel(f"fraction converged (<= {CONVERGED_RMS_RAD} rad)")
+    axc.set_ylim(-0.03, 1.03)
+    for a in (ax, axc):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    noise = header["noise"] if isinstance(header["noise"], str) else f"{header['noise']['photons_per_frame']:.0e} photons"
+    fig.suptitle(f"lowfc evaluate {name}: {header['preset']}, {header['band']} band, {noise}, "
+                 f"{rows[0]['trials']} trials a point", fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int | None = None, seed: int = 0,
+                 photons: float | None = None, console=None, **options) -> dict:
+    """Run a campaign, write ``<out>/<name>.json`` and ``.png``, and return the document."""
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    if name not in CAMPAIGNS:
+        raise ValueError(f"unknown campaign {name!r}; choose from {', '.join(CAMPAIGNS)}")
+    console = console or Console()
+    fn = CAMPAIGNS[name]
+    kwargs = dict(seed=seed, photons=photons, **options)
+    if trials is not None:
+        if trials < 2:
+            raise ValueError(f"--trials must be at least 2 (a standard error needs two), got {trials}")
+        kwargs["trials"] = trials
+    t0 = time.perf_counter()
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task(name, total=None)
+        header, rows = fn(progress=lambda: bar.advance(task), **kwargs)
+    header = {"campaign": name, "seed": seed, "elapsed_s": round(time.perf_counter() - t0, 1), **header}
+    doc = {"header": header, "rows": rows}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    suffix = "" if photons is None else f"-{photons:.0e}".replace("+", "")
+    json_path, png_path = out / f"{name}{suffix}.json", out / f"{name}{suffix}.png"
+    json_path.write_text(json.dumps(doc, indent=2))
+    _plot(name, header, rows, png_path)
+    table = Table(title=f"{name} ({header['algorithm']}, {rows[0]['trials']} trials a point)")
+    cols = [k for k in rows[0] if k not in ("trials",)]
+    for c in cols:
+        table.add_column(c, justify="right")
+    for r in rows:
+        table.add_row(*[f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols])
+    console.print(table)
+    console.print(f"wrote {json_path} and {png_path}")
+    return doc
