@@ -90,6 +90,28 @@ def bench_propagate(
         _fail(str(e))
 
 
+@bench_app.command("estimators")
+def bench_estimators(
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
+    frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64,128",
+    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f")] = "ff,2f2f",
+    modes: Annotated[int, typer.Option(help="corrected modes")] = 20,
+    repeats: Annotated[int, typer.Option(help="timed estimates per case")] = 200,
+):
+    """Per-frame estimate time (median, p99) of each algorithm, one BLAS thread."""
+    from .bench import estimators
+
+    algs = tuple(a.strip() for a in algorithms.split(","))
+    bad = [a for a in algs if a not in estimators.ALGORITHMS]
+    if bad:
+        _fail(f"unknown algorithm(s) {bad}; choose from {', '.join(estimators.ALGORITHMS)}")
+    try:
+        estimators.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), modes=modes,
+                       repeats=repeats)
+    except ValueError as e:
+        _fail(str(e))
+
+
 @presets_app.command("list")
 def presets_list():
     """List the instrument presets."""

@@ -57,3 +57,24 @@ def test_presets_show_is_a_loadable_instrument_file(tmp_path):
     from service.files import load_instrument_file
 
     assert load_instrument_file(path).wavelength_um == pytest.approx(0.750)
+
+
+def test_bench_estimators_writes_the_documented_json(tmp_path):
+    out = tmp_path / "est.json"
+    res = lowfc("bench", "estimators", "--frames", "64", "--repeats", "5", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert {r["algorithm"] for r in rows} == {"ff", "2f2f"}
+    for r in rows:
+        assert {"algorithm", "frame_px", "modes", "median_ms", "p99_ms"} <= set(r)
+        assert 0 < r["median_ms"] <= r["p99_ms"] and r["frame_px"] == 64 and r["modes"] == 20
+
+
+def test_evaluate_runs_a_reduced_campaign_and_refuses_bad_options(tmp_path):
+    res = lowfc("evaluate", "2f2f-variants", "--trials", "2", "--iterations", "2", "--out", str(tmp_path))
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "2f2f-variants.json").exists() and (tmp_path / "2f2f-variants.png").exists()
+    res = lowfc("evaluate", "2f2f-vs-everything", "--out", str(tmp_path))
+    assert res.returncode == 2 and "unknown campaign" in res.stderr
+    res = lowfc("evaluate", "2f2f-vs-rms", "--photons", "-5", "--out", str(tmp_path))
+    assert res.returncode == 2 and "--photons must be positive" in res.stderr

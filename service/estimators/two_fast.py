@@ -34,7 +34,7 @@ class TwoFastTwoFurious(Estimator):
 
     name = "2f2f"
 
-    def __init__(self, model: LinearFieldModel, *, fit_iterations: int = 8, even_iterations: int = 4,
+    def __init__(self, model: LinearFieldModel, *, fit_iterations: int = 3, even_iterations: int = 4,
                  sign_threshold: float = 0.05):
         super().__init__(model.shape, model.num_modes, model.first_noll)
         self.core = SequentialCore(model, sign_threshold=sign_threshold)

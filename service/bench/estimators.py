@@ -1,0 +1,81 @@
+"""``lowfc bench estimators``: per-frame estimate time of each algorithm, one BLAS thread.
+
+Frames are rendered by the Instrument (0.5 rad rms over the corrected modes, a previous frame
+0.1 rad rms of DM change before, so that the sign equation runs as in a closed loop); each
+estimate is timed on its own and the median and 99th percentile reported.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..estimators import make_estimator
+from ..evaluation.campaigns import ff_config
+from ..files import apply_overrides
+from ..optics.instrument import Instrument
+from ..optics.presets import get_preset
+from .common import machine_info
+
+__all__ = ["run"]
+
+ALGORITHMS = ("ff", "2f2f")
+
+
+def _config(algorithm: str, frame_px: int, modes: int):
+    base = ff_config() if algorithm == "ff" else get_preset("keck-nirc2-k")
+    return apply_overrides(base, [f"detector.num_px={frame_px}", f"dm.num_modes={modes}"])
+
+
+def time_algorithm(algorithm: str, frame_px: int, modes: int = 20, repeats: int = 200, seed: int = 0) -> dict:
+    inst = Instrument(_config(algorithm, frame_px, modes), seed=seed)
+    est = make_estimator(algorithm, inst)
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for _ in range(8):
+        inst.set_aberration(inst.random_aberration(0.5, rng))
+        change = rng.normal(size=modes)
+        change *= 0.1 / np.linalg.norm(change)
+        pairs.append((inst.image(np.zeros(modes)), inst.image(-change), change))
+    est.estimate(*pairs[0])
+    times = []
+    for k in range(repeats):
+        p, prev, change = pairs[k % len(pairs)]
+        t0 = time.perf_counter()
+        est.estimate(p, prev, change)
+        times.append(time.perf_counter() - t0)
+    t = 1e3 * np.asarray(times)
+    return {"algorithm": algorithm, "frame_px": frame_px, "modes": modes, "median_ms": float(np.median(t)),
+            "p99_ms": float(np.percentile(t, 99))}
+
+
+def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128), modes: int = 20,
+        repeats: int = 200, console=None) -> dict:
+    from rich.console import Console
+    from rich.table import Table
+    from threadpoolctl import threadpool_limits
+
+    console = console or Console()
+    rows = []
+    with threadpool_limits(limits=1, user_api="blas"):
+        for alg in algorithms:
+            for n in frames:
+                with console.status(f"estimators: {alg}, {n}x{n}"):
+                    rows.append(time_algorithm(alg, n, modes, repeats))
+    result = {"benchmark": "estimators", "settings": {"blas_threads": 1, "repeats": repeats, "rms_rad": 0.5,
+                                                      "dm_change_rms_rad": 0.1},
+              "machine": machine_info(), "rows": rows}
+    table = Table(title="lowfc bench estimators (one BLAS thread, one frame at a time)")
+    for col in ("algorithm", "frame px", "modes", "median ms", "p99 ms"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}")
+    console.print(table)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(result, indent=2))
+        console.print(f"wrote {json_path}")
+    return result

@@ -1,0 +1,60 @@
+import numpy as np
+import pytest
+
+from service.control import DivergenceMonitor, IntegratorController
+from service.estimators import ModalEstimate
+from service.optics.dm import ModalDM
+
+
+def est(c, resolved=True):
+    return ModalEstimate(np.asarray(c, float), 1.0, resolved, "test")
+
+
+def test_leaky_integrator_subtracts_the_estimate():
+    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.5, leak=0.9, first_step_gain=0.2)
+    ctl.reset(np.full(10, 0.1))
+    step = ctl.update(est(np.full(10, 0.2)))
+    np.testing.assert_allclose(step.command_rad, 0.9 * 0.1 - 0.5 * 0.2)
+    np.testing.assert_allclose(step.delta_rad, step.command_rad - 0.1)
+    assert step.gain_used == 0.5
+
+
+def test_unresolved_signs_take_the_first_step_gain():
+    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.5, first_step_gain=0.2)
+    step = ctl.update(est(np.ones(10), resolved=False))
+    assert step.gain_used == 0.2
+    np.testing.assert_allclose(step.command_rad, -0.2)
+
+
+def test_stroke_limits_apply():
+    ctl = IntegratorController(ModalDM(10, 0.5, 1.0), gain=1.0)
+    step = ctl.update(est(np.r_[2.0, np.zeros(9)]))
+    assert step.command_rad[0] == -0.5 and step.stroke.clipped_modes == (0,)
+
+
+def test_bad_gains_and_estimates_are_refused_and_change_nothing():
+    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.4, leak=0.99)
+    for g, l in ((0.0, 1.0), (1.5, 1.0), (0.5, 0.0), (0.5, 1.2)):
+        with pytest.raises(ValueError, match="must be in \\(0, 1\\]"):
+            ctl.set_gains(g, l)
+    assert (ctl.gain, ctl.leak) == (0.4, 0.99)
+    before = ctl.command_rad.copy()
+    with pytest.raises(ValueError, match="10 finite coefficients"):
+        ctl.update(est(np.full(10, np.nan)))
+    np.testing.assert_array_equal(ctl.command_rad, before)
+
+
+def test_divergence_trips_after_n_growing_frames_above_the_floor():
+    mon = DivergenceMonitor(frames=4, floor_rad=0.3)
+    assert [mon.update(r) for r in (0.5, 0.6, 0.7)] == [False, False, False]
+    assert mon.update(0.8)  # fourth consecutive growing frame
+    mon.reset()
+    assert not any(mon.update(r) for r in (0.01, 0.02, 0.03, 0.04, 0.05))  # below the floor: noise, not divergence
+    mon.reset()
+    assert not any(mon.update(r) for r in (0.5, 0.6, 0.55, 0.7, 0.8))  # a dip restarts the count
+
+
+def test_controller_reports_divergence():
+    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), divergence_frames=3, divergence_floor_rad=0.1)
+    flags = [ctl.update(est(np.full(10, a))).diverging for a in (0.1, 0.2, 0.3)]
+    assert flags == [False, False, True]
