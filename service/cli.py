@@ -42,7 +42,7 @@ def demo(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
 
 @app.command()
 def evaluate(
-    name: Annotated[str, typer.Argument(help="campaign: 2f2f-vs-rms, 2f2f-vs-mask, 2f2f-variants, ff-vs-rms")],
+    name: Annotated[str, typer.Argument(help="campaign: 2f2f-vs-rms, 2f2f-vs-mask, 2f2f-variants, ff-vs-rms, first-step")],
     trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's, 100)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
     photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
@@ -61,6 +61,17 @@ def evaluate(
     try:
         with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
             run_campaign(name, out, trials=trials, seed=seed, photons=photons, iterations=iterations)
+    except ValueError as e:
+        _fail(str(e))
+
+
+@app.command()
+def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSON files")] = "out/evaluation"):
+    """Print the campaign results of a folder as markdown tables."""
+    from .evaluation.report import report as make_report
+
+    try:
+        typer.echo(make_report(directory))
     except ValueError as e:
         _fail(str(e))
 

@@ -9,9 +9,12 @@ For a real-even pupil without a coronagraph. Pointwise, as the algorithm is defi
 4. projection of (y, v) on the modes' responses (least squares), giving the coefficients.
 
 First frame (no previous frame, or a DM change with no even part): the even signs cannot be
-known. The even coefficients are fitted to |v|^2 alone and carry an arbitrary global sign;
-the estimate says so (``sign_resolved`` False) and the controller takes a cautious first step,
-whose even part is the diversity that resolves the sign on the next frame.
+known. ``first_step='sign-of-x'`` (default) takes v = |v| sign(x) pointwise, the choice of the
+published implementations (Bos et al. 2020; pripy); ``first_step='fit'`` fits the even
+coefficients to |v|^2 alone, leaving one arbitrary global sign. ``lowfc evaluate first-step``
+compares them (``docs/results.md``). Either way the estimate says so
+(``sign_resolved`` False) and the controller takes a cautious first step, whose even part is
+the diversity that resolves the sign on the next frame.
 """
 
 from __future__ import annotations
@@ -30,9 +33,13 @@ class FastAndFurious(Estimator):
 
     name = "ff"
 
-    def __init__(self, model: LinearFieldModel, regularisation: float = 1e-3, sign_threshold: float = 0.05):
+    def __init__(self, model: LinearFieldModel, regularisation: float = 1e-3, sign_threshold: float = 0.05,
+                 first_step: str = "sign-of-x"):
         super().__init__(model.shape, model.num_modes, model.first_noll)
+        if first_step not in ("fit", "sign-of-x"):
+            raise ValueError(f"first_step must be 'fit' or 'sign-of-x', got {first_step!r}")
         self.core = SequentialCore(model, regularisation, sign_threshold)
+        self.first_step = first_step
 
     @classmethod
     def from_instrument(cls, instrument, **options) -> "FastAndFurious":
@@ -62,7 +69,10 @@ class FastAndFurious(Estimator):
                 c_even = core.lstsq(core.V_modes, v, keep_even)
                 resolved = True
         if not resolved:
-            c_even = core.even_from_quadratic(v_abs**2, keep)
+            if self.first_step == "fit":
+                c_even = core.even_from_quadratic(v_abs**2, keep)
+            else:
+                c_even = core.lstsq(core.V_modes, np.sign(core.x) * v_abs, keep, core.pinv_V)
         c = core.assemble(c_odd, c_even)
         return ModalEstimate(c, core.quality(p, c, keep), resolved, self.name,
                              {"pixels": int(p.size if keep is None else keep.sum())})

@@ -35,8 +35,11 @@ class TwoFastTwoFurious(Estimator):
     name = "2f2f"
 
     def __init__(self, model: LinearFieldModel, *, fit_iterations: int = 3, even_iterations: int = 4,
-                 sign_threshold: float = 0.05):
+                 sign_threshold: float = 0.05, first_step: str = "fit"):
         super().__init__(model.shape, model.num_modes, model.first_noll)
+        if first_step not in ("fit", "sign-of-x"):
+            raise ValueError(f"first_step must be 'fit' or 'sign-of-x', got {first_step!r}")
+        self.first_step = first_step
         self.core = SequentialCore(model, sign_threshold=sign_threshold)
         self.variant = model.variant
         self.fit_iterations = int(fit_iterations)
@@ -72,7 +75,10 @@ class TwoFastTwoFurious(Estimator):
                 c_even = core.gauss_newton_even(S if keep is None else S[keep], Vm, c_even, self.even_iterations)
                 resolved = True
         if not resolved:
-            c_even = core.even_from_quadratic(S, keep, self.even_iterations)
+            if self.first_step == "fit":
+                c_even = core.even_from_quadratic(S, keep, self.even_iterations)
+            else:
+                c_even = core.lstsq(core.V_modes, np.sign(core.x) * np.sqrt(np.abs(S)), keep, core.pinv_V)
         c0 = core.assemble(c_odd, c_even)
         c, iters = core.levenberg_marquardt(frames, c0, keep, self.fit_iterations)
         return ModalEstimate(c, core.quality(p, c, keep), resolved, self.name,

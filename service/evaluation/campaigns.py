@@ -8,6 +8,8 @@
 * ``2f2f-variants``: the literal (R_k = i F{X Z_k}) and exact linear responses side by side.
 * ``ff-vs-rms``: F&F without coronagraph on the Keck pupil, with the public pripy
   FastAndFurious run from the same initial states on the same instrument beside it.
+* ``first-step``: the two rules for the unresolved even signs of the first frame, for F&F
+  and 2F2F, from 0.9 to 1.5 rad.
 
 Every campaign is seeded; a row is ``{"x", "trials", "converged_fraction", "final_rms_mean",
 "final_rms_sem", "final_rms_median"}`` (x the initial rms in rad or the spot radius in
@@ -156,11 +158,26 @@ def campaign_ff_vs_rms(trials=100, seed=0, photons=None, iterations=20, progress
     return _header(config, settings, "ff", extra), rows
 
 
+def campaign_first_step(trials=60, seed=0, photons=None, iterations=20, progress=None):
+    """Both first-step rules for the even signs ('fit' and 'sign-of-x'), F&F and 2F2F."""
+    settings = LoopSettings(iterations=iterations, noise=photons is not None)
+    rows = []
+    for algorithm, config in (("ff", ff_config(photons)),
+                              ("2f2f", apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons)))):
+        for rule in ("fit", "sign-of-x"):
+            vrows, _, _ = _rms_sweep(config, algorithm, [0.9, 1.1, 1.3, 1.5], trials, seed, settings,
+                                     {"first_step": rule}, progress)
+            rows += [{**r, "variant": f"{algorithm} first_step={rule}"} for r in vrows]
+    return _header(config, settings, "ff and 2f2f, both first-step rules",
+                   {"x": "initial rms (rad)", "presets": "ff: keck-nirc2-k without coronagraph; 2f2f: keck-nirc2-k"}), rows
+
+
 CAMPAIGNS = {
     "2f2f-vs-rms": campaign_2f2f_vs_rms,
     "2f2f-vs-mask": campaign_2f2f_vs_mask,
     "2f2f-variants": campaign_2f2f_variants,
     "ff-vs-rms": campaign_ff_vs_rms,
+    "first-step": campaign_first_step,
 }
 
 

@@ -24,6 +24,17 @@ def test_2f2f_variants_reduced(tmp_path):
     assert h["noise"].startswith("noise-free") and h["iterations"] == 3 and h["bandwidth_fraction"] > 0
 
 
+def test_report_renders_the_tables(tmp_path):
+    from service.evaluation.report import report
+
+    run_campaign("2f2f-variants", tmp_path, trials=2, iterations=2)
+    text = report(tmp_path)
+    assert "`2f2f-variants`" in text and "| x | variant | trials | converged |" in text
+    assert text.count("| exact |") == 5 and text.count("| literal |") == 5
+    with pytest.raises(ValueError, match="no campaign JSON"):
+        report(tmp_path / "empty")
+
+
 def test_2f2f_vs_rms_with_photons_states_the_noise(tmp_path):
     doc = run_campaign("2f2f-vs-rms", tmp_path, trials=2, iterations=2, photons=1e8)
     assert doc["header"]["noise"]["photons_per_frame"] == 1e8

@@ -1,0 +1,1 @@
+"""The correction daemon: Zenoh wire format, the loop pipeline and its session."""

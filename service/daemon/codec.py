@@ -1,0 +1,155 @@
+"""The Zenoh wire format of ../shared/design/interfaces.md: frames in, DM commands out.
+
+A frame is the raw image bytes (C order, little-endian) with a UTF-8 JSON attachment:
+``frame_id`` (int, increasing), ``shape`` [ny, nx], ``dtype`` ("uint16", "int32", "float32",
+"float64"), ``t_acq_ns`` (int), ``exposure_s``, optional ``dm_command_id`` (the command in
+effect during the exposure) and ``camera``.
+
+A DM command is float64 little-endian modal coefficients with the attachment ``command_id``,
+``frame_id`` (the frame it answers), ``basis`` ("zernike-noll"), ``first_noll``, ``units``
+("rad"), ``kind`` ("absolute": the whole low-order offset, so a lost message heals itself),
+``algorithm``, ``gain``, ``t_pub_ns``.
+
+Decoding never trusts its input: every defect raises ``WireError`` with a short ``reason`` code
+(counted by the daemon) and a message that says what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["WireError", "FrameMessage", "CommandMessage", "FRAME_DTYPES", "encode_frame", "decode_frame",
+           "encode_command", "decode_command"]
+
+FRAME_DTYPES = {"uint16": "<u2", "int32": "<i4", "float32": "<f4", "float64": "<f8"}
+_MAX_SIDE = 4096
+
+
+class WireError(ValueError):
+    """A message that cannot be used; ``reason`` is a short code, the message says why."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def _attachment(raw: bytes | None, what: str) -> dict:
+    if raw is None or len(raw) == 0:
+        raise WireError("attachment-missing", f"{what} has no attachment (UTF-8 JSON metadata expected)")
+    try:
+        meta = json.loads(bytes(raw).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise WireError("attachment-malformed", f"{what} attachment is not UTF-8 JSON: {e}") from None
+    if not isinstance(meta, dict):
+        raise WireError("attachment-malformed", f"{what} attachment must be a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def _int(meta: dict, key: str, what: str, required: bool = True) -> int | None:
+    if key not in meta or meta[key] is None:
+        if required:
+            raise WireError("attachment-malformed", f"{what} attachment lacks {key!r}")
+        return None
+    v = meta[key]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise WireError("attachment-malformed", f"{what} attachment field {key!r} must be an integer, got {v!r}")
+    return v
+
+
+def _float(meta: dict, key: str, what: str, required: bool = True) -> float | None:
+    if key not in meta or meta[key] is None:
+        if required:
+            raise WireError("attachment-malformed", f"{what} attachment lacks {key!r}")
+        return None
+    v = meta[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise WireError("attachment-malformed", f"{what} attachment field {key!r} must be a finite number, got {v!r}")
+    return float(v)
+
+
+@dataclass(frozen=True)
+class FrameMessage:
+    frame_id: int
+    image: np.ndarray  # native-endian copy in the camera dtype
+    t_acq_ns: int
+    exposure_s: float
+    dm_command_id: int | None = None
+    camera: str | None = None
+
+
+def encode_frame(image: np.ndarray, frame_id: int, t_acq_ns: int, exposure_s: float,
+                 dm_command_id: int | None = None, camera: str | None = None) -> tuple[bytes, bytes]:
+    """(payload, attachment) of a camera frame."""
+    a = np.asarray(image)
+    name = next((k for k, v in FRAME_DTYPES.items() if np.dtype(v) == a.dtype.newbyteorder("<")), None)
+    if name is None or a.ndim != 2:
+        raise WireError("dtype", f"a frame is a 2-D array of {', '.join(FRAME_DTYPES)}; got {a.dtype} {a.shape}")
+    meta = {"frame_id": int(frame_id), "shape": [int(a.shape[0]), int(a.shape[1])], "dtype": name,
+            "t_acq_ns": int(t_acq_ns), "exposure_s": float(exposure_s)}
+    if dm_command_id is not None:
+        meta["dm_command_id"] = int(dm_command_id)
+    if camera is not None:
+        meta["camera"] = str(camera)
+    return np.ascontiguousarray(a, dtype=FRAME_DTYPES[name]).tobytes(), json.dumps(meta).encode()
+
+
+def decode_frame(payload: bytes, attachment: bytes | None) -> FrameMessage:
+    """A FrameMessage, or WireError (missing/malformed attachment, dtype, shape, size)."""
+    what = "frame"
+    meta = _attachment(attachment, what)
+    frame_id = _int(meta, "frame_id", what)
+    dtype = meta.get("dtype")
+    if dtype not in FRAME_DTYPES:
+        raise WireError("dtype", f"frame dtype {dtype!r} is not one of {', '.join(FRAME_DTYPES)}")
+    shape = meta.get("shape")
+    if (not isinstance(shape, list) or len(shape) != 2 or not all(isinstance(n, int) and not isinstance(n, bool)
+                                                                   for n in shape)
+            or not all(0 < n <= _MAX_SIDE for n in shape)):
+        raise WireError("shape", f"frame shape must be [ny, nx] with 1..{_MAX_SIDE} pixels a side, got {shape!r}")
+    expected = shape[0] * shape[1] * np.dtype(FRAME_DTYPES[dtype]).itemsize
+    if len(payload) != expected:
+        raise WireError("size", f"frame payload has {len(payload)} bytes; shape {shape} of {dtype} needs {expected}")
+    image = np.frombuffer(payload, dtype=FRAME_DTYPES[dtype]).reshape(shape).astype(np.dtype(dtype))
+    camera = meta.get("camera")
+    return FrameMessage(frame_id, image, _int(meta, "t_acq_ns", what), _float(meta, "exposure_s", what),
+                        _int(meta, "dm_command_id", what, required=False), None if camera is None else str(camera))
+
+
+@dataclass(frozen=True)
+class CommandMessage:
+    command_id: int
+    frame_id: int | None
+    coefficients_rad: np.ndarray
+    first_noll: int
+    algorithm: str
+    gain: float
+    t_pub_ns: int
+    basis: str = "zernike-noll"
+    units: str = "rad"
+    kind: str = "absolute"
+
+
+def encode_command(msg: CommandMessage) -> tuple[bytes, bytes]:
+    c = np.ascontiguousarray(msg.coefficients_rad, dtype="<f8")
+    meta = {"command_id": int(msg.command_id), "frame_id": None if msg.frame_id is None else int(msg.frame_id),
+            "basis": msg.basis, "first_noll": int(msg.first_noll), "units": msg.units, "kind": msg.kind,
+            "algorithm": msg.algorithm, "gain": float(msg.gain), "t_pub_ns": int(msg.t_pub_ns),
+            "num_modes": int(c.size)}
+    return c.tobytes(), json.dumps(meta).encode()
+
+
+def decode_command(payload: bytes, attachment: bytes | None) -> CommandMessage:
+    what = "DM command"
+    meta = _attachment(attachment, what)
+    if len(payload) % 8:
+        raise WireError("size", f"a DM command is float64 coefficients; {len(payload)} bytes is not a multiple of 8")
+    c = np.frombuffer(payload, dtype="<f8").astype(np.float64)
+    for key, want in (("basis", "zernike-noll"), ("units", "rad"), ("kind", "absolute")):
+        if meta.get(key) != want:
+            raise WireError("attachment-malformed", f"DM command {key!r} must be {want!r}, got {meta.get(key)!r}")
+    return CommandMessage(_int(meta, "command_id", what), _int(meta, "frame_id", what, required=False), c,
+                          _int(meta, "first_noll", what), str(meta.get("algorithm", "")), _float(meta, "gain", what),
+                          _int(meta, "t_pub_ns", what))

@@ -1,0 +1,42 @@
+"""Markdown tables of campaign results (``lowfc report DIR``), for docs/results.md."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+__all__ = ["markdown_table", "report"]
+
+_LABELS = {
+    "x": "x", "variant": "variant", "mask": "mask", "spot_diameter_mas": "spot diameter (mas)",
+    "frame_px": "frame px", "trials": "trials", "converged_fraction": "converged",
+    "final_rms_mean": "final rms mean (rad)", "final_rms_sem": "s.e.", "final_rms_median": "final rms median (rad)",
+    "pripy_converged_fraction": "pripy converged", "pripy_final_rms_median": "pripy median (rad)",
+    "pripy_final_rms_mean": "pripy mean (rad)",
+}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def markdown_table(doc: dict) -> str:
+    rows = doc["rows"]
+    cols = [c for c in _LABELS if c in rows[0]]
+    h = doc["header"]
+    noise = h["noise"] if isinstance(h["noise"], str) else f"{h['noise']['photons_per_frame']:.0e} photons per frame"
+    lines = [f"`{h['campaign']}` ({h['algorithm']}; {h['preset']}; {h['band']} band, {h['num_wavelengths']} "
+             f"wavelength(s); {noise}; {h['iterations']} iterations, gain {h['gain']}, first step "
+             f"{h['first_step_gain']}; seed {h['seed']}; x = {h['x']}; {h['elapsed_s']} s)", "",
+             "| " + " | ".join(_LABELS[c] for c in cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def report(directory: str | Path) -> str:
+    docs = sorted(Path(directory).glob("*.json"))
+    if not docs:
+        raise ValueError(f"no campaign JSON in {directory}")
+    return "\n\n".join(markdown_table(json.loads(p.read_text())) for p in docs)

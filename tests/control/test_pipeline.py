@@ -1,0 +1,150 @@
+"""The loop pipeline, driven by the Instrument without a network."""
+
+import numpy as np
+import pytest
+
+from service.control import IntegratorController
+from service.control.pipeline import LoopState, Pipeline
+from service.estimators import FrameCalibration, make_estimator
+from service.files import apply_overrides
+from service.optics.instrument import Instrument
+from service.optics.presets import get_preset
+
+
+@pytest.fixture(scope="module")
+def instrument():
+    cfg = apply_overrides(get_preset("keck-nirc2-k"), ["detector.photons_per_frame=1e8"])
+    return Instrument(cfg, seed=1)
+
+
+@pytest.fixture()
+def pipeline(instrument):
+    est = make_estimator("2f2f", instrument)
+    ctl = IntegratorController(instrument.dm, gain=0.5)
+    return Pipeline({"2f2f": est}, "2f2f", ctl, FrameCalibration.from_detector_config(instrument.config.detector))
+
+
+def run(pipe, inst, frames, start_id=1):
+    """Close the loop: each frame taken with the last command, tagged with its id."""
+    cid, results = None, []
+    for k in range(frames):
+        res = pipe.step(inst.frame(pipe.command_rad), start_id + k, cid)
+        if res.command_id is not None:
+            cid = res.command_id
+        results.append(res)
+    return results
+
+
+def test_a_closed_loop_converges_through_the_pipeline(pipeline, instrument):
+    instrument.set_aberration(instrument.random_aberration(0.5, np.random.default_rng(0)))
+    pipeline.set_state("closed")
+    results = run(pipeline, instrument, 15)
+    assert all(r.accepted and r.command_id is not None for r in results)
+    instrument.apply_dm(pipeline.command_rad)
+    assert instrument.residual_rms_rad < 0.05
+    assert pipeline.status()["commands_out"] == 15 and pipeline.status()["rejected"] == {}
+
+
+def test_open_loop_estimates_but_commands_nothing(pipeline, instrument):
+    instrument.set_aberration(instrument.random_aberration(0.3, np.random.default_rng(1)))
+    res = run(pipeline, instrument, 3)
+    assert all(r.estimate is not None and r.command_id is None for r in res)
+    pipeline.set_state(LoopState.PAUSED)
+    assert pipeline.step(instrument.frame(), 10).estimate is None
+
+
+@pytest.mark.parametrize("make_bad,reason", [
+    (lambda f: f[:10], "shape"),
+    (lambda f: f.astype(np.int8), "dtype"),
+    (lambda f: np.where(np.eye(64, dtype=bool), np.nan, f.astype(np.float32)), "non-finite"),
+    (lambda f: np.zeros_like(f), "empty"),
+    (lambda f: np.full_like(f, 65535), "saturated"),
+])
+def test_bad_frames_are_rejected_and_lose_nothing(pipeline, instrument, make_bad, reason):
+    instrument.set_aberration(instrument.random_aberration(0.3, np.random.default_rng(2)))
+    pipeline.set_state("closed")
+    run(pipeline, instrument, 3)
+    before = (pipeline.command_rad, pipeline.state, pipeline.commands_out)
+    res = pipeline.step(make_bad(instrument.frame(pipeline.command_rad)), 100)
+    assert not res.accepted and res.reject_reason == reason and res.command_id is None
+    assert res.events[0].kind == "reject" and reason in res.events[0].data["reason"]
+    np.testing.assert_array_equal(pipeline.command_rad, before[0])
+    assert (pipeline.state, pipeline.commands_out) == before[1:]
+    assert pipeline.status()["rejected"] == {reason: 1}
+    assert pipeline.step(instrument.frame(pipeline.command_rad), 101).accepted  # and the loop goes on
+
+
+def test_out_of_order_and_duplicate_frames_are_rejected(pipeline, instrument):
+    f = instrument.frame()
+    assert pipeline.step(f, 5).accepted
+    assert pipeline.step(f, 5).reject_reason == "duplicate"
+    assert pipeline.step(f, 4).reject_reason == "out-of-order"
+
+
+def test_a_frame_is_paired_with_the_command_in_effect_during_it(pipeline, instrument):
+    class Spy:
+        frame_shape, num_modes = pipeline.frame_shape, pipeline.num_modes
+
+        def __init__(self):
+            self.changes = []
+
+        def estimate(self, frame, previous=None, dm_change_rad=None, mask=None):
+            from service.estimators import ModalEstimate
+
+            self.changes.append(None if dm_change_rad is None else dm_change_rad.copy())
+            return ModalEstimate(np.full(self.num_modes, 0.1), 1.0, True, "spy")
+
+    spy = Spy()
+    pipe = Pipeline({"spy": spy}, "spy", IntegratorController(instrument.dm, gain=0.5), pipeline.calibration)
+    pipe.set_state("closed")
+    f = instrument.frame()
+    r1 = pipe.step(f, 1)  # command 1 = -0.05 in every mode
+    r2 = pipe.step(f, 2, dm_command_id=r1.command_id)  # taken under command 1
+    r3 = pipe.step(f, 3, dm_command_id=r1.command_id)  # late: still taken under command 1, not command 2
+    assert spy.changes[0] is None
+    np.testing.assert_allclose(spy.changes[1], -0.05)  # command 1 - zero
+    np.testing.assert_allclose(spy.changes[2], 0.0)  # both frames under command 1: no diversity
+    assert r3.command_id == 3 and r2.command_id == 2
+
+
+def test_an_estimator_exception_opens_the_loop(pipeline, instrument):
+    class Broken:
+        frame_shape, num_modes = pipeline.frame_shape, pipeline.num_modes
+
+        def estimate(self, *a, **k):
+            raise RuntimeError("boom")
+
+    pipe = Pipeline({"broken": Broken()}, "broken", IntegratorController(instrument.dm), pipeline.calibration)
+    pipe.set_state("closed")
+    res = pipe.step(instrument.frame(), 1)
+    assert res.command_id is None and pipe.state is LoopState.OPEN
+    assert [e.kind for e in res.events] == ["loop", "estimator-error"] and "boom" in res.events[1].message
+
+
+def test_divergence_opens_the_loop_and_holds_the_last_good_offset(instrument, pipeline):
+    class Growing:
+        frame_shape, num_modes = pipeline.frame_shape, pipeline.num_modes
+        k = 0
+
+        def estimate(self, *a, **kw):
+            from service.estimators import ModalEstimate
+
+            Growing.k += 1
+            return ModalEstimate(np.full(self.num_modes, -0.05 * Growing.k), 1.0, True, "growing")
+
+    ctl = IntegratorController(instrument.dm, gain=0.5, divergence_frames=4, divergence_floor_rad=0.1)
+    pipe = Pipeline({"g": Growing()}, "g", ctl, pipeline.calibration)
+    pipe.set_state("closed")
+    results = [pipe.step(instrument.frame(), k + 1) for k in range(6)]
+    tripped = next(i for i, r in enumerate(results) if any(e.kind == "interlock" for e in r.events))
+    assert pipe.state is LoopState.OPEN and results[tripped].command_id is None
+    np.testing.assert_array_equal(pipe.command_rad, results[tripped - 1].command_rad)
+
+
+def test_switching_algorithm_and_reset(pipeline, instrument):
+    with pytest.raises(ValueError, match="unknown algorithm 'td'"):
+        pipeline.set_algorithm("td")
+    pipeline.set_state("closed")
+    run(pipeline, instrument, 2)
+    res = pipeline.reset()
+    assert res.command_id is not None and not np.any(res.command_rad)

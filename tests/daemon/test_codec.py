@@ -1,0 +1,64 @@
+import json
+
+import numpy as np
+import pytest
+
+from service.daemon.codec import (
+    CommandMessage,
+    WireError,
+    decode_command,
+    decode_frame,
+    encode_command,
+    encode_frame,
+)
+
+
+@pytest.mark.parametrize("dtype", ["uint16", "int32", "float32", "float64"])
+def test_frames_round_trip_little_endian(dtype):
+    img = (np.arange(12).reshape(3, 4) * 7).astype(dtype)
+    payload, att = encode_frame(img, 5, 123, 0.01, dm_command_id=4, camera="nirc2")
+    meta = json.loads(att)
+    assert meta == {"frame_id": 5, "shape": [3, 4], "dtype": dtype, "t_acq_ns": 123, "exposure_s": 0.01,
+                    "dm_command_id": 4, "camera": "nirc2"}
+    assert payload == img.astype(np.dtype(dtype).newbyteorder("<")).tobytes()
+    msg = decode_frame(payload, att)
+    np.testing.assert_array_equal(msg.image, img)
+    assert msg.image.dtype == np.dtype(dtype) and msg.dm_command_id == 4 and msg.camera == "nirc2"
+
+
+def _att(**kw):
+    meta = {"frame_id": 1, "shape": [2, 2], "dtype": "uint16", "t_acq_ns": 0, "exposure_s": 0.1}
+    meta.update(kw)
+    return json.dumps({k: v for k, v in meta.items() if v != "DROP"}).encode()
+
+
+@pytest.mark.parametrize("payload,att,reason,msg", [
+    (b"\0" * 8, None, "attachment-missing", "no attachment"),
+    (b"\0" * 8, b"{not json", "attachment-malformed", "not UTF-8 JSON"),
+    (b"\0" * 8, b"[1, 2]", "attachment-malformed", "JSON object"),
+    (b"\0" * 8, _att(frame_id="DROP"), "attachment-malformed", "lacks 'frame_id'"),
+    (b"\0" * 8, _att(frame_id=1.5), "attachment-malformed", "'frame_id' must be an integer"),
+    (b"\0" * 8, _att(dtype="int8"), "dtype", "dtype 'int8' is not one of"),
+    (b"\0" * 8, _att(shape=[2]), "shape", "shape must be [ny, nx]"),
+    (b"\0" * 8, _att(shape=[0, 4]), "shape", "shape must be"),
+    (b"\0" * 6, _att(), "size", "has 6 bytes; shape [2, 2] of uint16 needs 8"),
+    (b"\0" * 8, _att(exposure_s="long"), "attachment-malformed", "'exposure_s' must be a finite number"),
+])
+def test_bad_frames_say_what_is_wrong(payload, att, reason, msg):
+    with pytest.raises(WireError, match=msg.replace("[", r"\[").replace("]", r"\]")) as err:
+        decode_frame(payload, att)
+    assert err.value.reason == reason
+
+
+def test_commands_round_trip():
+    msg = CommandMessage(7, 41, np.linspace(-1, 1, 20), 2, "2f2f", 0.5, 99)
+    payload, att = encode_command(msg)
+    meta = json.loads(att)
+    assert meta["kind"] == "absolute" and meta["basis"] == "zernike-noll" and meta["units"] == "rad"
+    back = decode_command(payload, att)
+    np.testing.assert_array_equal(back.coefficients_rad, msg.coefficients_rad)
+    assert (back.command_id, back.frame_id, back.algorithm, back.gain) == (7, 41, "2f2f", 0.5)
+    with pytest.raises(WireError, match="multiple of 8"):
+        decode_command(payload[:-1], att)
+    with pytest.raises(WireError, match="'kind' must be 'absolute'"):
+        decode_command(payload, json.dumps({**meta, "kind": "delta"}).encode())
