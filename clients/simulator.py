@@ -1,0 +1,126 @@
+"""The instrument simulator as a Zenoh client: DM commands in, camera frames out.
+
+It subscribes to ``lowfc/<inst>/dm/command``, applies each absolute command to the
+Instrument, and publishes frames on ``lowfc/<inst>/camera/frame`` at a set rate, with the id
+of the command in effect during the exposure (``dm_command_id``), a slowly drifting aberration
+(random walk, rad rms per sqrt(s)) and the preset's detector noise.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from service.daemon.codec import WireError, decode_command, encode_frame
+from service.daemon.zenoh_config import key
+from service.optics.instrument import Instrument
+
+__all__ = ["Simulator"]
+
+
+class Simulator:
+    """Publishes frames of an Instrument and applies the DM commands it receives.
+
+    Parameters
+    ----------
+    instrument : Instrument
+    instrument_name : str
+        ``<inst>`` of the key expressions.
+    zenoh_config : zenoh.Config
+    rate_hz : float
+        Frames per second.
+    drift_rad_per_sqrt_s : float
+        Random-walk rate of the aberration over the corrected modes.
+    seed : int
+    """
+
+    def __init__(self, instrument: Instrument, instrument_name: str, zenoh_config, rate_hz: float = 20.0,
+                 drift_rad_per_sqrt_s: float = 0.0, seed: int = 0):
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        self.instrument = instrument
+        self.name = instrument_name
+        self.rate_hz = float(rate_hz)
+        self.drift = float(drift_rad_per_sqrt_s)
+        self._rng = np.random.default_rng(seed)
+        self._config = zenoh_config
+        self._lock = threading.Lock()
+        self._pending: tuple[int, np.ndarray] | None = None
+        self.command_id: int | None = None
+        self.commands_received = 0
+        self.bad_commands = 0
+        self.frame_id = 0
+        self._stop = threading.Event()
+        self._session = None
+        self._thread = None
+
+    def start(self) -> "Simulator":
+        self._session = zenoh.open(self._config)
+        self._sub = self._session.declare_subscriber(key(self.name, "dm/command"), self._on_command)
+        self._pub = self._session.declare_publisher(key(self.name, "camera/frame"))
+        self._thread = threading.Thread(target=self._run, name="lowfc-sim", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._session is not None:
+            for ent in (self._sub, self._pub):
+                try:
+                    ent.undeclare()
+                except Exception:
+                    pass
+            self._session.close()
+            self._session = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def _on_command(self, sample) -> None:
+        att = sample.attachment
+        try:
+            msg = decode_command(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+            if msg.coefficients_rad.shape != (self.instrument.num_modes,):
+                raise WireError("size", f"command has {msg.coefficients_rad.size} modes")
+        except WireError:
+            self.bad_commands += 1
+            return
+        with self._lock:
+            self._pending = (msg.command_id, msg.coefficients_rad)
+            self.commands_received += 1
+
+    @property
+    def residual_rms_rad(self) -> float:
+        return self.instrument.residual_rms_rad
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.perf_counter()
+        while not self._stop.is_set():
+            with self._lock:
+                pending, self._pending = self._pending, None
+            if pending is not None:  # the DM moves between exposures
+                self.command_id = pending[0]
+                self.instrument.apply_dm(pending[1])
+            if self.drift:
+                ab = self.instrument.aberration_rad + self._rng.normal(0, self.drift * np.sqrt(period),
+                                                                       self.instrument.num_modes)
+                self.instrument.set_aberration(ab, self.instrument.extra_phase_rad)
+            frame = self.instrument.frame()
+            self.frame_id += 1
+            payload, att = encode_frame(frame, self.frame_id, time.time_ns(), period, self.command_id, "simulator")
+            self._pub.put(payload, attachment=att)
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.perf_counter()

@@ -1,0 +1,46 @@
+"""Build a Pipeline and a Daemon for an instrument configuration."""
+
+from __future__ import annotations
+
+from ..control import IntegratorController
+from ..control.pipeline import Pipeline
+from ..estimators import FrameCalibration, make_estimator
+from ..optics.instrument import Instrument
+from .daemon import Daemon
+
+__all__ = ["available_algorithms", "build_pipeline", "build_daemon"]
+
+
+def available_algorithms(instrument: Instrument) -> list[str]:
+    """The training-free estimators that apply to this instrument's coronagraph."""
+    kind = instrument.system.coronagraph
+    if kind == "none":
+        return ["ff", "2f2f"]  # 2F2F with no mask is F&F's equations fitted numerically
+    if kind == "lyot":
+        return ["2f2f"]
+    return []  # phase masks need Tokyo Drift
+
+
+def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: float = 0.5, leak: float = 1.0,
+                   first_step_gain: float = 0.2) -> Pipeline:
+    algs = available_algorithms(instrument)
+    if not algs:
+        raise ValueError(f"no training-free estimator for a {instrument.system.coronagraph!r} coronagraph; "
+                         "load a Tokyo Drift model")
+    estimators = {a: make_estimator(a, instrument) for a in algs}
+    ctl = IntegratorController(instrument.dm, gain=gain, leak=leak, first_step_gain=first_step_gain)
+    return Pipeline(estimators, algorithm or algs[0], ctl, FrameCalibration.from_detector_config(instrument.config.detector),
+                    accepted_dtypes=("uint16", "int32", "float32", "float64"))
+
+
+def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, **pipeline_options) -> Daemon:
+    pipeline = build_pipeline(instrument, **pipeline_options)
+    cfg = instrument.config
+
+    def describe():
+        return {"instrument": instrument_name, "preset": cfg.name, "frame_shape": list(instrument.frame_shape),
+                "dtypes": list(pipeline.accepted_dtypes),
+                "modes": {"basis": "zernike-noll", "first_noll": instrument.first_noll, "count": instrument.num_modes},
+                "algorithms": sorted(pipeline.estimators)}
+
+    return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, first_noll=instrument.first_noll)

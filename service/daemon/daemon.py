@@ -1,0 +1,220 @@
+"""The correction daemon: Zenoh in and out around the pure Pipeline.
+
+* subscribes to ``lowfc/<inst>/camera/frame`` with latest-wins semantics: a callback keeps
+  only the newest sample in a one-slot mailbox (older unprocessed frames are dropped and
+  counted, never queued), and the loop thread takes it;
+* runs ``Pipeline.step`` on the loop thread, with one BLAS thread;
+* publishes ``dm/command`` (absolute offsets, reliable, congestion control BLOCK),
+  ``telemetry`` and ``events`` (JSON);
+* answers the ``status`` queryable and holds the ``alive/daemon`` liveliness token;
+* ``stop()`` (SIGTERM/SIGINT in ``run_forever``) ends the thread and closes the session.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from ..control.pipeline import Pipeline, PipelineEvent, StepResult
+from .codec import CommandMessage, WireError, decode_frame, encode_command
+from .zenoh_config import key
+
+__all__ = ["Daemon", "LatestSlot"]
+
+
+class LatestSlot:
+    """A one-sample mailbox: put overwrites (counting what it drops), take blocks."""
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._item = None
+        self.dropped = 0
+        self._closed = False
+
+    def put(self, item) -> None:
+        with self._cv:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self._cv.notify()
+
+    def take(self, timeout: float | None = None):
+        with self._cv:
+            if self._item is None and not self._closed:
+                self._cv.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+
+
+@dataclass
+class _Latency:
+    samples: list
+
+    def add(self, ms: float) -> None:
+        self.samples.append(ms)
+        if len(self.samples) > 2048:
+            del self.samples[:1024]
+
+    def percentiles(self) -> dict:
+        if not self.samples:
+            return {}
+        a = np.asarray(self.samples)
+        return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99))}
+
+
+class Daemon:
+    """Zenoh I/O of the correction loop.
+
+    Parameters
+    ----------
+    instrument : str
+        ``<inst>`` of the key expressions.
+    pipeline : Pipeline
+    zenoh_config : zenoh.Config
+    describe : callable returning a dict
+        Static part of the status document (instrument, preset, modes...).
+    """
+
+    def __init__(self, instrument: str, pipeline: Pipeline, zenoh_config, describe=None, first_noll: int = 2):
+        self.instrument = instrument
+        self.pipeline = pipeline
+        self.first_noll = int(first_noll)
+        self._config = zenoh_config
+        self._describe = describe or (lambda: {})
+        self.lock = threading.RLock()  # guards the pipeline against the control plane
+        self._slot = LatestSlot()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._session = None
+        self.latency = _Latency([])
+        self.decode_rejects = 0
+        self._listeners: list = []
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def start(self) -> "Daemon":
+        s = zenoh.open(self._config)
+        self._session = s
+        k = lambda suffix: key(self.instrument, suffix)  # noqa: E731
+        self._pub_cmd = s.declare_publisher(k("dm/command"), congestion_control=zenoh.CongestionControl.BLOCK,
+                                            reliability=zenoh.Reliability.RELIABLE)
+        self._pub_tel = s.declare_publisher(k("telemetry"))
+        self._pub_evt = s.declare_publisher(k("events"), congestion_control=zenoh.CongestionControl.BLOCK,
+                                            reliability=zenoh.Reliability.RELIABLE)
+        self._sub = s.declare_subscriber(k("camera/frame"), self._on_frame)
+        self._queryable = s.declare_queryable(k("status"), self._on_status)
+        self._token = s.liveliness().declare_token(k("alive/daemon"))
+        self._thread = threading.Thread(target=self._loop, name="lowfc-loop", daemon=True)
+        self._thread.start()
+        self.emit(PipelineEvent("daemon", f"daemon started for instrument {self.instrument}"))
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._slot.close()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._session is not None:
+            for ent in (self._token, self._queryable, self._sub, self._pub_cmd, self._pub_tel, self._pub_evt):
+                try:
+                    ent.undeclare()
+                except Exception:  # already gone with the session
+                    pass
+            self._session.close()
+            self._session = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def run_forever(self) -> None:
+        """Run until SIGTERM or SIGINT, then stop within a second."""
+        done = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: done.set())
+        with self:
+            while not done.wait(0.2):
+                pass
+
+    # -- I/O -----------------------------------------------------------------------------
+    def _on_frame(self, sample) -> None:
+        att = sample.attachment
+        self._slot.put((sample.payload.to_bytes(), None if att is None else att.to_bytes(), time.perf_counter_ns()))
+
+    def _on_status(self, query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()).encode())
+
+    def add_listener(self, fn) -> None:
+        """fn(kind, document) for every telemetry and event document (the SSE stream uses it)."""
+        self._listeners.append(fn)
+
+    def _send(self, publisher, kind: str, doc: dict) -> None:
+        publisher.put(json.dumps(doc).encode())
+        for fn in list(self._listeners):
+            fn(kind, doc)
+
+    def emit(self, event: PipelineEvent) -> None:
+        self._send(self._pub_evt, "event", {"kind": event.kind, "message": event.message, "data": event.data,
+                                              "t_ns": time.time_ns()})
+
+    def publish_command(self, result: StepResult) -> None:
+        msg = CommandMessage(result.command_id, result.frame_id, result.command_rad, self.first_noll,
+                             self.pipeline.algorithm, self.pipeline.controller.gain, time.time_ns())
+        payload, att = encode_command(msg)
+        self._pub_cmd.put(payload, attachment=att)
+
+    def _loop(self) -> None:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one thread is fastest
+            while not self._stop.is_set():
+                item = self._slot.take(timeout=0.2)
+                if item is None:
+                    continue
+                payload, att, t_in = item
+                self._process(payload, att, t_in)
+
+    def _process(self, payload: bytes, att: bytes | None, t_in_ns: int) -> None:
+        try:
+            msg = decode_frame(payload, att)
+        except WireError as e:
+            with self.lock:
+                self.pipeline.frames_in += 1
+                self.pipeline.rejected[e.reason] += 1
+            self.emit(PipelineEvent("reject", str(e), {"reason": e.reason}))
+            return
+        with self.lock:
+            result = self.pipeline.step(msg.image, msg.frame_id, msg.dm_command_id)
+        if result.command_id is not None:
+            self.publish_command(result)
+        latency_ms = (time.perf_counter_ns() - t_in_ns) / 1e6
+        self.latency.add(latency_ms)
+        for ev in result.events:
+            self.emit(ev)
+        est = result.estimate
+        self._send(self._pub_tel, "telemetry", {
+            "frame_id": msg.frame_id, "command_id": result.command_id, "algorithm": self.pipeline.algorithm,
+            "state": self.pipeline.state.value, "accepted": result.accepted, "reject_reason": result.reject_reason,
+            "estimate_rad": None if est is None else est.coefficients_rad.tolist(),
+            "residual_rms_rad": None if est is None else est.residual_rms_rad,
+            "quality": None if est is None else est.quality, "latency_ms": latency_ms,
+            "command_rad": None if result.command_rad is None else result.command_rad.tolist()})
+
+    def status(self) -> dict:
+        with self.lock:
+            st = self.pipeline.status()
+        st["dropped"] = self._slot.dropped
+        st["latency"] = self.latency.percentiles()
+        return {**self._describe(), **st}

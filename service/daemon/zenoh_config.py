@@ -1,0 +1,35 @@
+"""Zenoh session configuration: peer mode on loopback by default, multicast scouting off.
+
+``LOWFC_ZENOH_LISTEN`` / ``LOWFC_ZENOH_CONNECT`` (comma-separated endpoints) or a json5 config
+file point a session elsewhere (routers in production); explicit endpoints always win over
+scouting, so a session never wanders onto another network.
+"""
+
+from __future__ import annotations
+
+import json
+
+import zenoh
+
+__all__ = ["DEFAULT_ENDPOINT", "make_config", "key"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def make_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
+                config_file: str | None = None) -> "zenoh.Config":
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def key(instrument: str, suffix: str) -> str:
+    """The key expression ``lowfc/<instrument>/<suffix>``."""
+    if not instrument or "/" in instrument or "*" in instrument:
+        raise ValueError(f"instrument name {instrument!r} must be a single key chunk (no '/', no '*')")
+    return f"lowfc/{instrument}/{suffix}"

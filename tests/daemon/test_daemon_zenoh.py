@@ -1,0 +1,131 @@
+"""Daemon and simulator over real Zenoh sessions on loopback."""
+
+import json
+import socket
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from clients.simulator import Simulator
+from service.control.pipeline import LoopState
+from service.daemon.build import build_daemon
+from service.daemon.codec import decode_command, encode_frame
+from service.daemon.zenoh_config import make_config
+from service.files import apply_overrides
+from service.optics.instrument import Instrument
+from service.optics.presets import get_preset
+
+
+def free_endpoint():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def wait_for(cond, timeout=20.0, step=0.05):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return True
+        time.sleep(step)
+    return False
+
+
+@pytest.fixture()
+def setup():
+    cfg = apply_overrides(get_preset("keck-nirc2-k"), ["detector.photons_per_frame=1e8"])
+    ep = free_endpoint()
+    daemon = build_daemon("t", Instrument(cfg), make_config(listen=[ep], connect=[]))
+    sim_inst = Instrument(cfg, seed=3)
+    sim_inst.set_aberration(sim_inst.random_aberration(0.4, np.random.default_rng(4)))
+    sim = Simulator(sim_inst, "t", make_config(listen=[], connect=[ep]), rate_hz=40)
+    return daemon, sim, ep
+
+
+def test_the_loop_closes_over_zenoh(setup):
+    daemon, sim, _ = setup
+    with daemon, sim:
+        assert wait_for(lambda: daemon.pipeline.frames_in >= 3)
+        assert daemon.pipeline.commands_out == 0  # starts open: no command
+        with daemon.lock:
+            daemon.pipeline.set_state(LoopState.CLOSED)
+        assert wait_for(lambda: sim.residual_rms_rad < 0.05, timeout=40), sim.residual_rms_rad
+        st = daemon.status()
+        assert st["commands_out"] > 5 and st["state"] == "closed" and sim.commands_received > 5
+        assert st["frame_shape"] == [64, 64] and st["modes"]["count"] == 20
+
+
+def test_status_queryable_liveliness_and_bad_frames(setup):
+    daemon, _, ep = setup
+    with daemon:
+        s = zenoh.open(make_config(listen=[], connect=[ep]))
+        try:
+            replies = []
+            assert wait_for(lambda: replies.extend(s.get("lowfc/t/status")) or replies, timeout=10)
+            doc = json.loads(replies[0].ok.payload.to_bytes())
+            assert doc["state"] == "open" and doc["instrument"] == "t"
+            tokens = list(s.liveliness().get("lowfc/t/alive/daemon"))
+            assert tokens and tokens[0].ok is not None
+            events, commands = [], []
+            s.declare_subscriber("lowfc/t/events", lambda smp: events.append(json.loads(smp.payload.to_bytes())))
+            s.declare_subscriber("lowfc/t/dm/command", lambda smp: commands.append(smp))
+            time.sleep(0.5)
+            pub = s.declare_publisher("lowfc/t/camera/frame")
+            bad = [(b"\x00" * 10, None),  # no attachment
+                   (b"\x00" * 10, b"{oops"),  # malformed attachment
+                   encode_frame(np.zeros((64, 64), np.uint16), 1, 0, 0.1),  # all zero: no light
+                   encode_frame(np.ones((32, 32), np.uint16), 2, 0, 0.1)]  # wrong shape
+            for n, (payload, att) in enumerate(bad, start=1):  # one at a time: latest wins would drop them
+                pub.put(payload, attachment=att) if att is not None else pub.put(payload)
+                assert wait_for(lambda: daemon.status()["frames_in"] >= n, timeout=10), daemon.status()
+            rej = daemon.status()["rejected"]
+            assert rej == {"attachment-missing": 1, "attachment-malformed": 1, "empty": 1, "shape": 1}
+            assert wait_for(lambda: sum(e["kind"] == "reject" for e in events) >= 4)
+            assert commands == [] and daemon.pipeline.state is LoopState.OPEN
+        finally:
+            s.close()
+
+
+def test_latest_frame_wins_and_stale_frames_are_counted(setup):
+    daemon, _, ep = setup
+    with daemon:
+        s = zenoh.open(make_config(listen=[], connect=[ep]))
+        try:
+            time.sleep(0.5)
+            pub = s.declare_publisher("lowfc/t/camera/frame", congestion_control=zenoh.CongestionControl.BLOCK)
+            inst = Instrument(daemon.pipeline.estimators["2f2f"].frame_shape and get_preset("keck-nirc2-k"))
+            frame = inst.frame()
+            with daemon.lock:  # hold the loop thread so that frames pile up behind it
+                for k in range(1, 30):
+                    payload, att = encode_frame(frame, k, 0, 0.1)
+                    pub.put(payload, attachment=att)
+                time.sleep(0.5)
+            assert wait_for(lambda: daemon.status()["last_frame_id"] == 29, timeout=10)
+            st = daemon.status()
+            assert st["dropped"] > 0 and st["frames_in"] + st["dropped"] == 29
+        finally:
+            s.close()
+
+
+def test_commands_on_the_wire_follow_the_contract(setup):
+    daemon, sim, ep = setup
+    with daemon, sim:
+        s = zenoh.open(make_config(listen=[], connect=[ep]))
+        try:
+            got = []
+            s.declare_subscriber("lowfc/t/dm/command", lambda smp: got.append(
+                (smp.payload.to_bytes(), json.loads(smp.attachment.to_bytes()))))
+            with daemon.lock:
+                daemon.pipeline.set_state(LoopState.CLOSED)
+            assert wait_for(lambda: len(got) >= 3)
+            payload, meta = got[-1]
+            assert {"command_id", "frame_id", "basis", "first_noll", "units", "kind", "algorithm", "gain",
+                    "t_pub_ns"} <= set(meta)
+            assert meta["kind"] == "absolute" and meta["basis"] == "zernike-noll" and meta["first_noll"] == 2
+            assert len(payload) == 20 * 8
+            ids = [m["command_id"] for _, m in got]
+            assert ids == sorted(ids)
+        finally:
+            s.close()
