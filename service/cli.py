@@ -66,6 +66,69 @@ def evaluate(
 
 
 @app.command()
+def serve(
+    preset: Annotated[Optional[str], typer.Option("--preset", "-p", help="preset or instrument file (LOWFC_PRESET)")] = None,
+    set_: SetOpt = None,
+    instrument: Annotated[Optional[str], typer.Option(help="<inst> of the Zenoh keys (LOWFC_INSTRUMENT)")] = None,
+    host: Annotated[Optional[str], typer.Option(help="REST host (LOWFC_API_HOST)")] = None,
+    port: Annotated[Optional[int], typer.Option(help="REST port (LOWFC_API_PORT)")] = None,
+):
+    """Run the correction daemon and its REST control plane (settings from LOWFC_* variables)."""
+    import uvicorn
+
+    from .api import create_app
+    from .config import Settings
+
+    given = {k: v for k, v in dict(preset=preset, overrides=set_, instrument=instrument, api_host=host,
+                                   api_port=port).items() if v}
+    try:
+        settings = Settings(**given)
+        app_ = create_app(settings)
+    except ValueError as e:
+        _fail(str(e))
+    typer.echo(f"lowfc serve: instrument {settings.instrument}, preset {settings.preset}; Zenoh listens on "
+               f"{', '.join(settings.zenoh_listen) or '-'}; API http://{settings.api_host}:{settings.api_port}/docs")
+    uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning")
+
+
+@app.command()
+def sim(
+    preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
+    instrument: Annotated[str, typer.Option(help="<inst> of the Zenoh keys")] = "sim",
+    rate: Annotated[float, typer.Option(help="frames per second")] = 20.0,
+    rms: Annotated[float, typer.Option(help="initial aberration, rad rms")] = 0.5,
+    drift: Annotated[float, typer.Option(help="aberration random walk, rad rms per sqrt(s)")] = 0.0,
+    seed: Annotated[int, typer.Option()] = 0,
+    connect: Annotated[str, typer.Option(help="Zenoh endpoint(s) of the daemon, comma-separated")] = "tcp/127.0.0.1:7447",
+):
+    """Run the instrument simulator: DM commands in, camera frames out over Zenoh."""
+    import signal
+    import threading
+
+    import numpy as np
+
+    from clients.simulator import Simulator
+
+    from .daemon.zenoh_config import make_config
+    from .files import instrument_from_spec
+
+    if rate <= 0:
+        _fail(f"--rate must be positive, got {rate}")
+    try:
+        inst = instrument_from_spec(preset, set_, seed=seed)
+    except ValueError as e:
+        _fail(str(e))
+    inst.set_aberration(inst.random_aberration(rms, np.random.default_rng(seed)))
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    with Simulator(inst, instrument, make_config(listen=[], connect=connect.split(",")), rate, drift, seed) as s:
+        typer.echo(f"lowfc sim: {inst.config.name} at {rate} Hz on lowfc/{instrument}/camera/frame")
+        while not done.wait(1.0):
+            typer.echo(f"frame {s.frame_id}  command {s.command_id}  residual {s.residual_rms_rad:.4f} rad rms")
+
+
+@app.command()
 def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSON files")] = "out/evaluation"):
     """Print the campaign results of a folder as markdown tables."""
     from .evaluation.report import report as make_report

@@ -160,6 +160,10 @@ class Daemon:
         """fn(kind, document) for every telemetry and event document (the SSE stream uses it)."""
         self._listeners.append(fn)
 
+    def remove_listener(self, fn) -> None:
+        if fn in self._listeners:
+            self._listeners.remove(fn)
+
     def _send(self, publisher, kind: str, doc: dict) -> None:
         publisher.put(json.dumps(doc).encode())
         for fn in list(self._listeners):

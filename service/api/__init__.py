@@ -1,0 +1,5 @@
+"""The FastAPI control plane."""
+
+from .app import create_app
+
+__all__ = ["create_app"]

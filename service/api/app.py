@@ -1,0 +1,174 @@
+"""``create_app(settings)``: the REST control plane of ../shared/design/interfaces.md.
+
+Mutating endpoints need ``Authorization: Bearer <LOWFC_API_TOKEN>`` when a token is
+configured (401 without one, 403 with a wrong one); bad bodies get 422 naming the field.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import secrets
+from contextlib import asynccontextmanager
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Request
+from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..config import Settings
+from ..runtime import CorrectionService
+
+__all__ = ["create_app"]
+
+
+class LoopBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    state: Literal["closed", "open", "paused"]
+
+
+class EstimatorBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    algorithm: Literal["ff", "2f2f", "td"]
+    model: str | None = None
+
+
+class GainsBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    gain: float = Field(..., gt=0, le=1)
+    leak: float = Field(1.0, gt=0, le=1)
+
+
+class ModelBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(..., min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
+
+
+def _service(request: Request) -> CorrectionService:
+    return request.app.state.service
+
+
+Service = Annotated[CorrectionService, Depends(_service)]
+
+
+def _auth(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
+    token = request.app.state.settings.api_token
+    if not token:
+        return
+    if authorization is None or not authorization.startswith("Bearer "):
+        raise HTTPException(401, "this control plane needs 'Authorization: Bearer <token>' on mutating requests",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if not secrets.compare_digest(authorization[7:], token):
+        raise HTTPException(403, "the bearer token is not the configured one")
+
+
+Auth = Depends(_auth)
+
+health = APIRouter(tags=["health"])
+loop = APIRouter(tags=["loop"])
+estimator = APIRouter(tags=["estimator"])
+models = APIRouter(tags=["models"])
+telemetry = APIRouter(tags=["telemetry"])
+
+
+@health.get("/health")
+def get_health():
+    return {"status": "ok"}
+
+
+@health.get("/status")
+def get_status(svc: Service):
+    return svc.status()
+
+
+@loop.put("/loop", dependencies=[Auth])
+def put_loop(body: LoopBody, svc: Service):
+    return svc.set_loop(body.state)
+
+
+@loop.post("/loop/reset", dependencies=[Auth])
+def post_reset(svc: Service):
+    return svc.reset()
+
+
+@loop.put("/gains", dependencies=[Auth])
+def put_gains(body: GainsBody, svc: Service):
+    return svc.set_gains(body.gain, body.leak)
+
+
+@estimator.put("/estimator", dependencies=[Auth])
+def put_estimator(body: EstimatorBody, svc: Service):
+    if body.algorithm == "td":
+        raise HTTPException(409, "no Tokyo Drift model is loaded (POST /models/load first; none is trained yet)")
+    if body.algorithm not in svc.pipeline.estimators:
+        raise HTTPException(409, f"{body.algorithm} does not apply to this instrument's "
+                                 f"{svc.instrument.system.coronagraph} coronagraph; available: "
+                                 f"{', '.join(sorted(svc.pipeline.estimators))}")
+    return svc.set_algorithm(body.algorithm)
+
+
+@models.get("/models")
+def get_models(svc: Service):
+    return {"models": svc.models()}
+
+
+@models.post("/models/load", dependencies=[Auth])
+def post_model_load(body: ModelBody, svc: Service):
+    names = {m["name"] for m in svc.models()}
+    if body.name not in names:
+        raise HTTPException(404, f"no model {body.name!r} in the models directory ({', '.join(sorted(names)) or 'empty'})")
+    raise HTTPException(501, "loading Tokyo Drift models arrives with issue 5")
+
+
+@telemetry.get("/telemetry/stream")
+async def get_stream(request: Request, svc: Service):
+    """Server-sent events: every telemetry and event document of the daemon."""
+    queue: asyncio.Queue = asyncio.Queue(maxsize=256)
+    loop_ = asyncio.get_running_loop()
+
+    def listener(kind, doc):
+        def put():
+            if queue.full():
+                queue.get_nowait()  # a slow dashboard loses old documents, never the daemon's time
+            queue.put_nowait((kind, doc))
+
+        loop_.call_soon_threadsafe(put)
+
+    svc.daemon.add_listener(listener)
+
+    async def stream():
+        try:
+            yield "event: status\ndata: " + json.dumps(svc.status()) + "\n\n"
+            while not await request.is_disconnected():
+                try:
+                    kind, doc = await asyncio.wait_for(queue.get(), timeout=1.0)
+                except asyncio.TimeoutError:
+                    yield ": keep-alive\n\n"
+                    continue
+                yield f"event: {kind}\ndata: {json.dumps(doc)}\n\n"
+        finally:
+            svc.daemon.remove_listener(listener)
+
+    return StreamingResponse(stream(), media_type="text/event-stream")
+
+
+def create_app(settings: Settings | None = None, service: CorrectionService | None = None) -> FastAPI:
+    """The control plane; it starts (and stops) the correction service in its lifespan."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        svc = service or CorrectionService(settings)
+        app.state.service = svc
+        svc.start()
+        try:
+            yield
+        finally:
+            svc.stop()
+
+    app = FastAPI(title="lowfc control plane", version="0.1.0", lifespan=lifespan,
+                  description="Low-order wavefront control: loop state, algorithm, gains, models, telemetry.")
+    app.state.settings = settings
+    for r in (health, loop, estimator, models, telemetry):
+        app.include_router(r)
+    return app

@@ -1,0 +1,87 @@
+"""The REST control plane with its lifespan running the real daemon (Zenoh on loopback)."""
+
+import socket
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api import create_app
+from service.config import Settings
+
+
+def free_endpoint():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.fixture()
+def settings(tmp_path):
+    return Settings(instrument="api", zenoh_listen=[free_endpoint()], state_file=tmp_path / "state.json",
+                    models_dir=tmp_path / "models", api_token="s3cret")
+
+
+AUTH = {"Authorization": "Bearer s3cret"}
+
+
+def test_status_and_health(settings):
+    with TestClient(create_app(settings)) as c:
+        assert c.get("/health").json() == {"status": "ok"}
+        st = c.get("/status").json()
+        assert st["state"] == "open" and st["algorithm"] == "2f2f" and st["modes"]["count"] == 20
+        assert st["frame_shape"] == [64, 64] and "uint16" in st["dtypes"] and st["rejected"] == {}
+        assert c.get("/openapi.json").json()["info"]["title"] == "lowfc control plane"
+
+
+def test_mutations_need_the_token(settings):
+    with TestClient(create_app(settings)) as c:
+        r = c.put("/loop", json={"state": "closed"})
+        assert r.status_code == 401 and "Bearer" in r.json()["detail"]
+        r = c.put("/loop", json={"state": "closed"}, headers={"Authorization": "Bearer nope"})
+        assert r.status_code == 403
+        assert c.get("/status").json()["state"] == "open"
+        assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
+        assert c.put("/loop", json={"state": "paused"}, headers=AUTH).json()["state"] == "paused"
+
+
+@pytest.mark.parametrize("path,body,field", [
+    ("/loop", {"state": "shut"}, "state"),
+    ("/gains", {"gain": 1.5}, "gain"),
+    ("/gains", {"gain": 0.5, "leak": 0}, "leak"),
+    ("/estimator", {"algorithm": "magic"}, "algorithm"),
+    ("/models/load", {"name": "../etc"}, "name"),
+])
+def test_bad_bodies_get_422_naming_the_field(settings, path, body, field):
+    with TestClient(create_app(settings)) as c:
+        method = c.post if path.endswith("load") else c.put
+        r = method(path, json=body, headers=AUTH)
+        assert r.status_code == 422
+        assert any(field in err["loc"] for err in r.json()["detail"]), r.json()
+
+
+def test_gains_and_algorithm_persist_across_a_restart(settings):
+    with TestClient(create_app(settings)) as c:
+        assert c.put("/gains", json={"gain": 0.3, "leak": 0.99}, headers=AUTH).json()["gain"] == 0.3
+        assert c.put("/loop", json={"state": "closed"}, headers=AUTH).status_code == 200
+        r = c.put("/estimator", json={"algorithm": "ff"}, headers=AUTH)
+        assert r.status_code == 409 and "lyot" in r.json()["detail"]
+        r = c.put("/estimator", json={"algorithm": "td"}, headers=AUTH)
+        assert r.status_code == 409 and "Tokyo Drift" in r.json()["detail"]
+    with TestClient(create_app(settings)) as c:
+        st = c.get("/status").json()
+        assert (st["gain"], st["leak"], st["state"]) == (0.3, 0.99, "open")  # restarts open
+
+
+def test_reset_and_models(settings):
+    with TestClient(create_app(settings)) as c:
+        st = c.post("/loop/reset", headers=AUTH).json()
+        assert st["commands_out"] == 1
+        assert c.get("/models").json() == {"models": []}
+        r = c.post("/models/load", json={"name": "nirc2-vortex-20"}, headers=AUTH)
+        assert r.status_code == 404 and "no model" in r.json()["detail"]
+
+
+def test_a_broken_state_file_does_not_stop_the_service(settings):
+    settings.state_file.write_text("{not json")
+    with TestClient(create_app(settings)) as c:
+        assert c.get("/status").json()["gain"] == 0.5
