@@ -26,16 +26,39 @@ def _fail(message: str) -> None:
 
 @app.command()
 def demo(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
-         rms: Annotated[float, typer.Option(help="injected aberration, rad rms over the corrected modes")] = 0.3,
-         seed: Annotated[int, typer.Option(help="seed of the aberration and the detector noise")] = 1,
-         out: Annotated[str, typer.Option(help="PNG to write")] = "lowfc-demo.png"):
-    """Render the default instrument with an injected aberration; print Strehl and raw contrast."""
+         rms: Annotated[float, typer.Option(help="injected aberration, rad rms over the corrected modes")] = 0.5,
+         seconds: Annotated[float, typer.Option(help="how long to run the closed loop")] = 12.0,
+         rate: Annotated[float, typer.Option(help="simulated camera frames per second")] = 20.0,
+         seed: Annotated[int, typer.Option(help="seed of the aberration and the detector noise")] = 1):
+    """Daemon, control plane and simulator embedded: close the loop and watch it converge."""
+    import threading
+
     from .demo import run_demo
+
+    if rms < 0 or seconds <= 0 or rate <= 0:
+        _fail("--rms must be >= 0, --seconds and --rate positive")
+    stop = threading.Event()
+    try:
+        run_demo(preset, set_, rms_rad=rms, seconds=seconds, rate_hz=rate, seed=seed, stop=stop)
+    except KeyboardInterrupt:
+        stop.set()
+        typer.echo("stopped")
+    except ValueError as e:
+        _fail(str(e))
+
+
+@app.command()
+def render(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
+           rms: Annotated[float, typer.Option(help="injected aberration, rad rms over the corrected modes")] = 0.3,
+           seed: Annotated[int, typer.Option(help="seed of the aberration and the detector noise")] = 1,
+           out: Annotated[str, typer.Option(help="PNG to write")] = "lowfc-render.png"):
+    """Render an instrument with an injected aberration to a PNG; print Strehl and raw contrast."""
+    from .render import run_render
 
     if rms < 0:
         _fail(f"--rms must be >= 0, got {rms}")
     try:
-        run_demo(preset, set_, rms_rad=rms, seed=seed, out=out)
+        run_render(preset, set_, rms_rad=rms, seed=seed, out=out)
     except ValueError as e:
         _fail(str(e))
 

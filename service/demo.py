@@ -1,83 +1,95 @@
-"""``lowfc demo``: render the default instrument with an injected aberration.
+"""``lowfc demo``: daemon, control plane and simulator embedded, closing the loop.
 
-Until the correction service exists this shows the optical model end to end: the
-coronagraphic frame of the aberrated and of the perfectly corrected instrument and the
-unocculted PSF, saved as one PNG, with the Strehl ratio and the raw contrast printed.
+Everything runs in this process on loopback: the correction daemon with its REST control
+plane (uvicorn), and the instrument simulator as a Zenoh client. The demo closes the loop
+through the REST API, as an operator would, and prints the true residual of the simulated
+instrument at every frame as it converges.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+import socket
+import threading
+import time
 
 import numpy as np
-
-from .files import instrument_from_spec
-from .optics.zernike import modal_rms_rad
 
 __all__ = ["run_demo"]
 
 
-def run_demo(preset: str = "keck-nirc2-k", overrides: list[str] | None = None, rms_rad: float = 0.3, seed: int = 1,
-             out: str | Path = "lowfc-demo.png", console=None) -> dict:
-    import matplotlib
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm
+
+def run_demo(preset: str = "keck-nirc2-k", overrides: list[str] | None = None, rms_rad: float = 0.5,
+             seconds: float = 15.0, rate_hz: float = 20.0, seed: int = 1, api_port: int | None = None,
+             zenoh_port: int | None = None, console=None, stop: threading.Event | None = None) -> dict:
+    import httpx
+    import uvicorn
     from rich.console import Console
-    from rich.table import Table
+
+    from clients.simulator import Simulator
+
+    from .api import create_app
+    from .config import Settings
+    from .daemon.zenoh_config import make_config
+    from .files import instrument_from_spec
 
     console = console or Console()
-    inst = instrument_from_spec(preset, overrides, seed=seed)
-    cfg = inst.config
-    rng = np.random.default_rng(seed)
-    aberration = inst.random_aberration(rms_rad, rng)
-    inst.set_aberration(aberration)
-    inst.apply_dm(np.zeros(inst.num_modes))
-    frame = inst.frame()
-    figures = {
-        "injected_rms_rad": float(modal_rms_rad(aberration)),
-        "strehl_aberrated": inst.strehl(),
-        "raw_contrast_aberrated": inst.raw_contrast(),
-        "strehl_corrected": inst.strehl(-aberration),
-        "raw_contrast_corrected": inst.raw_contrast(-aberration),
-    }
-    corrected = inst.image(-aberration)
-    unocculted = inst.image(coronagraph=False)
+    stop = stop or threading.Event()
+    zport = zenoh_port or _free_port()
+    port = api_port or _free_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    settings = Settings(instrument="demo", preset=preset, overrides=list(overrides or []), zenoh_listen=[endpoint],
+                        api_port=port, state_file=f"/tmp/lowfc-demo-{port}.json")
+    sim_inst = instrument_from_spec(preset, overrides, seed=seed)
+    ab = sim_inst.random_aberration(rms_rad, np.random.default_rng(seed))
+    sim_inst.set_aberration(ab)
+    strehl0, contrast0 = sim_inst.strehl(), sim_inst.raw_contrast()
 
-    extent_lod = np.array([-1, 1, -1, 1]) * cfg.detector.num_px / (2 * cfg.px_per_lod)
-    fig, axes = plt.subplots(1, 3, figsize=(13.5, 4.4), constrained_layout=True)
-    floor = 1e-7
-    panels = [
-        (frame.astype(np.float64), f"camera frame ({cfg.detector.dtype}, ADU)\n{rms_rad:.2f} rad rms injected", None),
-        (np.maximum(corrected / inst.unocculted_peak, floor), "perfectly corrected\n(contrast to unocculted peak)", floor),
-        (np.maximum(unocculted / inst.unocculted_peak, floor), "unocculted PSF, aberrated\n(normalised peak)", floor),
-    ]
-    for ax, (img, title, vmin) in zip(axes, panels):
-        lo = vmin if vmin is not None else max(float(img[img > 0].min()) if np.any(img > 0) else 1.0, 1.0)
-        im = ax.imshow(np.maximum(img, lo), origin="lower", extent=extent_lod, norm=LogNorm(vmin=lo, vmax=img.max()),
-                       cmap="inferno")
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel(r"x ($\lambda_0/D$)")
-        ax.set_ylabel(r"y ($\lambda_0/D$)")
-        fig.colorbar(im, ax=ax, shrink=0.85)
-    fig.suptitle(f"lowfc demo: {cfg.name}, {cfg.coronagraph.kind} coronagraph, {cfg.band.name} "
-                 f"({cfg.wavelength_um:.3f} um), {inst.num_modes} Zernike modes", fontsize=11)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-
-    table = Table(title=f"{cfg.name}: {cfg.description}")
-    table.add_column("quantity")
-    table.add_column("aberrated", justify="right")
-    table.add_column("corrected", justify="right")
-    table.add_row("residual rms (rad)", f"{figures['injected_rms_rad']:.3f}", "0.000")
-    table.add_row("Strehl ratio (peak pixel)", f"{figures['strehl_aberrated']:.3f}", f"{figures['strehl_corrected']:.3f}")
-    table.add_row("raw contrast, 3-8 lambda/D", f"{figures['raw_contrast_aberrated']:.2e}",
-                  f"{figures['raw_contrast_corrected']:.2e}")
-    console.print(table)
-    console.print(f"lambda_0/D = {cfg.lod_mas:.1f} mas, {cfg.px_per_lod:.2f} px per lambda_0/D, "
-                  f"{cfg.detector.photons_per_frame:.1e} photons per frame")
-    console.print(f"wrote {out}")
-    return {"png": str(out), **figures}
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, name="lowfc-api", daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{port}"
+    history = []
+    try:
+        for _ in range(200):
+            if server.started:
+                break
+            time.sleep(0.05)
+        else:
+            raise RuntimeError("the control plane did not start")
+        console.print(f"[bold]lowfc demo[/]: {sim_inst.config.name}, {rms_rad:.2f} rad rms injected, "
+                      f"{rate_hz:g} frames/s")
+        console.print(f"  API docs   {base}/docs\n  status     {base}/status\n"
+                      f"  Zenoh      {endpoint} (keys lowfc/demo/...)")
+        with Simulator(sim_inst, "demo", make_config(listen=[], connect=[endpoint]), rate_hz, seed=seed) as sim, \
+                httpx.Client(base_url=base, timeout=5.0) as http:
+            time.sleep(0.5)
+            http.put("/loop", json={"state": "closed"}).raise_for_status()
+            console.print("  loop closed through PUT /loop; residual of the simulated instrument:")
+            t0, last = time.time(), -1
+            while time.time() - t0 < seconds and not stop.is_set():
+                if sim.frame_id != last:
+                    last = sim.frame_id
+                    r = sim.residual_rms_rad
+                    history.append((last, r))
+                    width = max(0, min(30, console.width - 62))
+                    bar = "#" * int(max(0, min(width, width / 4 * (np.log10(max(r, 1e-4)) + 4))))
+                    console.print(f"  frame {last:4d}  command {sim.command_id or 0:4d}  residual {r:8.4f} rad rms  {bar}")
+                time.sleep(0.5 / rate_hz)
+            status = http.get("/status").json()
+        sim_inst.apply_dm(sim_inst.dm_command_rad)
+        result = {"initial_rms_rad": float(np.linalg.norm(ab)), "final_rms_rad": sim_inst.residual_rms_rad,
+                  "strehl_initial": strehl0, "strehl_final": sim_inst.strehl(), "raw_contrast_initial": contrast0,
+                  "raw_contrast_final": sim_inst.raw_contrast(), "frames": len(history),
+                  "commands_out": status["commands_out"], "rejected": status["rejected"]}
+        console.print(f"  residual {result['initial_rms_rad']:.3f} -> {result['final_rms_rad']:.4f} rad rms, "
+                      f"Strehl {strehl0:.3f} -> {result['strehl_final']:.3f}, raw contrast (3-8 lambda/D) "
+                      f"{contrast0:.2e} -> {result['raw_contrast_final']:.2e}; {status['commands_out']} commands")
+        return result
+    finally:
+        server.should_exit = True
+        thread.join(timeout=5.0)

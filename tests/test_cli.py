@@ -18,18 +18,26 @@ def lowfc(*args, timeout=300):
                           env={**os.environ, "COLUMNS": "120"})
 
 
-def test_demo_writes_a_png_and_prints_strehl_and_contrast(tmp_path):
+def test_demo_closes_the_loop_and_prints_the_residual():
+    res = lowfc("demo", "--seconds", "5", "--rms", "0.4")
+    assert res.returncode == 0, res.stderr
+    assert "loop closed through PUT /loop" in res.stdout and "/docs" in res.stdout
+    final = res.stdout.split("residual 0.400 -> ")[1].split(" rad rms")[0]
+    assert float(final) < 0.1, res.stdout[-800:]
+
+
+def test_render_writes_a_png_and_prints_strehl_and_contrast(tmp_path):
     out = tmp_path / "demo.png"
-    res = lowfc("demo", "--out", str(out), "--rms", "0.5")
+    res = lowfc("render", "--out", str(out), "--rms", "0.5")
     assert res.returncode == 0, res.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "Strehl ratio" in res.stdout and "raw contrast" in res.stdout and str(out) in res.stdout
 
 
-def test_demo_refuses_bad_input_with_a_clear_message(tmp_path):
-    res = lowfc("demo", "--set", "coronagraph.fpm=corona7", "--out", str(tmp_path / "x.png"))
+def test_render_refuses_bad_input_with_a_clear_message(tmp_path):
+    res = lowfc("render", "--set", "coronagraph.fpm=corona7", "--out", str(tmp_path / "x.png"))
     assert res.returncode == 2 and "coronagraph.fpm 'corona7' is not in" in res.stderr
-    res = lowfc("demo", "--rms", "-1", "--out", str(tmp_path / "x.png"))
+    res = lowfc("render", "--rms", "-1", "--out", str(tmp_path / "x.png"))
     assert res.returncode == 2 and "--rms must be >= 0" in res.stderr
     assert not (tmp_path / "x.png").exists()
 

@@ -1,0 +1,75 @@
+"""`lowfc serve` and `lowfc sim` as separate processes, closing the loop over loopback."""
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def exe():
+    return shutil.which("lowfc") or str(Path(sys.executable).with_name("lowfc"))
+
+
+def test_serve_and_sim_close_the_loop_through_the_network(tmp_path):
+    zport, aport = free_port(), free_port()
+    env = {**os.environ, "LOWFC_INSTRUMENT": "proc", "LOWFC_ZENOH_LISTEN": f"tcp/127.0.0.1:{zport}",
+           "LOWFC_API_PORT": str(aport), "LOWFC_STATE_FILE": str(tmp_path / "state.json"),
+           "LOWFC_API_TOKEN": "tok", "LOWFC_OVERRIDES": "detector.photons_per_frame=1e8"}
+    serve = subprocess.Popen([exe(), "serve"], env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    sim = None
+    try:
+        base = f"http://127.0.0.1:{aport}"
+        for _ in range(300):
+            try:
+                if httpx.get(base + "/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        else:
+            raise AssertionError("lowfc serve did not come up: " + serve.stderr.read())
+        sim = subprocess.Popen([exe(), "sim", "--instrument", "proc", "--rate", "25", "--rms", "0.4",
+                                "--connect", f"tcp/127.0.0.1:{zport}", "--set", "detector.photons_per_frame=1e8"],
+                               env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 60
+        while time.time() < deadline and httpx.get(base + "/status").json()["frames_in"] < 5:
+            time.sleep(0.2)
+        r = httpx.put(base + "/loop", json={"state": "closed"}, headers={"Authorization": "Bearer tok"})
+        assert r.status_code == 200 and r.json()["state"] == "closed"
+        residual = None
+        while time.time() < deadline:
+            st = httpx.get(base + "/status").json()
+            residual = (st["last_estimate"] or {}).get("residual_rms_rad")
+            if st["commands_out"] > 20 and residual is not None and residual < 0.05:
+                break
+            time.sleep(0.3)
+        assert residual is not None and residual < 0.05, st
+        assert st["rejected"] == {} and st["latency"]["p50_ms"] > 0
+    finally:
+        for p in (sim, serve):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        t0 = time.time()
+        for p in (sim, serve):
+            if p is not None:
+                p.wait(timeout=15)
+        assert time.time() - t0 < 15
+    # uvicorn shuts down gracefully on SIGTERM (lifespan: daemon stopped, session closed),
+    # then re-raises the signal so that the exit status says why it stopped
+    assert serve.returncode in (0, -signal.SIGTERM) and sim.returncode == 0
+    err = serve.stderr.read() + sim.stderr.read()
+    assert "Traceback" not in err, err
