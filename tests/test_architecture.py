@@ -13,7 +13,7 @@ def test_import_contracts_hold():
     """optics imports no zenoh, fastapi, uvicorn, threading, sockets or file-format library."""
     exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    res = subprocess.run([exe, "--config", str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True, text=True,
+    res = subprocess.run([exe, str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True, text=True,
                          env=env)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "Contracts: 2 kept, 0 broken" in res.stdout
@@ -28,6 +28,6 @@ def test_the_contract_sees_external_imports_of_the_optics_layer(tmp_path):
         'source_modules = ["service.optics"]\nforbidden_modules = ["hcipy"]\n'
     )
     exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
-    res = subprocess.run([exe, "--config", str(cfg)], cwd=ROOT, capture_output=True, text=True,
+    res = subprocess.run([exe, str(cfg)], cwd=ROOT, capture_output=True, text=True,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert res.returncode != 0 and "BROKEN" in res.stdout

@@ -118,7 +118,8 @@ def test_the_closed_loop_converges_in_a_short_seeded_run(which, rms, request):
     rng = np.random.default_rng(7)
     initial = np.array([inst.random_aberration(rms, rng) for _ in range(4)])
     res = run_trials(inst, est, initial, LoopSettings(iterations=12))
-    assert np.all(res.final_rms_rad < 0.05), res.final_rms_rad
+    assert np.all(res.final_rms_rad < 0.1), res.final_rms_rad  # the campaigns' "converged"
+    assert np.median(res.final_rms_rad) < 0.03
     assert res.history_rms_rad.shape == (4, 13)
 
 
