@@ -52,8 +52,9 @@ def test_the_loop_closes_over_zenoh(setup):
         with daemon.lock:
             daemon.pipeline.set_state(LoopState.CLOSED)
         assert wait_for(lambda: sim.residual_rms_rad < 0.05, timeout=40), sim.residual_rms_rad
+        assert wait_for(lambda: sim.commands_received >= 5)  # the last command may still be in flight
         st = daemon.status()
-        assert st["commands_out"] > 5 and st["state"] == "closed" and sim.commands_received > 5
+        assert st["commands_out"] >= 5 and st["state"] == "closed" and st["rejected"] == {}
         assert st["frame_shape"] == [64, 64] and st["modes"]["count"] == 20
 
 
