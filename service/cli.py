@@ -12,6 +12,10 @@ app = typer.Typer(help="lowfc: coronagraphic low-order wavefront control from th
                   no_args_is_help=True, add_completion=False)
 bench_app = typer.Typer(help="Benchmarks: print a table, optionally write JSON.", no_args_is_help=True)
 presets_app = typer.Typer(help="Instrument presets.", no_args_is_help=True)
+ctl_app = typer.Typer(help="Steer a running service through its REST control plane.", no_args_is_help=True)
+app.add_typer(ctl_app, name="ctl")
+UrlOpt = Annotated[str, typer.Option(envvar="LOWFC_URL", help="control plane URL")]
+TokenOpt = Annotated[Optional[str], typer.Option(envvar="LOWFC_API_TOKEN", help="bearer token")]
 app.add_typer(bench_app, name="bench")
 app.add_typer(presets_app, name="presets")
 
@@ -237,6 +241,51 @@ def presets_show(name: Annotated[str, typer.Argument(help="preset name or instru
         sys.stdout.write(yaml.safe_dump(data, sort_keys=False))
     else:
         _fail(f"--format must be yaml or json, got {fmt!r}")
+
+
+def _ctl(url: str, token: str | None, call):
+    from clients.control import ControlClient, ControlError
+
+    try:
+        with ControlClient(url, token) as c:
+            typer.echo(json.dumps(call(c), indent=2))
+    except ControlError as e:
+        _fail(str(e))
+
+
+@ctl_app.command("status")
+def ctl_status(url: UrlOpt = "http://127.0.0.1:8000", token: TokenOpt = None):
+    """Print the service status."""
+    _ctl(url, token, lambda c: c.status())
+
+
+@ctl_app.command("loop")
+def ctl_loop(state: Annotated[str, typer.Argument(help="closed, open, paused or reset")],
+             url: UrlOpt = "http://127.0.0.1:8000", token: TokenOpt = None):
+    """Close, open or pause the loop, or reset the offset."""
+    _ctl(url, token, lambda c: c.reset() if state == "reset" else c.set_loop(state))
+
+
+@ctl_app.command("estimator")
+def ctl_estimator(algorithm: Annotated[str, typer.Argument(help="ff, 2f2f or td")],
+                  model: Annotated[Optional[str], typer.Option(help="model name for td")] = None,
+                  url: UrlOpt = "http://127.0.0.1:8000", token: TokenOpt = None):
+    """Switch the algorithm (from the next frame)."""
+    _ctl(url, token, lambda c: c.set_estimator(algorithm, model))
+
+
+@ctl_app.command("gains")
+def ctl_gains(gain: Annotated[float, typer.Argument()], leak: Annotated[float, typer.Option()] = 1.0,
+              url: UrlOpt = "http://127.0.0.1:8000", token: TokenOpt = None):
+    """Set the integrator gain and leak."""
+    _ctl(url, token, lambda c: c.set_gains(gain, leak))
+
+
+@ctl_app.command("models")
+def ctl_models(load: Annotated[Optional[str], typer.Option(help="load this model")] = None,
+               url: UrlOpt = "http://127.0.0.1:8000", token: TokenOpt = None):
+    """List the trained models, or load one."""
+    _ctl(url, token, lambda c: c.load_model(load) if load else c.models())
 
 
 def main() -> None:  # pragma: no cover - console entry point

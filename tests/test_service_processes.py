@@ -1,5 +1,6 @@
 """`lowfc serve` and `lowfc sim` as separate processes, closing the loop over loopback."""
 
+import json
 import os
 import shutil
 import signal
@@ -48,8 +49,15 @@ def test_serve_and_sim_close_the_loop_through_the_network(tmp_path):
         deadline = time.time() + 60
         while time.time() < deadline and httpx.get(base + "/status").json()["frames_in"] < 5:
             time.sleep(0.2)
-        r = httpx.put(base + "/loop", json={"state": "closed"}, headers={"Authorization": "Bearer tok"})
-        assert r.status_code == 200 and r.json()["state"] == "closed"
+        ctl = subprocess.run([exe(), "ctl", "loop", "closed", "--url", base], env={**env, "LOWFC_API_TOKEN": "nope"},
+                             capture_output=True, text=True, timeout=60)
+        assert ctl.returncode == 2 and "403" in ctl.stderr  # a wrong token is refused, and says so
+        ctl = subprocess.run([exe(), "ctl", "loop", "closed", "--url", base], env=env, capture_output=True, text=True,
+                             timeout=60)
+        assert ctl.returncode == 0 and json.loads(ctl.stdout)["state"] == "closed", ctl.stderr
+        bad = subprocess.run([exe(), "ctl", "gains", "1.5", "--url", base], env=env, capture_output=True, text=True,
+                             timeout=60)
+        assert bad.returncode == 2 and "422" in bad.stderr and "gain" in bad.stderr
         residual = None
         while time.time() < deadline:
             st = httpx.get(base + "/status").json()

@@ -104,6 +104,7 @@ class Pipeline:
         self._next_command_id = 1
         self._last_command_id: int | None = None
         self._last_frame_id: int | None = None
+        self._last_t_acq_ns: int | None = None
         self._previous: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # power, command, mask
 
     # -- configuration -------------------------------------------------------------------
@@ -161,16 +162,29 @@ class Pipeline:
             return np.zeros(self.num_modes)  # nothing published yet: the DM is at its zero offset
         return self._commands.get(dm_command_id)
 
-    def step(self, image: np.ndarray, frame_id: int, dm_command_id: int | None = None) -> StepResult:
-        """Process one decoded frame (camera ADU, its dtype) and say what to publish."""
+    def step(self, image: np.ndarray, frame_id: int, dm_command_id: int | None = None,
+             t_acq_ns: int | None = None) -> StepResult:
+        """Process one decoded frame (camera ADU, its dtype) and say what to publish.
+
+        A frame_id that does not increase is a duplicate or out of order, and rejected, unless
+        its acquisition time is later than the last frame's: then the camera restarted and
+        counts again from the start; the frame is taken and the pairing history forgotten.
+        """
         self.frames_in += 1
         a = np.asarray(image)
         if a.dtype.name not in self.accepted_dtypes:
             return self._reject(frame_id, "dtype", f"frame dtype {a.dtype.name} is not accepted "
                                                    f"({', '.join(self.accepted_dtypes)})")
+        restart = ()
         if self._last_frame_id is not None and frame_id <= self._last_frame_id:
-            reason = "duplicate" if frame_id == self._last_frame_id else "out-of-order"
-            return self._reject(frame_id, reason, f"frame_id {frame_id} after {self._last_frame_id}: {reason}")
+            if t_acq_ns is not None and self._last_t_acq_ns is not None and t_acq_ns > self._last_t_acq_ns:
+                self._previous = None
+                restart = (PipelineEvent("camera-restart", f"frame_id went back from {self._last_frame_id} to "
+                                                           f"{frame_id} with a later acquisition time: camera "
+                                                           "restarted, pairing history forgotten"),)
+            else:
+                reason = "duplicate" if frame_id == self._last_frame_id else "out-of-order"
+                return self._reject(frame_id, reason, f"frame_id {frame_id} after {self._last_frame_id}: {reason}")
         try:
             validate_frame(a, self.frame_shape, f"frame {frame_id}")
         except FrameError as e:
@@ -181,10 +195,11 @@ class Pipeline:
                                                        f"saturated (limit {self.max_saturated_fraction:.0%})")
         in_effect = self._command_in_effect(dm_command_id)
         self._last_frame_id = frame_id
+        self._last_t_acq_ns = t_acq_ns
         power = self.calibration.to_power(a)
         mask = saturated if saturated.any() else None
         if self.state is LoopState.PAUSED:
-            return StepResult(frame_id, True)
+            return StepResult(frame_id, True, events=restart)
         if in_effect is None:  # a command we no longer (or never) knew: no pairing for this frame
             prev = None
             in_effect = self.controller.command_rad.copy()
@@ -206,7 +221,7 @@ class Pipeline:
         self._previous = (power, in_effect, mask)
         self.last_estimate = est
         if self.state is not LoopState.CLOSED:
-            return StepResult(frame_id, True, estimate=est)
+            return StepResult(frame_id, True, estimate=est, events=restart)
         held = self.controller.command_rad.copy()
         step = self.controller.update(est)
         if step.diverging:
@@ -217,7 +232,8 @@ class Pipeline:
                                     {"residual_rms_rad": est.residual_rms_rad}))
             return StepResult(frame_id, True, estimate=est, events=events)
         cid = self._register(step.command_rad)
-        return StepResult(frame_id, True, estimate=est, command_id=cid, command_rad=step.command_rad.copy())
+        return StepResult(frame_id, True, estimate=est, command_id=cid, command_rad=step.command_rad.copy(),
+                          events=restart)
 
     def status(self) -> dict:
         return {"state": self.state.value, "algorithm": self._algorithm, "gain": self.controller.gain,

@@ -200,7 +200,7 @@ class Daemon:
             self.emit(PipelineEvent("reject", str(e), {"reason": e.reason}))
             return
         with self.lock:
-            result = self.pipeline.step(msg.image, msg.frame_id, msg.dm_command_id)
+            result = self.pipeline.step(msg.image, msg.frame_id, msg.dm_command_id, msg.t_acq_ns)
         if result.command_id is not None:
             self.publish_command(result)
         latency_ms = (time.perf_counter_ns() - t_in_ns) / 1e6

@@ -76,9 +76,18 @@ def test_bad_frames_are_rejected_and_lose_nothing(pipeline, instrument, make_bad
 
 def test_out_of_order_and_duplicate_frames_are_rejected(pipeline, instrument):
     f = instrument.frame()
-    assert pipeline.step(f, 5).accepted
-    assert pipeline.step(f, 5).reject_reason == "duplicate"
-    assert pipeline.step(f, 4).reject_reason == "out-of-order"
+    assert pipeline.step(f, 5, t_acq_ns=500).accepted
+    assert pipeline.step(f, 5, t_acq_ns=500).reject_reason == "duplicate"
+    assert pipeline.step(f, 4, t_acq_ns=400).reject_reason == "out-of-order"
+    assert pipeline.step(f, 4).reject_reason == "out-of-order"  # no time: cannot be a restart
+
+
+def test_a_camera_restart_is_followed(pipeline, instrument):
+    f = instrument.frame()
+    assert pipeline.step(f, 900, t_acq_ns=1_000).accepted
+    res = pipeline.step(f, 1, t_acq_ns=2_000)  # counts from 1 again, later in time
+    assert res.accepted and [e.kind for e in res.events] == ["camera-restart"]
+    assert pipeline.step(f, 2, t_acq_ns=3_000).accepted
 
 
 def test_a_frame_is_paired_with_the_command_in_effect_during_it(pipeline, instrument):

@@ -1,0 +1,135 @@
+"""What an observatory RTC embeds: publish camera frames, receive DM commands.
+
+    from clients.rtc import RtcClient
+
+    with RtcClient("nirc2", connect=["tcp/rtc-host:7447"]) as rtc:
+        rtc.on_command(lambda cmd: dm.set_low_order(cmd.coefficients_rad))   # or: for cmd in rtc.commands(): ...
+        while True:
+            rtc.publish_frame(camera.read())    # frame_id and the command in effect are filled in
+
+The client speaks the wire format of the README (``service.daemon.codec``): frames as raw
+little-endian bytes with a JSON attachment, commands as float64 coefficients (absolute
+offsets: applying the latest one is always right, a lost one heals itself).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import zenoh
+
+from service.daemon.codec import CommandMessage, WireError, decode_command, encode_frame
+from service.daemon.zenoh_config import DEFAULT_ENDPOINT, key, make_config
+
+__all__ = ["RtcClient"]
+
+
+class RtcClient:
+    """A Zenoh client of the correction daemon for an RTC.
+
+    Parameters
+    ----------
+    instrument : str
+        ``<inst>`` of the key expressions.
+    connect : list of str
+        Zenoh endpoints of the daemon (or of a router).
+    config_file : str, optional
+        A json5 Zenoh configuration instead of the defaults.
+    """
+
+    def __init__(self, instrument: str = "sim", connect: list[str] | None = None, config_file: str | None = None):
+        self.instrument = instrument
+        self._config = make_config(listen=[], connect=connect or [DEFAULT_ENDPOINT], config_file=config_file)
+        self._session = None
+        self._callbacks: list[Callable[[CommandMessage], None]] = []
+        self._queue: queue.Queue = queue.Queue(maxsize=1024)
+        self._lock = threading.Lock()
+        self.latest_command: CommandMessage | None = None
+        self.bad_commands = 0
+        self._next_frame_id = 1
+
+    def open(self) -> "RtcClient":
+        s = zenoh.open(self._config)
+        self._session = s
+        self._pub = s.declare_publisher(key(self.instrument, "camera/frame"))
+        self._sub = s.declare_subscriber(key(self.instrument, "dm/command"), self._on_command)
+        return self
+
+    def close(self) -> None:
+        if self._session is not None:
+            for ent in (self._sub, self._pub):
+                try:
+                    ent.undeclare()
+                except Exception:
+                    pass
+            self._session.close()
+            self._session = None
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- commands ------------------------------------------------------------------------
+    def _on_command(self, sample) -> None:
+        att = sample.attachment
+        try:
+            msg = decode_command(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+        except WireError:
+            self.bad_commands += 1
+            return
+        with self._lock:
+            if self.latest_command is None or msg.command_id > self.latest_command.command_id:
+                self.latest_command = msg
+        if self._queue.full():
+            self._queue.get_nowait()
+        self._queue.put_nowait(msg)
+        for cb in list(self._callbacks):
+            cb(msg)
+
+    def on_command(self, callback: Callable[[CommandMessage], None]) -> None:
+        """Call ``callback(CommandMessage)`` for every command (on Zenoh's thread: keep it short)."""
+        self._callbacks.append(callback)
+
+    def commands(self, timeout: float | None = None) -> Iterator[CommandMessage]:
+        """Commands as they arrive; stops after ``timeout`` s without one (None: never)."""
+        while True:
+            try:
+                yield self._queue.get(timeout=timeout)
+            except queue.Empty:
+                return
+
+    # -- frames --------------------------------------------------------------------------
+    def publish_frame(self, image: np.ndarray, frame_id: int | None = None, exposure_s: float = 0.0,
+                      dm_command_id: int | None = None, t_acq_ns: int | None = None,
+                      camera: str | None = None) -> int:
+        """Publish one frame; returns its frame_id.
+
+        ``dm_command_id`` defaults to the latest command received, which the RTC is assumed to
+        have applied before this exposure; pass the right one when it knows better.
+        """
+        if frame_id is None:
+            frame_id = self._next_frame_id
+        self._next_frame_id = frame_id + 1
+        if dm_command_id is None and self.latest_command is not None:
+            dm_command_id = self.latest_command.command_id
+        payload, att = encode_frame(image, frame_id, t_acq_ns or time.time_ns(), exposure_s, dm_command_id, camera)
+        self._pub.put(payload, attachment=att)
+        return frame_id
+
+    # -- daemon --------------------------------------------------------------------------
+    def daemon_alive(self, timeout: float = 2.0) -> bool:
+        replies = self._session.liveliness().get(key(self.instrument, "alive/daemon"), timeout=timeout)
+        return any(r.ok is not None for r in replies)
+
+    def status(self, timeout: float = 2.0) -> dict | None:
+        for r in self._session.get(key(self.instrument, "status"), timeout=timeout):
+            if r.ok is not None:
+                return json.loads(r.ok.payload.to_bytes())
+        return None
