@@ -213,6 +213,24 @@ def bench_estimators(
         _fail(str(e))
 
 
+@bench_app.command("loop")
+def bench_loop(
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
+    frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64,128",
+    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f")] = "ff,2f2f",
+    seconds: Annotated[float, typer.Option(help="throughput run per case (s)")] = 60.0,
+    latency_frames: Annotated[int, typer.Option(help="frames timed one at a time per case")] = 300,
+):
+    """End-to-end frame -> command latency and throughput through real Zenoh, with the echo floor."""
+    from .bench import loop
+
+    algs = tuple(a.strip() for a in algorithms.split(","))
+    if any(a not in loop.ALGORITHMS for a in algs) or seconds <= 0 or latency_frames < 10:
+        _fail(f"choose algorithms from {', '.join(loop.ALGORITHMS)}, --seconds > 0, --latency-frames >= 10")
+    loop.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), seconds=seconds,
+             latency_frames=latency_frames)
+
+
 @presets_app.command("list")
 def presets_list():
     """List the instrument presets."""

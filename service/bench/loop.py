@@ -1,0 +1,208 @@
+"""``lowfc bench loop``: the daemon's end-to-end latency and throughput through real Zenoh.
+
+The daemon runs in this process with the loop closed; a second process plays the camera:
+it renders frames of its own Instrument (applying every command it receives, so the loop is
+physically closed), publishes them, and times the command that answers each frame. In the
+same run, on the same two processes, it times the raw Zenoh echo of the same payload (this
+process republishes it): that round trip is the floor.
+
+* latency: one frame at a time, waiting for its command: p50 and p99 of frame -> command;
+* throughput: frames offered as fast as the camera process renders them for ``seconds``;
+  ``frames_per_s`` is commands out per second, ``dropped`` the frames the latest-wins mailbox
+  replaced, and the daemon's resident memory before and after says whether it stayed flat.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import resource
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import machine_info
+
+__all__ = ["run"]
+
+ALGORITHMS = ("ff", "2f2f")
+
+
+def _config(algorithm: str, frame_px: int):
+    from ..evaluation.campaigns import ff_config
+    from ..files import apply_overrides
+    from ..optics.presets import get_preset
+
+    base = ff_config() if algorithm == "ff" else get_preset("keck-nirc2-k")
+    return apply_overrides(base, [f"detector.num_px={frame_px}", "detector.photons_per_frame=1e8"])
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def _camera(endpoint: str, config_json: str, latency_frames: int, seconds: float, echo_n: int, conn) -> None:
+    """The camera process: echo floor, latency, then throughput; results through ``conn``."""
+    import threading
+
+    import zenoh
+
+    from ..daemon.codec import decode_command, encode_frame
+    from ..daemon.zenoh_config import make_config
+    from ..optics.instrument import Instrument
+    from ..optics.presets import InstrumentConfig
+
+    inst = Instrument(InstrumentConfig.model_validate_json(config_json), seed=0)
+    inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(0)))
+    s = zenoh.open(make_config(listen=[], connect=[endpoint]))
+    got = {}
+    cv = threading.Condition()
+    latest = {"cmd": None, "id": None, "n": 0}
+
+    def on_cmd(sample):
+        msg = decode_command(sample.payload.to_bytes(), sample.attachment.to_bytes())
+        with cv:
+            latest.update(cmd=msg.coefficients_rad, id=msg.command_id, n=latest["n"] + 1)
+            got[msg.frame_id] = time.perf_counter()
+            cv.notify_all()
+
+    pongs = {}
+
+    def on_pong(sample):
+        with cv:
+            pongs[int(json.loads(sample.attachment.to_bytes())["frame_id"])] = time.perf_counter()
+            cv.notify_all()
+
+    s.declare_subscriber("lowfc/bench/dm/command", on_cmd)
+    s.declare_subscriber("lowfc/bench/echo/pong", on_pong)
+    frames = s.declare_publisher("lowfc/bench/camera/frame", congestion_control=zenoh.CongestionControl.BLOCK)
+    ping = s.declare_publisher("lowfc/bench/echo/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(1.0)
+
+    def frame_bytes(fid):
+        with cv:
+            cmd, cid = latest["cmd"], latest["id"]
+        if cmd is not None:
+            inst.apply_dm(cmd)
+        return encode_frame(inst.frame(), fid, time.time_ns(), 0.001, cid)
+
+    def timed(pub, store, fid, payload, att, timeout=2.0):
+        t0 = time.perf_counter()
+        pub.put(payload, attachment=att)
+        with cv:
+            cv.wait_for(lambda: fid in store, timeout)
+        return (store[fid] - t0) * 1e3 if fid in store else None
+
+    payload, att = frame_bytes(0)
+    echo = [timed(ping, pongs, k, payload, encode_frame(inst.frame(), k, 0, 0.0)[1]) for k in range(1, echo_n + 1)]
+    fid = 1
+    lat = []
+    for _ in range(latency_frames):
+        p, a = frame_bytes(fid)
+        lat.append(timed(frames, got, fid, p, a))
+        fid += 1
+    with cv:
+        n0 = latest["n"]
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        p, a = frame_bytes(fid)
+        frames.put(p, attachment=a)
+        fid += 1
+    elapsed = time.perf_counter() - t0
+    time.sleep(0.5)
+    with cv:
+        n1 = latest["n"]
+    s.close()
+    conn.send({"echo_ms": [e for e in echo if e is not None], "latency_ms": [x for x in lat if x is not None],
+               "latency_lost": sum(x is None for x in lat), "commands": n1 - n0, "offered": fid - 1 - latency_frames,
+               "seconds": elapsed})
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        return float("nan")
+
+
+def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frames: int = 300, echo_n: int = 300) -> dict:
+    import zenoh
+
+    from ..control.pipeline import LoopState
+    from ..daemon.build import build_daemon
+    from ..daemon.zenoh_config import make_config
+    from ..optics.instrument import Instrument
+    from .estimators import time_algorithm
+
+    config = _config(algorithm, frame_px)
+    endpoint = _free_endpoint()
+    daemon = build_daemon("bench", Instrument(config), make_config(listen=[endpoint], connect=[]),
+                          algorithm=algorithm)
+    daemon.pipeline.controller.monitor.frames = 10**9  # a benchmark measures; it never trips the interlock
+    daemon.start()
+    echo_pub = daemon._session.declare_publisher("lowfc/bench/echo/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+    echo_sub = daemon._session.declare_subscriber(
+        "lowfc/bench/echo/ping", lambda smp: echo_pub.put(smp.payload.to_bytes(), attachment=smp.attachment.to_bytes()))
+    with daemon.lock:
+        daemon.pipeline.set_state(LoopState.CLOSED)
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_camera, args=(endpoint, config.model_dump_json(), latency_frames, seconds, echo_n, child))
+    try:
+        rss0 = _rss_mb()
+        dropped0 = daemon._slot.dropped
+        proc.start()
+        res = parent.recv()
+        proc.join(timeout=30)
+        rss1 = _rss_mb()
+        dropped = daemon._slot.dropped - dropped0
+    finally:
+        echo_sub.undeclare()
+        echo_pub.undeclare()
+        daemon.stop()
+        if proc.is_alive():
+            proc.kill()
+    est_ms = time_algorithm(algorithm, frame_px, repeats=100)["median_ms"]
+    lat = np.asarray(res["latency_ms"])
+    return {"algorithm": algorithm, "frame_px": frame_px, "p50_ms": float(np.percentile(lat, 50)),
+            "p99_ms": float(np.percentile(lat, 99)), "frames_per_s": res["commands"] / res["seconds"],
+            "offered_per_s": res["offered"] / res["seconds"], "dropped": int(dropped),
+            "estimator_median_ms": est_ms, "echo_p50_ms": float(np.median(res["echo_ms"])),
+            "latency_lost": res["latency_lost"], "rss_mb_before": rss0, "rss_mb_after": rss1,
+            "throughput_seconds": res["seconds"]}
+
+
+def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128), seconds: float = 60.0,
+        latency_frames: int = 300, console=None) -> dict:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    rows = []
+    for alg in algorithms:
+        for n in frames:
+            with console.status(f"loop: {alg}, {n}x{n}, {seconds:g} s of throughput"):
+                rows.append(run_case(alg, n, seconds, latency_frames))
+    floor = float(np.median([r["echo_p50_ms"] for r in rows]))
+    result = {"benchmark": "loop", "zenoh_echo_p50_ms": floor, "machine": machine_info(),
+              "settings": {"throughput_seconds": seconds, "latency_frames": latency_frames, "blas_threads_loop": 1},
+              "rows": rows}
+    table = Table(title=f"lowfc bench loop (Zenoh echo floor p50 {floor:.3f} ms)")
+    for col in ("algorithm", "frame px", "p50 ms", "p99 ms", "frames/s", "offered/s", "dropped", "estimator ms",
+                "RSS MB before/after"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(r["algorithm"], str(r["frame_px"]), f"{r['p50_ms']:.2f}", f"{r['p99_ms']:.2f}",
+                      f"{r['frames_per_s']:.0f}", f"{r['offered_per_s']:.0f}", str(r["dropped"]),
+                      f"{r['estimator_median_ms']:.2f}", f"{r['rss_mb_before']:.0f}/{r['rss_mb_after']:.0f}")
+    console.print(table)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(result, indent=2))
+        console.print(f"wrote {json_path}")
+    return result
