@@ -86,3 +86,15 @@ def test_evaluate_runs_a_reduced_campaign_and_refuses_bad_options(tmp_path):
     assert res.returncode == 2 and "unknown campaign" in res.stderr
     res = lowfc("evaluate", "2f2f-vs-rms", "--photons", "-5", "--out", str(tmp_path))
     assert res.returncode == 2 and "--photons must be positive" in res.stderr
+
+
+def test_bench_loop_writes_the_documented_json(tmp_path):
+    out = tmp_path / "loop.json"
+    res = lowfc("bench", "loop", "--frames", "64", "--algorithms", "ff", "--seconds", "1", "--latency-frames", "20",
+                "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert doc["zenoh_echo_p50_ms"] > 0
+    (row,) = doc["rows"]
+    assert {"algorithm", "frame_px", "p50_ms", "p99_ms", "frames_per_s", "dropped", "estimator_median_ms"} <= set(row)
+    assert row["frames_per_s"] > 0 and row["p50_ms"] >= doc["zenoh_echo_p50_ms"] * 0.5 and row["latency_lost"] == 0
