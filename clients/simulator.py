@@ -34,13 +34,22 @@ class Simulator:
         Frames per second.
     drift_rad_per_sqrt_s : float
         Random-walk rate of the aberration over the corrected modes.
+    burst_rate_hz, burst_rms_rad : float
+        Sudden aberration jumps (wind shake, a telescope bump): on average ``burst_rate_hz`` a
+        second, each adding ``burst_rms_rad`` rms spread randomly over the corrected modes.
     seed : int
     """
 
     def __init__(self, instrument: Instrument, instrument_name: str, zenoh_config, rate_hz: float = 20.0,
-                 drift_rad_per_sqrt_s: float = 0.0, seed: int = 0):
+                 drift_rad_per_sqrt_s: float = 0.0, seed: int = 0, burst_rate_hz: float = 0.0,
+                 burst_rms_rad: float = 0.0):
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        if burst_rate_hz < 0 or burst_rms_rad < 0 or drift_rad_per_sqrt_s < 0:
+            raise ValueError("drift, burst rate and burst rms must be >= 0")
+        self.burst_rate_hz = float(burst_rate_hz)
+        self.burst_rms_rad = float(burst_rms_rad)
+        self.bursts = 0
         self.instrument = instrument
         self.name = instrument_name
         self.rate_hz = float(rate_hz)
@@ -110,9 +119,13 @@ class Simulator:
             if pending is not None:  # the DM moves between exposures
                 self.command_id = pending[0]
                 self.instrument.apply_dm(pending[1])
+            ab = self.instrument.aberration_rad
             if self.drift:
-                ab = self.instrument.aberration_rad + self._rng.normal(0, self.drift * np.sqrt(period),
-                                                                       self.instrument.num_modes)
+                ab = ab + self._rng.normal(0, self.drift * np.sqrt(period), self.instrument.num_modes)
+            if self.burst_rate_hz and self._rng.random() < self.burst_rate_hz * period:
+                ab = ab + self.instrument.random_aberration(self.burst_rms_rad, self._rng)
+                self.bursts += 1
+            if self.drift or self.burst_rate_hz:
                 self.instrument.set_aberration(ab, self.instrument.extra_phase_rad)
             frame = self.instrument.frame()
             self.frame_id += 1

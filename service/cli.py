@@ -125,6 +125,8 @@ def sim(
     rate: Annotated[float, typer.Option(help="frames per second")] = 20.0,
     rms: Annotated[float, typer.Option(help="initial aberration, rad rms")] = 0.5,
     drift: Annotated[float, typer.Option(help="aberration random walk, rad rms per sqrt(s)")] = 0.0,
+    burst_rate: Annotated[float, typer.Option(help="aberration bursts per second (average)")] = 0.0,
+    burst_rms: Annotated[float, typer.Option(help="rms of each burst, rad")] = 0.3,
     seed: Annotated[int, typer.Option()] = 0,
     connect: Annotated[str, typer.Option(help="Zenoh endpoint(s) of the daemon, comma-separated")] = "tcp/127.0.0.1:7447",
 ):
@@ -149,7 +151,12 @@ def sim(
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
-    with Simulator(inst, instrument, make_config(listen=[], connect=connect.split(",")), rate, drift, seed) as s:
+    try:
+        simulator = Simulator(inst, instrument, make_config(listen=[], connect=connect.split(",")), rate, drift, seed,
+                              burst_rate_hz=burst_rate, burst_rms_rad=burst_rms)
+    except ValueError as e:
+        _fail(str(e))
+    with simulator as s:
         typer.echo(f"lowfc sim: {inst.config.name} at {rate} Hz on lowfc/{instrument}/camera/frame")
         while not done.wait(1.0):
             typer.echo(f"frame {s.frame_id}  command {s.command_id}  residual {s.residual_rms_rad:.4f} rad rms")

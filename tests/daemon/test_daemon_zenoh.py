@@ -130,3 +130,69 @@ def test_commands_on_the_wire_follow_the_contract(setup):
             assert ids == sorted(ids)
         finally:
             s.close()
+
+
+def test_frames_stop_the_daemon_waits_and_commands_nothing(setup):
+    daemon, sim, _ = setup
+    with daemon:
+        with sim:
+            with daemon.lock:
+                daemon.pipeline.set_state(LoopState.CLOSED)
+            assert wait_for(lambda: daemon.pipeline.commands_out >= 3)
+        time.sleep(0.5)  # the simulator is gone: no frames
+        before = daemon.pipeline.commands_out
+        time.sleep(1.5)
+        assert daemon.pipeline.commands_out == before and daemon.pipeline.state is LoopState.CLOSED
+        assert daemon._thread.is_alive()
+
+
+def test_a_restarted_simulator_is_followed(setup):
+    daemon, sim, ep = setup
+    with daemon:
+        with daemon.lock:
+            daemon.pipeline.set_state(LoopState.CLOSED)
+        with sim:
+            assert wait_for(lambda: daemon.pipeline.commands_out >= 5)
+        cfg = sim.instrument.config
+        inst2 = Instrument(cfg, seed=9)
+        inst2.set_aberration(inst2.random_aberration(0.3, np.random.default_rng(9)))
+        sim2 = Simulator(inst2, "t", make_config(listen=[], connect=[ep]), rate_hz=40)  # counts frames from 1 again
+        events = []
+        daemon.add_listener(lambda kind, doc: events.append(doc) if kind == "event" else None)
+        with sim2:
+            assert wait_for(lambda: sim2.residual_rms_rad < 0.05, timeout=40), sim2.residual_rms_rad
+        assert any(e["kind"] == "camera-restart" for e in events)
+        assert daemon.status()["rejected"].get("out-of-order", 0) == 0
+
+
+def test_an_estimator_crash_opens_the_loop_and_the_daemon_goes_on(setup):
+    daemon, sim, _ = setup
+
+    class Broken:
+        frame_shape, num_modes = (64, 64), 20
+
+        def estimate(self, *a, **k):
+            raise RuntimeError("estimator bug")
+
+    events = []
+    daemon.add_listener(lambda kind, doc: events.append(doc) if kind == "event" else None)
+    with daemon, sim:
+        with daemon.lock:
+            daemon.pipeline.estimators["broken"] = Broken()
+            daemon.pipeline.set_algorithm("broken")
+            daemon.pipeline.set_state(LoopState.CLOSED)
+        assert wait_for(lambda: any(e["kind"] == "estimator-error" for e in events))
+        assert daemon.pipeline.state is LoopState.OPEN and daemon.pipeline.commands_out == 0
+        n = daemon.pipeline.frames_in
+        assert wait_for(lambda: daemon.pipeline.frames_in > n + 3)  # still taking frames
+
+
+def test_simulator_bursts_move_the_aberration():
+    inst = Instrument(get_preset("keck-nirc2-k"))
+    with pytest.raises(ValueError, match=">= 0"):
+        Simulator(inst, "t", make_config(listen=[], connect=[]), burst_rate_hz=-1)
+    before = inst.aberration_rad.copy()
+    with Simulator(inst, "t", make_config(listen=[], connect=[]), rate_hz=50, burst_rate_hz=20, burst_rms_rad=0.2,
+                   seed=1) as sim:
+        assert wait_for(lambda: sim.bursts >= 2, timeout=10)
+    assert np.linalg.norm(inst.aberration_rad - before) > 0.1
