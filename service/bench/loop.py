@@ -9,7 +9,8 @@ process republishes it): that round trip is the floor.
 * latency: one frame at a time, waiting for its command: p50 and p99 of frame -> command;
 * throughput: frames offered as fast as the camera process renders them for ``seconds``;
   ``frames_per_s`` is commands out per second, ``dropped`` the frames the latest-wins mailbox
-  replaced, and the daemon's resident memory before and after says whether it stayed flat.
+  replaced, and the daemon process's resident memory at the start and the end of this phase
+  (after the warm-up of the latency phase) says whether it stayed flat.
 """
 
 from __future__ import annotations
@@ -107,6 +108,7 @@ def _camera(endpoint: str, config_json: str, latency_frames: int, seconds: float
         fid += 1
     with cv:
         n0 = latest["n"]
+    conn.send({"phase": "throughput"})
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         p, a = frame_bytes(fid)
@@ -154,13 +156,14 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
     parent, child = ctx.Pipe()
     proc = ctx.Process(target=_camera, args=(endpoint, config.model_dump_json(), latency_frames, seconds, echo_n, child))
     try:
+        proc.start()
+        parent.recv()  # the throughput phase starts: the daemon is warm
         rss0 = _rss_mb()
         dropped0 = daemon._slot.dropped
-        proc.start()
         res = parent.recv()
-        proc.join(timeout=30)
         rss1 = _rss_mb()
         dropped = daemon._slot.dropped - dropped0
+        proc.join(timeout=30)
     finally:
         echo_sub.undeclare()
         echo_pub.undeclare()

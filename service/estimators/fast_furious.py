@@ -66,7 +66,7 @@ class FastAndFurious(Estimator):
                 usable = np.abs(v_d) > core.sign_threshold * np.abs(v_d).max()
                 keep_even = usable if keep is None else usable & keep
                 v = np.sign(num * v_d) * v_abs  # sign(num / (2 v_d))
-                c_even = core.lstsq(core.V_modes, v, keep_even)
+                c_even = core.lstsq(core.V_modes, v, keep_even, core.pinv_V)
                 resolved = True
         if not resolved:
             if self.first_step == "fit":

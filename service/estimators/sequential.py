@@ -44,6 +44,7 @@ class SequentialCore:
         self.Rr = np.ascontiguousarray(model.R.real)
         self.Ri = np.ascontiguousarray(model.R.imag)
         self.Rr32, self.Ri32 = self.Rr.astype(np.float32), self.Ri.astype(np.float32)
+        self._gram_cache = {id(d): (d, d.T @ d) for d in (self.Y_modes, self.V_modes, self.odd_design)}
 
     # -- pieces ------------------------------------------------------------------------
     def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,20 +59,30 @@ class SequentialCore:
     def has_even_diversity(self, V_d: np.ndarray) -> bool:
         return float(np.max(np.abs(V_d))) > 1e-6 * max(float(np.sqrt(self.x2.max())), 1e-30)
 
-    @staticmethod
-    def lstsq(design: np.ndarray, target: np.ndarray, keep: np.ndarray | None, pinv: np.ndarray | None = None):
+    def lstsq(self, design: np.ndarray, target: np.ndarray, keep: np.ndarray | None, pinv: np.ndarray | None = None):
         """Least squares over the kept pixels (precomputed pseudo-inverse when none is masked).
 
         With a mask, the normal equations: the designs have a few tens of well-separated modal
-        columns, so (A^T A) c = A^T b is accurate, and 5x faster than an SVD per frame.
+        columns, so (A^T A) c = A^T b is accurate. For the fixed designs the Gram matrix of all
+        pixels is cached and the few masked pixels are subtracted from it, so a saturated core
+        costs almost nothing per frame.
         """
         if keep is None and pinv is not None:
             return pinv @ target
-        if keep is not None:
-            design, target = design[keep], target[keep]
-        gram = design.T @ design
+        if keep is None:
+            gram, rhs = design.T @ design, design.T @ target
+        else:
+            full = self._gram_cache.get(id(design)) if pinv is not None else None
+            if full is not None and full[0] is design:
+                dropped = ~keep
+                a = design[dropped]
+                gram = full[1] - a.T @ a
+                rhs = design.T @ np.where(keep, target, 0.0)
+            else:
+                a = design[keep]
+                gram, rhs = a.T @ a, a.T @ target[keep]
         ridge = 1e-12 * float(np.trace(gram)) / max(len(gram), 1)
-        return np.linalg.solve(gram + ridge * np.eye(len(gram)), design.T @ target)
+        return np.linalg.solve(gram + ridge * np.eye(len(gram)), rhs)
 
     def even_from_quadratic(self, S: np.ndarray, keep: np.ndarray | None, iterations: int = 6) -> np.ndarray:
         """Even coefficients from V^2 = S alone (one frame): the global sign is arbitrary.
