@@ -9,8 +9,10 @@ instrument at every frame as it converges.
 from __future__ import annotations
 
 import socket
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -42,8 +44,9 @@ def run_demo(preset: str = "keck-nirc2-k", overrides: list[str] | None = None, r
     zport = zenoh_port or _free_port()
     port = api_port or _free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
+    state_dir = tempfile.TemporaryDirectory(prefix="lowfc-demo-")  # the demo leaves no state behind
     settings = Settings(instrument="demo", preset=preset, overrides=list(overrides or []), zenoh_listen=[endpoint],
-                        api_port=port, state_file=f"/tmp/lowfc-demo-{port}.json")
+                        api_port=port, state_file=Path(state_dir.name) / "state.json")
     sim_inst = instrument_from_spec(preset, overrides, seed=seed)
     ab = sim_inst.random_aberration(rms_rad, np.random.default_rng(seed))
     sim_inst.set_aberration(ab)
@@ -93,3 +96,4 @@ def run_demo(preset: str = "keck-nirc2-k", overrides: list[str] | None = None, r
     finally:
         server.should_exit = True
         thread.join(timeout=5.0)
+        state_dir.cleanup()

@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 
 from .config import Settings
-from .control.pipeline import LoopState
+from .control.pipeline import LoopState, PipelineEvent
 from .daemon.build import build_daemon
 from .daemon.zenoh_config import make_config
 from .files import instrument_from_spec
@@ -90,8 +90,6 @@ class CorrectionService:
     def set_gains(self, gain: float, leak: float) -> dict:
         with self.daemon.lock:
             self.pipeline.controller.set_gains(gain, leak)
-        from .control.pipeline import PipelineEvent
-
         self.daemon.emit(PipelineEvent("gains", f"gain {gain}, leak {leak}", {"gain": gain, "leak": leak}))
         self.save_state()
         return self.status()

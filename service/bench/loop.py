@@ -147,8 +147,8 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
                           algorithm=algorithm)
     daemon.pipeline.controller.monitor.frames = 10**9  # a benchmark measures; it never trips the interlock
     daemon.start()
-    echo_pub = daemon._session.declare_publisher("lowfc/bench/echo/pong", congestion_control=zenoh.CongestionControl.BLOCK)
-    echo_sub = daemon._session.declare_subscriber(
+    echo_pub = daemon.session.declare_publisher("lowfc/bench/echo/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+    echo_sub = daemon.session.declare_subscriber(
         "lowfc/bench/echo/ping", lambda smp: echo_pub.put(smp.payload.to_bytes(), attachment=smp.attachment.to_bytes()))
     with daemon.lock:
         daemon.pipeline.set_state(LoopState.CLOSED)
@@ -159,10 +159,10 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
         proc.start()
         parent.recv()  # the throughput phase starts: the daemon is warm
         rss0 = _rss_mb()
-        dropped0 = daemon._slot.dropped
+        dropped0 = daemon.dropped
         res = parent.recv()
         rss1 = _rss_mb()
-        dropped = daemon._slot.dropped - dropped0
+        dropped = daemon.dropped - dropped0
         proc.join(timeout=30)
     finally:
         echo_sub.undeclare()

@@ -101,6 +101,16 @@ class Daemon:
         self.decode_rejects = 0
         self._listeners: list = []
 
+    @property
+    def session(self):
+        """The open Zenoh session (None when stopped), for co-located helpers such as benchmarks."""
+        return self._session
+
+    @property
+    def dropped(self) -> int:
+        """Frames replaced in the latest-wins mailbox before the loop could take them."""
+        return self._slot.dropped
+
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Daemon":
         s = zenoh.open(self._config)
@@ -219,6 +229,6 @@ class Daemon:
     def status(self) -> dict:
         with self.lock:
             st = self.pipeline.status()
-        st["dropped"] = self._slot.dropped
+        st["dropped"] = self.dropped
         st["latency"] = self.latency.percentiles()
         return {**self._describe(), **st}
