@@ -39,6 +39,7 @@ class TrialResult:
     history_rms_rad: np.ndarray  # (T, iterations + 1): true residual before each frame and after the last
     estimate_ms: np.ndarray  # per estimate
     rejected_frames: int
+    final_residual_rad: np.ndarray | None = None  # (T, modes): the residual coefficients after the last step
 
 
 def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSettings,
@@ -81,13 +82,16 @@ def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSet
         if progress is not None:
             progress()
     history[:, -1] = np.linalg.norm(ab + commands, axis=1)
-    return TrialResult(history[:, 0].copy(), history[:, -1].copy(), history, 1e3 * np.asarray(times), rejected)
+    return TrialResult(history[:, 0].copy(), history[:, -1].copy(), history, 1e3 * np.asarray(times), rejected,
+                       ab + commands)
 
 
 def summarise(x: float, result: TrialResult) -> dict:
     """One table row: converged fraction and final rms statistics over the trials."""
     f = result.final_rms_rad
     finite = np.where(np.isfinite(f), f, np.inf)
+    per_mode = {} if result.final_residual_rad is None else {
+        "final_mode_abs_median_rad": np.median(np.abs(result.final_residual_rad), axis=0).round(5).tolist()}
     return {
         "x": float(x),
         "trials": int(f.size),
@@ -95,4 +99,5 @@ def summarise(x: float, result: TrialResult) -> dict:
         "final_rms_mean": float(np.mean(f)),
         "final_rms_sem": float(np.std(f, ddof=1) / np.sqrt(f.size)) if f.size > 1 else 0.0,
         "final_rms_median": float(np.median(f)),
+        **per_mode,
     }
