@@ -163,12 +163,17 @@ def sim(
 
 
 @app.command()
-def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSON files")] = "out/evaluation"):
-    """Print the campaign results of a folder as markdown tables."""
+def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSON files")] = "out/evaluation",
+           update: Annotated[Optional[str], typer.Option(help="refresh the table blocks of this markdown file")] = None):
+    """Print the campaign results of a folder as markdown tables (or refresh a document's tables)."""
     from .evaluation.report import report as make_report
+    from .evaluation.report import update_markdown
 
     try:
-        typer.echo(make_report(directory))
+        if update:
+            typer.echo(f"refreshed {update_markdown(update, directory)} table(s) in {update}")
+        else:
+            typer.echo(make_report(directory))
     except ValueError as e:
         _fail(str(e))
 

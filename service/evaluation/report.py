@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-__all__ = ["markdown_table", "report"]
+import re
+
+__all__ = ["markdown_table", "report", "update_markdown"]
 
 _LABELS = {
     "x": "x", "variant": "variant", "mask": "mask", "spot_diameter_mas": "spot diameter (mas)",
@@ -40,3 +42,24 @@ def report(directory: str | Path) -> str:
     if not docs:
         raise ValueError(f"no campaign JSON in {directory}")
     return "\n\n".join(markdown_table(json.loads(p.read_text())) for p in docs)
+
+
+_BLOCK = re.compile(r"(<!-- table:(?P<name>[\w.-]+) -->\n).*?(\n<!-- /table -->)", re.S)
+
+
+def update_markdown(markdown_path: str | Path, directory: str | Path) -> int:
+    """Refresh every ``<!-- table:NAME -->...<!-- /table -->`` block from ``directory/NAME.json``."""
+    path = Path(markdown_path)
+    text = path.read_text()
+    count = 0
+
+    def fill(m):
+        nonlocal count
+        src = Path(directory) / f"{m.group('name')}.json"
+        if not src.is_file():
+            raise ValueError(f"{path}: no {src} for the table block {m.group('name')!r}")
+        count += 1
+        return m.group(1) + markdown_table(json.loads(src.read_text())) + m.group(3)
+
+    path.write_text(_BLOCK.sub(fill, text))
+    return count

@@ -35,6 +35,20 @@ def test_report_renders_the_tables(tmp_path):
         report(tmp_path / "empty")
 
 
+def test_report_refreshes_the_table_blocks_of_a_document(tmp_path):
+    from service.evaluation.report import update_markdown
+
+    run_campaign("2f2f-variants", tmp_path, trials=2, iterations=2)
+    md = tmp_path / "results.md"
+    md.write_text("# R\n\n<!-- table:2f2f-variants -->\nstale\n<!-- /table -->\n\ntext after\n")
+    assert update_markdown(md, tmp_path) == 1
+    text = md.read_text()
+    assert "stale" not in text and "| literal |" in text and text.endswith("text after\n")
+    md.write_text("<!-- table:nope -->\nx\n<!-- /table -->\n")
+    with pytest.raises(ValueError, match="no .*nope.json"):
+        update_markdown(md, tmp_path)
+
+
 def test_2f2f_vs_rms_with_photons_states_the_noise(tmp_path):
     doc = run_campaign("2f2f-vs-rms", tmp_path, trials=2, iterations=2, photons=1e8)
     assert doc["header"]["noise"]["photons_per_frame"] == 1e8
