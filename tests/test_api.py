@@ -1,18 +1,14 @@
 """The REST control plane with its lifespan running the real daemon (Zenoh on loopback)."""
 
-import socket
 
 import pytest
 from fastapi.testclient import TestClient
 
 from service.api import create_app
 from service.config import Settings
+from tests.net import free_endpoint
 
 
-def free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture()

@@ -1,7 +1,6 @@
 """RTC clients against a real daemon on loopback: the library, the example bridge, a foreign client."""
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -18,15 +17,12 @@ from service.daemon.zenoh_config import make_config
 from service.files import apply_overrides
 from service.optics.instrument import Instrument
 from service.optics.presets import get_preset
+from tests.net import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = apply_overrides(get_preset("keck-nirc2-k"), ["detector.photons_per_frame=1e8"])
 
 
-def free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture()

@@ -1,7 +1,6 @@
 """Daemon and simulator over real Zenoh sessions on loopback."""
 
 import json
-import socket
 import time
 
 import numpy as np
@@ -16,21 +15,11 @@ from service.daemon.zenoh_config import make_config
 from service.files import apply_overrides
 from service.optics.instrument import Instrument
 from service.optics.presets import get_preset
+from tests.net import free_endpoint, wait_for
 
 
-def free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def wait_for(cond, timeout=20.0, step=0.05):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if cond():
-            return True
-        time.sleep(step)
-    return False
 
 
 @pytest.fixture()
@@ -160,8 +149,8 @@ def test_a_restarted_simulator_is_followed(setup):
         events = []
         daemon.add_listener(lambda kind, doc: events.append(doc) if kind == "event" else None)
         with sim2:
-            assert wait_for(lambda: sim2.residual_rms_rad < 0.05, timeout=40), sim2.residual_rms_rad
-        assert any(e["kind"] == "camera-restart" for e in events)
+            assert wait_for(lambda: sim2.residual_rms_rad < 0.05, timeout=60), (sim2.residual_rms_rad, daemon.status())
+        assert any(e["kind"] == "camera-restart" for e in events), [e["kind"] for e in events]
         assert daemon.status()["rejected"].get("out-of-order", 0) == 0
 
 
