@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from service.daemon.codec import CommandMessage, WireError, decode_command, encode_frame
-from service.daemon.zenoh_config import DEFAULT_ENDPOINT, key, make_config
+from service.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, key, make_config
 
 __all__ = ["RtcClient"]
 
@@ -62,12 +62,7 @@ class RtcClient:
 
     def close(self) -> None:
         if self._session is not None:
-            for ent in (self._sub, self._pub):
-                try:
-                    ent.undeclare()
-                except Exception:
-                    pass
-            self._session.close()
+            close_session(self._session, (self._sub, self._pub))
             self._session = None
 
     def __enter__(self):

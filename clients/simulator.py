@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 
 from service.daemon.codec import WireError, decode_command, encode_frame
-from service.daemon.zenoh_config import key
+from service.daemon.zenoh_config import close_session, key
 from service.optics.instrument import Instrument
 
 __all__ = ["Simulator"]
@@ -79,12 +79,7 @@ class Simulator:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         if self._session is not None:
-            for ent in (self._sub, self._pub):
-                try:
-                    ent.undeclare()
-                except Exception:
-                    pass
-            self._session.close()
+            close_session(self._session, (self._sub, self._pub))
             self._session = None
 
     def __enter__(self):

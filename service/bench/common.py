@@ -7,7 +7,7 @@ import platform
 import time
 from collections.abc import Callable
 
-__all__ = ["best_time_s", "machine_info", "set_torch_threads"]
+__all__ = ["best_time_s", "machine_info", "set_torch_threads", "write_json"]
 
 
 def set_torch_threads(threads: int | None) -> int:
@@ -47,3 +47,15 @@ def machine_info() -> dict:
         pass
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
             "numpy": numpy.__version__, "hcipy": hcipy.__version__}
+
+
+def write_json(result: dict, json_path: str | None, console) -> None:
+    """Write a benchmark's result document, if a path was given, and say where."""
+    if not json_path:
+        return
+    import json
+    from pathlib import Path
+
+    Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+    Path(json_path).write_text(json.dumps(result, indent=2))
+    console.print(f"wrote {json_path}")

@@ -7,9 +7,7 @@ estimate is timed on its own and the median and 99th percentile reported.
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -18,7 +16,7 @@ from ..evaluation.campaigns import ff_config
 from ..files import apply_overrides
 from ..optics.instrument import Instrument
 from ..optics.presets import get_preset
-from .common import machine_info
+from .common import machine_info, write_json
 
 __all__ = ["run"]
 
@@ -74,8 +72,5 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
     for r in rows:
         table.add_row(r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}")
     console.print(table)
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(result, indent=2))
-        console.print(f"wrote {json_path}")
+    write_json(result, json_path, console)
     return result

@@ -20,11 +20,10 @@ import multiprocessing as mp
 import resource
 import socket
 import time
-from pathlib import Path
 
 import numpy as np
 
-from .common import machine_info
+from .common import machine_info, write_json
 
 __all__ = ["run"]
 
@@ -204,8 +203,5 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
                       f"{r['frames_per_s']:.0f}", f"{r['offered_per_s']:.0f}", str(r["dropped"]),
                       f"{r['estimator_median_ms']:.2f}", f"{r['rss_mb_before']:.0f}/{r['rss_mb_after']:.0f}")
     console.print(table)
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(result, indent=2))
-        console.print(f"wrote {json_path}")
+    write_json(result, json_path, console)
     return result

@@ -13,8 +13,6 @@ the hcipy image itself, a stricter figure for the dim coronagraphic images.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 
 import numpy as np
 
@@ -23,7 +21,7 @@ from ..optics.presets import InstrumentConfig, get_preset
 from ..optics.propagator import BatchedPropagator
 from ..optics.reference import HcipyReference
 from ..optics.zernike import make_zernike_modes
-from .common import best_time_s, machine_info, set_torch_threads
+from .common import best_time_s, machine_info, set_torch_threads, write_json
 
 __all__ = ["bench_config", "run_case", "run"]
 
@@ -107,8 +105,5 @@ def run(json_path: str | None = None, *, pupils=(128, 256), wavelengths=(1, 5), 
                       f"{r['psf_per_s']:.0f}", f"{r['hcipy_psf_per_s']:.1f}", f"{r['speedup']:.1f}x",
                       f"{r['max_err_rel_peak']:.1e}")
     console.print(table)
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(result, indent=2))
-        console.print(f"wrote {json_path}")
+    write_json(result, json_path, console)
     return result

@@ -23,7 +23,7 @@ import zenoh
 
 from ..control.pipeline import Pipeline, PipelineEvent, StepResult
 from .codec import CommandMessage, WireError, decode_frame, encode_command
-from .zenoh_config import key
+from .zenoh_config import close_session, key
 
 __all__ = ["Daemon", "LatestSlot"]
 
@@ -135,12 +135,8 @@ class Daemon:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         if self._session is not None:
-            for ent in (self._token, self._queryable, self._sub, self._pub_cmd, self._pub_tel, self._pub_evt):
-                try:
-                    ent.undeclare()
-                except Exception:  # already gone with the session
-                    pass
-            self._session.close()
+            close_session(self._session, (self._token, self._queryable, self._sub, self._pub_cmd, self._pub_tel,
+                                          self._pub_evt))
             self._session = None
 
     def __enter__(self):

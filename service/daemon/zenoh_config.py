@@ -11,7 +11,7 @@ import json
 
 import zenoh
 
-__all__ = ["DEFAULT_ENDPOINT", "make_config", "key"]
+__all__ = ["DEFAULT_ENDPOINT", "make_config", "key", "close_session"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -33,3 +33,19 @@ def key(instrument: str, suffix: str) -> str:
     if not instrument or "/" in instrument or "*" in instrument:
         raise ValueError(f"instrument name {instrument!r} must be a single key chunk (no '/', no '*')")
     return f"lowfc/{instrument}/{suffix}"
+
+
+def close_session(session, entities) -> None:
+    """Undeclare publishers, subscribers, queryables and tokens, then close the session.
+
+    Every Zenoh session lowfc opens ends here: a callback subscriber left declared keeps the
+    interpreter from exiting. Entities already gone with the session are skipped.
+    """
+    if session is None:
+        return
+    for ent in entities:
+        try:
+            ent.undeclare()
+        except Exception:  # already undeclared, or gone with the session
+            pass
+    session.close()
