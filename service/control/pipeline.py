@@ -150,6 +150,11 @@ class Pipeline:
         self.commands_out += 1
         return cid
 
+    def reject_undecodable(self, reason: str, message: str) -> StepResult:
+        """Count a message that never became a frame (bad attachment, size...): nothing else changes."""
+        self.frames_in += 1
+        return self._reject(None, reason, message)
+
     def _reject(self, frame_id, reason: str, message: str, events=()) -> StepResult:
         self.rejected[reason] += 1
         return StepResult(frame_id, False, reason, message, events=(PipelineEvent("reject", message,

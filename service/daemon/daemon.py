@@ -201,9 +201,9 @@ class Daemon:
             msg = decode_frame(payload, att)
         except WireError as e:
             with self.lock:
-                self.pipeline.frames_in += 1
-                self.pipeline.rejected[e.reason] += 1
-            self.emit(PipelineEvent("reject", str(e), {"reason": e.reason}))
+                result = self.pipeline.reject_undecodable(e.reason, str(e))
+            for ev in result.events:
+                self.emit(ev)
             return
         with self.lock:
             result = self.pipeline.step(msg.image, msg.frame_id, msg.dm_command_id, msg.t_acq_ns)

@@ -80,13 +80,13 @@ def _rms_sweep(config, algorithm, levels, trials, seed, settings, est_options, p
         res = run_trials(inst, est, _initial_states(inst, rms, trials, seed + k), settings, progress)
         rows.append(summarise(rms, res))
         times.append(res.estimate_ms)
-    return rows, np.concatenate(times), inst
+    return rows, np.concatenate(times)
 
 
 def campaign_2f2f_vs_rms(trials=100, seed=0, photons=None, variant="exact", iterations=20, progress=None):
     config = apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons))
     settings = LoopSettings(iterations=iterations, noise=photons is not None)
-    rows, t, _ = _rms_sweep(config, "2f2f", _rms_levels(), trials, seed, settings, {"variant": variant}, progress)
+    rows, t = _rms_sweep(config, "2f2f", _rms_levels(), trials, seed, settings, {"variant": variant}, progress)
     return _header(config, settings, f"2f2f ({variant})", {"mask": "corona100", "x": "initial rms (rad)",
                                                            "estimate_ms_median": float(np.median(t))}), rows
 
@@ -97,7 +97,7 @@ def campaign_2f2f_variants(trials=50, seed=0, photons=None, iterations=20, progr
     levels = [0.1, 0.3, 0.5, 0.8, 1.1]
     rows = []
     for variant in ("exact", "literal"):
-        vrows, _, _ = _rms_sweep(config, "2f2f", levels, trials, seed, settings, {"variant": variant}, progress)
+        vrows, _ = _rms_sweep(config, "2f2f", levels, trials, seed, settings, {"variant": variant}, progress)
         rows += [{**r, "variant": variant} for r in vrows]
     return _header(config, settings, "2f2f (exact and literal)", {"mask": "corona100", "x": "initial rms (rad)"}), rows
 
@@ -165,7 +165,7 @@ def campaign_first_step(trials=60, seed=0, photons=None, iterations=20, progress
     for algorithm, config in (("ff", ff_config(photons)),
                               ("2f2f", apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons)))):
         for rule in ("fit", "sign-of-x"):
-            vrows, _, _ = _rms_sweep(config, algorithm, [0.9, 1.1, 1.3, 1.5], trials, seed, settings,
+            vrows, _ = _rms_sweep(config, algorithm, [0.9, 1.1, 1.3, 1.5], trials, seed, settings,
                                      {"first_step": rule}, progress)
             rows += [{**r, "variant": f"{algorithm} first_step={rule}"} for r in vrows]
     return _header(config, settings, "ff and 2f2f, both first-step rules",

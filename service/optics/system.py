@@ -8,7 +8,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -112,6 +112,3 @@ class OpticalSystem:
         dA = float(np.prod(self.pupil_grid.delta))
         return self.pupil / np.sqrt(np.sum(self.pupil**2) * dA)
 
-    def with_coronagraph(self, coronagraph: str) -> "OpticalSystem":
-        """The same system with another coronagraph kind (keeps the Lyot stop)."""
-        return replace(self, coronagraph=coronagraph)

@@ -10,7 +10,7 @@ import zenoh
 from clients.simulator import Simulator
 from service.control.pipeline import LoopState
 from service.daemon.build import build_daemon
-from service.daemon.codec import decode_command, encode_frame
+from service.daemon.codec import encode_frame
 from service.daemon.zenoh_config import make_config
 from service.files import apply_overrides
 from service.optics.instrument import Instrument
@@ -85,7 +85,7 @@ def test_latest_frame_wins_and_stale_frames_are_counted(setup):
         try:
             time.sleep(0.5)
             pub = s.declare_publisher("lowfc/t/camera/frame", congestion_control=zenoh.CongestionControl.BLOCK)
-            inst = Instrument(daemon.pipeline.estimators["2f2f"].frame_shape and get_preset("keck-nirc2-k"))
+            inst = Instrument(get_preset("keck-nirc2-k"))
             frame = inst.frame()
             with daemon.lock:  # hold the loop thread so that frames pile up behind it
                 for k in range(1, 30):

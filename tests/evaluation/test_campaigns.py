@@ -60,7 +60,8 @@ def test_mask_frames_cover_the_spot():
     for mask, diameter in NIRC2_FOCAL_PLANE_MASKS_MAS.items():
         cfg = mask_config(mask)
         half_field_lod = cfg.detector.num_px / 2 / cfg.px_per_lod
-        assert half_field_lod >= min(1.5 * cfg.fpm_radius_lod, half_field_lod) and half_field_lod >= 16
+        assert half_field_lod >= 1.5 * cfg.fpm_radius_lod - 1 / cfg.px_per_lod  # 1.5 spot radii, to a pixel
+        assert cfg.detector.num_px >= 64 and cfg.px_per_lod == pytest.approx(2.0)
         assert cfg.fpm_radius_lod == pytest.approx(diameter / 2 / cfg.lod_mas)
 
 
