@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from service.daemon.codec import CommandMessage, WireError, decode_command, encode_frame
-from service.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, key, make_config
+from service.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, declare_loop_publisher, key, make_config
 
 __all__ = ["RtcClient"]
 
@@ -56,7 +56,7 @@ class RtcClient:
     def open(self) -> "RtcClient":
         s = zenoh.open(self._config)
         self._session = s
-        self._pub = s.declare_publisher(key(self.instrument, "camera/frame"))
+        self._pub = declare_loop_publisher(s, key(self.instrument, "camera/frame"), block=False)
         self._sub = s.declare_subscriber(key(self.instrument, "dm/command"), self._on_command)
         return self
 

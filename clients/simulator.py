@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 
 from service.daemon.codec import WireError, decode_command, encode_frame
-from service.daemon.zenoh_config import close_session, key
+from service.daemon.zenoh_config import close_session, declare_loop_publisher, key
 from service.optics.instrument import Instrument
 
 __all__ = ["Simulator"]
@@ -69,7 +69,7 @@ class Simulator:
     def start(self) -> "Simulator":
         self._session = zenoh.open(self._config)
         self._sub = self._session.declare_subscriber(key(self.name, "dm/command"), self._on_command)
-        self._pub = self._session.declare_publisher(key(self.name, "camera/frame"))
+        self._pub = declare_loop_publisher(self._session, key(self.name, "camera/frame"), block=False)
         self._thread = threading.Thread(target=self._run, name="lowfc-sim", daemon=True)
         self._thread.start()
         return self

@@ -232,15 +232,17 @@ def bench_loop(
     algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f")] = "ff,2f2f",
     seconds: Annotated[float, typer.Option(help="throughput run per case (s)")] = 60.0,
     latency_frames: Annotated[int, typer.Option(help="frames timed one at a time per case")] = 300,
+    offer_hz: Annotated[float, typer.Option(help="frame rate offered in the throughput phase (0: as fast as possible)")] = 1000.0,
 ):
     """End-to-end frame -> command latency and throughput through real Zenoh, with the echo floor."""
     from .bench import loop
 
     algs = tuple(a.strip() for a in algorithms.split(","))
-    if any(a not in loop.ALGORITHMS for a in algs) or seconds <= 0 or latency_frames < 10:
-        _fail(f"choose algorithms from {', '.join(loop.ALGORITHMS)}, --seconds > 0, --latency-frames >= 10")
+    if any(a not in loop.ALGORITHMS for a in algs) or seconds <= 0 or latency_frames < 10 or offer_hz < 0:
+        _fail(f"choose algorithms from {', '.join(loop.ALGORITHMS)}, --seconds > 0, --latency-frames >= 10, "
+              "--offer-hz >= 0")
     loop.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), seconds=seconds,
-             latency_frames=latency_frames)
+             latency_frames=latency_frames, offer_hz=offer_hz)
 
 
 @presets_app.command("list")

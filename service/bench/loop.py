@@ -7,8 +7,12 @@ same run, on the same two processes, it times the raw Zenoh echo of the same pay
 process republishes it): that round trip is the floor.
 
 * latency: one frame at a time, waiting for its command: p50 and p99 of frame -> command;
-* throughput: frames offered as fast as the camera process renders them for ``seconds``;
-  ``frames_per_s`` is commands out per second, ``dropped`` the frames the latest-wins mailbox
+* throughput: frames offered at ``offer_hz`` (default 1000 Hz, twice the bar; 0: as fast as the
+  camera process can send) for ``seconds``. So that the camera's own rendering (about 1 ms a frame,
+  on the same two cores) does not cap what is measured, this phase replays a ring of
+  ``RING_FRAMES`` frames rendered at its start, each tagged with the latest command id: the
+  daemon does the same work per frame (decode, validate, estimate, control, publish), though
+  the estimates no longer describe the replayed frames. ``frames_per_s`` is commands out per second, ``dropped`` the frames the latest-wins mailbox
   replaced, and the daemon process's resident memory at the start and the end of this phase
   (after the warm-up of the latency phase) says whether it stayed flat.
 """
@@ -28,6 +32,8 @@ from .common import machine_info, write_json
 __all__ = ["run"]
 
 ALGORITHMS = ("ff", "2f2f")
+RING_FRAMES = 32
+OFFER_HZ = 1000.0
 
 
 def _config(algorithm: str, frame_px: int):
@@ -45,17 +51,21 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def _camera(endpoint: str, config_json: str, latency_frames: int, seconds: float, echo_n: int, conn) -> None:
+def _camera(endpoint: str, config_json: str, latency_frames: int, seconds: float, echo_n: int, offer_hz: float,
+            conn) -> None:
     """The camera process: echo floor, latency, then throughput; results through ``conn``."""
     import threading
 
     import zenoh
 
     from ..daemon.codec import decode_command, encode_frame
-    from ..daemon.zenoh_config import make_config
+    from ..daemon.zenoh_config import declare_loop_publisher, make_config
     from ..optics.instrument import Instrument
     from ..optics.presets import InstrumentConfig
 
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)  # the camera's BLAS threads must not spin on the daemon's core
     inst = Instrument(InstrumentConfig.model_validate_json(config_json), seed=0)
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(0)))
     s = zenoh.open(make_config(listen=[], connect=[endpoint]))
@@ -79,8 +89,8 @@ def _camera(endpoint: str, config_json: str, latency_frames: int, seconds: float
 
     s.declare_subscriber("lowfc/bench/dm/command", on_cmd)
     s.declare_subscriber("lowfc/bench/echo/pong", on_pong)
-    frames = s.declare_publisher("lowfc/bench/camera/frame", congestion_control=zenoh.CongestionControl.BLOCK)
-    ping = s.declare_publisher("lowfc/bench/echo/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+    frames = declare_loop_publisher(s, "lowfc/bench/camera/frame")
+    ping = declare_loop_publisher(s, "lowfc/bench/echo/ping")
     time.sleep(1.0)
 
     def frame_bytes(fid):
@@ -107,12 +117,18 @@ def _camera(endpoint: str, config_json: str, latency_frames: int, seconds: float
         fid += 1
     with cv:
         n0 = latest["n"]
+    first = fid
+    ring = [inst.frame() for _ in range(RING_FRAMES)]  # the camera's rendering stays out of the throughput
     conn.send({"phase": "throughput"})
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        p, a = frame_bytes(fid)
+        with cv:
+            cid = latest["id"]
+        p, a = encode_frame(ring[fid % RING_FRAMES], fid, time.time_ns(), 0.001, cid)
         frames.put(p, attachment=a)
         fid += 1
+        if offer_hz:
+            time.sleep(max(0.0, t0 + (fid - first) / offer_hz - time.perf_counter()))
     elapsed = time.perf_counter() - t0
     time.sleep(0.5)
     with cv:
@@ -131,12 +147,13 @@ def _rss_mb() -> float:
         return float("nan")
 
 
-def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frames: int = 300, echo_n: int = 300) -> dict:
+def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frames: int = 300, echo_n: int = 300,
+             offer_hz: float = OFFER_HZ) -> dict:
     import zenoh
 
     from ..control.pipeline import LoopState
     from ..daemon.build import build_daemon
-    from ..daemon.zenoh_config import make_config
+    from ..daemon.zenoh_config import declare_loop_publisher, make_config
     from ..optics.instrument import Instrument
     from .estimators import time_algorithm
 
@@ -146,14 +163,15 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
                           algorithm=algorithm)
     daemon.pipeline.controller.monitor.frames = 10**9  # a benchmark measures; it never trips the interlock
     daemon.start()
-    echo_pub = daemon.session.declare_publisher("lowfc/bench/echo/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+    echo_pub = declare_loop_publisher(daemon.session, "lowfc/bench/echo/pong")
     echo_sub = daemon.session.declare_subscriber(
         "lowfc/bench/echo/ping", lambda smp: echo_pub.put(smp.payload.to_bytes(), attachment=smp.attachment.to_bytes()))
     with daemon.lock:
         daemon.pipeline.set_state(LoopState.CLOSED)
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_camera, args=(endpoint, config.model_dump_json(), latency_frames, seconds, echo_n, child))
+    proc = ctx.Process(target=_camera, args=(endpoint, config.model_dump_json(), latency_frames, seconds, echo_n,
+                                                  offer_hz, child))
     try:
         proc.start()
         parent.recv()  # the throughput phase starts: the daemon is warm
@@ -180,7 +198,7 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
 
 
 def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128), seconds: float = 60.0,
-        latency_frames: int = 300, console=None) -> dict:
+        latency_frames: int = 300, offer_hz: float = OFFER_HZ, console=None) -> dict:
     from rich.console import Console
     from rich.table import Table
 
@@ -189,10 +207,11 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
     for alg in algorithms:
         for n in frames:
             with console.status(f"loop: {alg}, {n}x{n}, {seconds:g} s of throughput"):
-                rows.append(run_case(alg, n, seconds, latency_frames))
+                rows.append(run_case(alg, n, seconds, latency_frames, offer_hz=offer_hz))
     floor = float(np.median([r["echo_p50_ms"] for r in rows]))
     result = {"benchmark": "loop", "zenoh_echo_p50_ms": floor, "machine": machine_info(),
-              "settings": {"throughput_seconds": seconds, "latency_frames": latency_frames, "blas_threads_loop": 1},
+              "settings": {"throughput_seconds": seconds, "latency_frames": latency_frames, "blas_threads_loop": 1,
+                           "offer_hz": offer_hz, "ring_frames": RING_FRAMES},
               "rows": rows}
     table = Table(title=f"lowfc bench loop (Zenoh echo floor p50 {floor:.3f} ms)")
     for col in ("algorithm", "frame px", "p50 ms", "p99 ms", "frames/s", "offered/s", "dropped", "estimator ms",

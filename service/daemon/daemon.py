@@ -23,7 +23,7 @@ import zenoh
 
 from ..control.pipeline import Pipeline, PipelineEvent, StepResult
 from .codec import CommandMessage, WireError, decode_frame, encode_command
-from .zenoh_config import close_session, key
+from .zenoh_config import close_session, declare_loop_publisher, key
 
 __all__ = ["Daemon", "LatestSlot"]
 
@@ -116,8 +116,7 @@ class Daemon:
         s = zenoh.open(self._config)
         self._session = s
         k = lambda suffix: key(self.instrument, suffix)  # noqa: E731
-        self._pub_cmd = s.declare_publisher(k("dm/command"), congestion_control=zenoh.CongestionControl.BLOCK,
-                                            reliability=zenoh.Reliability.RELIABLE)
+        self._pub_cmd = declare_loop_publisher(s, k("dm/command"))
         self._pub_tel = s.declare_publisher(k("telemetry"))
         self._pub_evt = s.declare_publisher(k("events"), congestion_control=zenoh.CongestionControl.BLOCK,
                                             reliability=zenoh.Reliability.RELIABLE)

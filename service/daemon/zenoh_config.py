@@ -11,7 +11,7 @@ import json
 
 import zenoh
 
-__all__ = ["DEFAULT_ENDPOINT", "make_config", "key", "close_session"]
+__all__ = ["DEFAULT_ENDPOINT", "make_config", "key", "close_session", "declare_loop_publisher"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -49,3 +49,17 @@ def close_session(session, entities) -> None:
         except Exception:  # already undeclared, or gone with the session
             pass
     session.close()
+
+
+def declare_loop_publisher(session, key_expr: str, *, block: bool = True):
+    """A publisher on the loop's critical path (camera frames, DM commands).
+
+    Express (sent at once, never batched with other messages) at real-time priority, reliable;
+    ``block`` chooses congestion control BLOCK (DM commands: never lost) or DROP (camera frames:
+    a frame that cannot leave is stale anyway, and the daemon keeps only the newest).
+    """
+    import zenoh
+
+    return session.declare_publisher(
+        key_expr, express=True, priority=zenoh.Priority.REAL_TIME, reliability=zenoh.Reliability.RELIABLE,
+        congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP)

@@ -244,9 +244,10 @@ class BatchedPropagator:
             field = field * self._lyot_stop
         return _natural(*self._to_camera(field))
 
-    def _camera_power(self, field: torch.Tensor) -> torch.Tensor:
-        if self._lyot_stop is not None:
-            field = field * self._lyot_stop
+    def _camera_power(self, field: torch.Tensor, stop: torch.Tensor | None = None) -> torch.Tensor:
+        stop = self._lyot_stop if stop is None else stop
+        if stop is not None:
+            field = field * stop
         e, t = self._to_camera(field)
         return _natural(e.real.square() + e.imag.square(), t)
 
@@ -259,18 +260,20 @@ class BatchedPropagator:
             return self._apply_vortex(field, self._vortex[0])
         return field
 
-    def _propagate_chunk(self, phase: torch.Tensor, coronagraph: bool) -> torch.Tensor:
+    def _propagate_chunk(self, phase: torch.Tensor, coronagraph: bool, amplitude: torch.Tensor | None = None,
+                         stop: torch.Tensor | None = None) -> torch.Tensor:
         # phase (B, n, n), rad at lambda_0 -> fields (W, B, n, n); cos/sin beat torch.polar.
         arg = phase[None] * self._inv_s
-        field = torch.complex(self._amplitude * torch.cos(arg), self._amplitude * torch.sin(arg))
+        amp = self._amplitude if amplitude is None else amplitude
+        field = torch.complex(amp * torch.cos(arg), amp * torch.sin(arg))
         kind = self.system.coronagraph if coronagraph else "none"
         if kind == "vector-vortex":
             leak = self.system.vvc_leakage
-            power = sum(self._camera_power(self._apply_vortex(field, v)) for v in self._vortex) * (0.5 * (1 - leak))
+            power = sum(self._camera_power(self._apply_vortex(field, v), stop) for v in self._vortex) * (0.5 * (1 - leak))
             if leak > 0:
-                power = power + leak * self._camera_power(field)
+                power = power + leak * self._camera_power(field, stop)
         else:
-            power = self._camera_power(self._lyot_plane(field, kind))
+            power = self._camera_power(self._lyot_plane(field, kind), stop)
         return (power * self._weights).sum(dim=0)
 
     @torch.no_grad()
@@ -311,7 +314,7 @@ class BatchedPropagator:
         return torch.cat(out, dim=0)
 
     @torch.no_grad()
-    def images(self, phase, coronagraph: bool = True) -> torch.Tensor:
+    def images(self, phase, coronagraph: bool = True, pupil_amplitude=None, lyot_stop=None) -> torch.Tensor:
         """Camera images (pixel power, fraction of the pupil power) for a batch of phases.
 
         Parameters
@@ -320,6 +323,9 @@ class BatchedPropagator:
             Pupil phases in radians at lambda_0.
         coronagraph : bool
             False gives the unocculted images (Lyot stop kept).
+        pupil_amplitude, lyot_stop : array-like or Tensor, (B, n, n), optional
+            Per-image entrance-pupil amplitude (in ``system.pupil_field`` units) and Lyot-stop
+            transmission, in place of the system's: misaligned pupils and stops (training data).
 
         Returns
         -------
@@ -327,5 +333,12 @@ class BatchedPropagator:
         """
         n = self._n
         ph = torch.as_tensor(phase, dtype=torch.float32, device=self.device).reshape(-1, n, n)
-        out = [self._propagate_chunk(ph[i:i + self.chunk_size], coronagraph) for i in range(0, ph.shape[0], self.chunk_size)]
+        per = [None if a is None else torch.as_tensor(a, dtype=torch.float32, device=self.device).reshape(-1, n, n)
+               for a in (pupil_amplitude, lyot_stop)]
+        for a, what in zip(per, ("pupil_amplitude", "lyot_stop")):
+            if a is not None and a.shape[0] != ph.shape[0]:
+                raise ValueError(f"{what} has {a.shape[0]} images for {ph.shape[0]} phases")
+        c = self.chunk_size
+        out = [self._propagate_chunk(ph[i:i + c], coronagraph, *(None if a is None else a[i:i + c] for a in per))
+               for i in range(0, ph.shape[0], c)]
         return torch.cat(out, dim=0)

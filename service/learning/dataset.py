@@ -1,0 +1,119 @@
+"""Training data on disk: a directory of shards, each seeded by its index.
+
+``<dir>/dataset.json`` holds the instrument configuration, the recipe, the base seed and the
+shard size; ``<dir>/shard-00000.npz`` ... hold the samples (``recipe.SampleBatch`` arrays).
+Shard k is drawn with seed (base seed, k): any shard can be made alone, in any process, in any
+order (N local processes or a cluster job array writing to one directory), and a run is
+reproducible. ``generate`` writes a shard to a temporary name and renames it, so a shard file is
+either whole or absent, and shards already present are skipped: an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .recipe import DataRecipe, Generator
+
+__all__ = ["DatasetSpec", "generate", "generate_shard", "load_arrays", "shard_path", "read_spec"]
+
+SPEC_FILE = "dataset.json"
+
+
+class DatasetSpec:
+    """What a dataset directory is made of."""
+
+    def __init__(self, instrument_config, recipe: DataRecipe, seed: int, shard_size: int, num_shards: int):
+        self.instrument_config, self.recipe = instrument_config, recipe
+        self.seed, self.shard_size, self.num_shards = int(seed), int(shard_size), int(num_shards)
+
+    def to_dict(self) -> dict:
+        return {"instrument": self.instrument_config.model_dump(mode="json"), "recipe": self.recipe.model_dump(mode="json"),
+                "seed": self.seed, "shard_size": self.shard_size, "num_shards": self.num_shards,
+                "layout": "log_contrast (N, 2, ny, nx) float16: channel 0 current frame, 1 previous; "
+                          "actuation_rad = DM change previous -> current; target_rad = current error"}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DatasetSpec":
+        from ..optics.presets import InstrumentConfig
+
+        return cls(InstrumentConfig.model_validate(d["instrument"]), DataRecipe.model_validate(d["recipe"]),
+                   d["seed"], d["shard_size"], d["num_shards"])
+
+
+def shard_path(directory, k: int) -> Path:
+    return Path(directory) / f"shard-{k:05d}.npz"
+
+
+def read_spec(directory) -> DatasetSpec:
+    p = Path(directory) / SPEC_FILE
+    if not p.exists():
+        raise FileNotFoundError(f"{directory} is not a dataset directory: {SPEC_FILE} is missing")
+    return DatasetSpec.from_dict(json.loads(p.read_text()))
+
+
+def write_spec(directory, spec: DatasetSpec) -> None:
+    """Write dataset.json, or check that the one there describes the same data."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    p = d / SPEC_FILE
+    doc = spec.to_dict()
+    if p.exists():
+        old = json.loads(p.read_text())
+        for k in ("instrument", "recipe", "seed", "shard_size"):
+            if old.get(k) != doc[k]:
+                raise ValueError(f"{directory} already holds a dataset with a different {k}; choose another directory")
+        doc["num_shards"] = max(int(old.get("num_shards", 0)), spec.num_shards)
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, p)
+
+
+def generate_shard(spec: DatasetSpec, k: int, instrument=None) -> dict:
+    """Draw shard k (numpy arrays) with seed (spec.seed, k)."""
+    from ..optics.instrument import Instrument
+
+    inst = instrument or Instrument(spec.instrument_config, seed=0)
+    rng = np.random.default_rng([spec.seed, k])
+    return Generator(inst, spec.recipe, rng).sample(spec.shard_size).arrays()
+
+
+def _write_shard(directory, k: int, arrays: dict) -> None:
+    path = shard_path(directory, k)
+    tmp = path.with_name(path.stem + ".part.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def generate(directory, spec: DatasetSpec, shards=None, progress=None) -> dict:
+    """Make the shards (default: all) that are not on disk yet; returns timing figures."""
+    from ..optics.instrument import Instrument
+
+    write_spec(directory, spec)
+    todo = [k for k in (range(spec.num_shards) if shards is None else shards) if not shard_path(directory, k).exists()]
+    inst = Instrument(spec.instrument_config, seed=0) if todo else None
+    t0 = time.perf_counter()
+    for k in todo:
+        _write_shard(directory, k, generate_shard(spec, k, inst))
+        if progress is not None:
+            progress(k)
+    dt = time.perf_counter() - t0
+    return {"shards_made": len(todo), "seconds": dt, "pairs_per_s": len(todo) * spec.shard_size / dt if todo else 0.0}
+
+
+def load_arrays(directory, shards=None, keys=("log_contrast", "actuation_rad", "target_rad")) -> dict:
+    """Concatenate arrays of the shards on disk (default: all present, in order)."""
+    spec = read_spec(directory)
+    ks = [k for k in range(spec.num_shards) if shard_path(directory, k).exists()] if shards is None else list(shards)
+    if not ks:
+        raise FileNotFoundError(f"{directory} holds no shard yet: run lowfc data generate")
+    parts = {k: [] for k in keys}
+    for k in ks:
+        with np.load(shard_path(directory, k)) as z:
+            for name in keys:
+                parts[name].append(z[name])
+    return {name: np.concatenate(v) for name, v in parts.items()}

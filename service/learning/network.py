@@ -1,0 +1,126 @@
+"""The Tokyo Drift network (the paper's section 3), configurable and small.
+
+Two frames as two channels -> a stack of stride-2 convolutions (batch norm, ReLU) -> flattened,
+concatenated with the DM actuation between the frames -> dense layers (ReLU) -> two heads:
+per-mode magnitude (rad, non-negative, trained with MAE) and per-mode sign (logits, BCE).
+The paper found that one regression head does not learn; the split is kept.
+
+``InputNormalisation`` is the one definition of what the network sees, saved in the model
+card: frames as log10 of the pixel power over the unocculted peak, floored and mapped
+linearly to about [-1, 1]; the actuation divided by a scale in rad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["InputNormalisation", "NetworkConfig", "TokyoDriftNet", "magnitude_sign_loss"]
+
+
+@dataclass(frozen=True)
+class InputNormalisation:
+    """Pixel power -> network input, and the actuation scale.
+
+    ``peak``: the unocculted, unaberrated peak pixel power of the instrument (the frames'
+    calibrated power units); ``log_floor``: contrast floor; ``actuation_scale_rad``.
+    """
+
+    peak: float
+    log_floor: float = 1e-7
+    actuation_scale_rad: float = 1.0
+
+    def log_contrast(self, power: np.ndarray) -> np.ndarray:
+        """What the data shards store: log10(power / peak), floored."""
+        return np.log10(np.maximum(np.asarray(power, dtype=np.float64) / self.peak, self.log_floor))
+
+    def frames_from_log(self, log_c):
+        """log10 contrast (numpy or torch) -> network input in [-1, 1]."""
+        half = -0.5 * np.log10(self.log_floor)
+        return (log_c + half) / half
+
+    def frames(self, power: np.ndarray) -> np.ndarray:
+        return self.frames_from_log(self.log_contrast(power)).astype(np.float32)
+
+    def actuation(self, a):
+        return a / self.actuation_scale_rad
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Architecture; ``channels`` are the stride-2 conv layers, ``dense`` the hidden layers."""
+
+    frame_shape: tuple[int, int]
+    num_modes: int
+    channels: tuple[int, ...] = (16, 32, 64, 128)
+    kernel: int = 3
+    dense: tuple[int, ...] = (512, 512)
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        ny, nx = self.frame_shape
+        k = 2 ** len(self.channels)
+        if ny % k or nx % k:
+            raise ValueError(f"frame {ny}x{nx} must be divisible by 2^{len(self.channels)} = {k} "
+                             f"for {len(self.channels)} stride-2 convolutions")
+        if self.kernel % 2 != 1:
+            raise ValueError(f"kernel must be odd, got {self.kernel}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["frame_shape"] = list(self.frame_shape)
+        d["channels"], d["dense"] = list(self.channels), list(self.dense)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetworkConfig":
+        return cls(frame_shape=tuple(d["frame_shape"]), num_modes=int(d["num_modes"]), channels=tuple(d["channels"]),
+                   kernel=int(d["kernel"]), dense=tuple(d["dense"]), dropout=float(d.get("dropout", 0.0)))
+
+
+class TokyoDriftNet(nn.Module):
+    """forward(frames (B, 2, ny, nx), actuation (B, M)) -> (magnitude (B, M), sign logits (B, M))."""
+
+    def __init__(self, config: NetworkConfig):
+        super().__init__()
+        self.config = config
+        layers, c_in = [], 2
+        for c in config.channels:
+            layers += [nn.Conv2d(c_in, c, config.kernel, stride=2, padding=config.kernel // 2, bias=False),
+                       nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+            c_in = c
+        self.features = nn.Sequential(*layers)
+        ny, nx = config.frame_shape
+        k = 2 ** len(config.channels)
+        flat = c_in * (ny // k) * (nx // k)
+        dense, d_in = [], flat + config.num_modes
+        for h in config.dense:
+            dense += [nn.Linear(d_in, h), nn.ReLU(inplace=True)]
+            if config.dropout > 0:
+                dense.append(nn.Dropout(config.dropout))
+            d_in = h
+        self.dense = nn.Sequential(*dense)
+        self.magnitude = nn.Linear(d_in, config.num_modes)
+        self.sign = nn.Linear(d_in, config.num_modes)
+
+    def forward(self, frames: torch.Tensor, actuation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = torch.flatten(self.features(frames), 1)
+        h = self.dense(torch.cat([h, actuation], dim=1))
+        return nn.functional.softplus(self.magnitude(h)), self.sign(h)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def magnitude_sign_loss(magnitude: torch.Tensor, sign_logits: torch.Tensor, target_rad: torch.Tensor,
+                        sign_weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, MAE of the magnitudes in rad, BCE of the signs) for a batch of targets."""
+    mae = (magnitude - target_rad.abs()).abs().mean()
+    bce = nn.functional.binary_cross_entropy_with_logits(sign_logits, (target_rad > 0).to(sign_logits.dtype))
+    return mae + sign_weight * bce, mae, bce
