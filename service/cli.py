@@ -18,6 +18,8 @@ UrlOpt = Annotated[str, typer.Option(envvar="LOWFC_URL", help="control plane URL
 TokenOpt = Annotated[Optional[str], typer.Option(envvar="LOWFC_API_TOKEN", help="bearer token")]
 app.add_typer(bench_app, name="bench")
 app.add_typer(presets_app, name="presets")
+data_app = typer.Typer(help="Tokyo Drift training data.", no_args_is_help=True)
+app.add_typer(data_app, name="data")
 
 PresetOpt = Annotated[str, typer.Option("--preset", "-p", help="preset name or a .yaml/.json instrument file")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override a field, e.g. coronagraph.fpm=corona300")]
@@ -69,26 +71,50 @@ def render(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
 
 @app.command()
 def evaluate(
-    name: Annotated[str, typer.Argument(help="campaign: 2f2f-vs-rms, 2f2f-vs-mask, 2f2f-variants, ff-vs-rms, first-step")],
-    trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's, 100)")] = None,
+    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, 2f2f-vs-rms, 2f2f-vs-mask, 2f2f-variants, "
+                                             "ff-vs-rms, first-step")],
+    trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
     photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
-    iterations: Annotated[int, typer.Option(help="closed-loop iterations per trial")] = 20,
+    iterations: Annotated[Optional[int], typer.Option(help="closed-loop iterations per trial (default: the campaign's)")] = None,
+    model: Annotated[Optional[str], typer.Option(help="td, td-robust: model directory")] = None,
+    algorithm: Annotated[Optional[str], typer.Option(help="td, td-robust: algorithms, comma-separated (td,2f2f)")] = None,
+    higher_order: Annotated[Optional[float], typer.Option(help="td, td-robust: static Noll 22-45 rms (rad)")] = None,
+    bandwidth: Annotated[Optional[float], typer.Option(help="td, td-robust: fractional bandwidth")] = None,
+    lyot_shift: Annotated[Optional[float], typer.Option(help="td, td-robust: Lyot-stop shift, fraction of D")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="td, td-robust: override an instrument field")] = None,
     out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
 ):
     """Closed-loop campaigns that reproduce the paper's figures (JSON table + PNG plot)."""
+    import inspect
+
     from threadpoolctl import threadpool_limits
 
     from .evaluation import run_campaign
+    from .evaluation.campaigns import CAMPAIGNS
 
-    if iterations < 1:
+    if iterations is not None and iterations < 1:
         _fail(f"--iterations must be at least 1, got {iterations}")
-    if photons is not None and photons <= 0:
-        _fail(f"--photons must be positive, got {photons}")
+    for flag, v in (("--photons", photons), ("--higher-order", higher_order), ("--bandwidth", bandwidth),
+                    ("--lyot-shift", lyot_shift)):
+        if v is not None and v < 0 or (flag == "--photons" and v is not None and v <= 0):
+            _fail(f"{flag} must be positive, got {v}")
+    options = {k: v for k, v in (("iterations", iterations), ("model", model), ("higher_order", higher_order),
+                                 ("bandwidth", bandwidth), ("lyot_shift", lyot_shift)) if v is not None}
+    if algorithm is not None:
+        options["algorithms"] = tuple(a.strip() for a in algorithm.split(",") if a.strip())
+    if set_:
+        options["overrides"] = tuple(set_)
+    if name in CAMPAIGNS:
+        accepted = inspect.signature(CAMPAIGNS[name]).parameters
+        for k in options:
+            if k not in accepted:
+                flag = {"algorithms": "algorithm", "overrides": "set"}.get(k, k).replace("_", "-")
+                _fail(f"campaign {name} does not take --{flag}")
     try:
         with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
-            run_campaign(name, out, trials=trials, seed=seed, photons=photons, iterations=iterations)
-    except ValueError as e:
+            run_campaign(name, out, trials=trials, seed=seed, photons=photons, **options)
+    except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
 
 
@@ -99,6 +125,8 @@ def serve(
     instrument: Annotated[Optional[str], typer.Option(help="<inst> of the Zenoh keys (LOWFC_INSTRUMENT)")] = None,
     host: Annotated[Optional[str], typer.Option(help="REST host (LOWFC_API_HOST)")] = None,
     port: Annotated[Optional[int], typer.Option(help="REST port (LOWFC_API_PORT)")] = None,
+    model: Annotated[Optional[str], typer.Option(help="Tokyo Drift model to load, in the models directory (LOWFC_MODEL)")] = None,
+    models_dir: Annotated[Optional[str], typer.Option(help="models directory (LOWFC_MODELS_DIR)")] = None,
 ):
     """Run the correction daemon and its REST control plane (settings from LOWFC_* variables)."""
     import uvicorn
@@ -107,11 +135,11 @@ def serve(
     from .config import Settings
 
     given = {k: v for k, v in dict(preset=preset, overrides=set_, instrument=instrument, api_host=host,
-                                   api_port=port).items() if v}
+                                   api_port=port, model=model, models_dir=models_dir).items() if v}
     try:
         settings = Settings(**given)
         app_ = create_app(settings)
-    except ValueError as e:
+    except (ValueError, LookupError) as e:
         _fail(str(e))
     typer.echo(f"lowfc serve: instrument {settings.instrument}, preset {settings.preset}; Zenoh listens on "
                f"{', '.join(settings.zenoh_listen) or '-'}; API http://{settings.api_host}:{settings.api_port}/docs")
@@ -243,6 +271,99 @@ def bench_loop(
               "--offer-hz >= 0")
     loop.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), seconds=seconds,
              latency_frames=latency_frames, offer_hz=offer_hz)
+
+
+def _dataset_spec(preset, set_, recipe, pairs, shard_size, seed):
+    from .files import resolve_instrument_config
+    from .learning.dataset import DatasetSpec
+    from .learning.workflow import load_recipe, pairs_to_shards
+
+    if pairs < 1 or shard_size < 1:
+        _fail("--pairs and --shard-size must be positive")
+    cfg = resolve_instrument_config(preset, set_)
+    return DatasetSpec(cfg, load_recipe(recipe), seed, shard_size, pairs_to_shards(pairs, shard_size))
+
+
+RecipeOpt = Annotated[str, typer.Option(help="'ideal', 'randomised' or a JSON file of recipe fields")]
+
+
+@data_app.command("generate")
+def data_generate(
+    directory: Annotated[str, typer.Argument(help="dataset directory (shards and dataset.json)")],
+    preset: PresetOpt = "keck-nirc2-lp-vortex", set_: SetOpt = None, recipe: RecipeOpt = "randomised",
+    pairs: Annotated[int, typer.Option(help="training pairs in all")] = 200_000,
+    shard_size: Annotated[int, typer.Option(help="pairs per shard file")] = 5000,
+    seed: Annotated[int, typer.Option(help="base seed; shard k is drawn with (seed, k)")] = 0,
+    workers: Annotated[int, typer.Option(help="processes making shards")] = 2,
+    shards: Annotated[Optional[str], typer.Option(help="only these shards, e.g. 0-9 (a job array's slice)")] = None,
+):
+    """Make Tokyo Drift training pairs (resumable: shards on disk are kept)."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from .learning.dataset import generate
+    from .learning.workflow import make_dataset
+
+    try:
+        spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed)
+        with Progress(transient=True) as bar:
+            task = bar.add_task("shards", total=spec.num_shards)
+            if shards:
+                a, _, b = shards.partition("-")
+                ks = list(range(int(a), int(b or a) + 1))
+                res = generate(directory, spec, ks, progress=lambda k: bar.advance(task))
+            else:
+                res = make_dataset(directory, spec, workers, lambda d, n: bar.update(task, completed=d))
+    except (ValueError, RuntimeError) as e:
+        _fail(str(e))
+    Console().print(f"{res['shards_made']} shard(s) made in {res['seconds']:.0f} s "
+                    f"({res['pairs_per_s']:.0f} pairs/s) in {directory}")
+
+
+@app.command()
+def train(
+    out: Annotated[str, typer.Option(help="model directory to write (models/NAME)")],
+    data: Annotated[str, typer.Option(help="dataset directory (made first when --pairs is given)")],
+    preset: PresetOpt = "keck-nirc2-lp-vortex", set_: SetOpt = None, recipe: RecipeOpt = "randomised",
+    pairs: Annotated[Optional[int], typer.Option(help="make this many pairs first (missing shards only)")] = None,
+    shard_size: Annotated[int, typer.Option(help="pairs per shard file")] = 5000,
+    seed: Annotated[int, typer.Option(help="data and training seed")] = 0,
+    workers: Annotated[int, typer.Option(help="processes making shards")] = 2,
+    epochs: Annotated[int, typer.Option()] = 12,
+    batch_size: Annotated[int, typer.Option()] = 256,
+    learning_rate: Annotated[float, typer.Option()] = 2e-3,
+    patience: Annotated[int, typer.Option(help="early stop after this many epochs without improvement")] = 4,
+    max_minutes: Annotated[Optional[float], typer.Option(help="stop after this much training time")] = None,
+    channels: Annotated[str, typer.Option(help="conv channels, comma-separated")] = "16,32,64,128",
+    dense: Annotated[str, typer.Option(help="dense layers, comma-separated")] = "512,512",
+    resume: Annotated[bool, typer.Option(help="carry on from the checkpoint in DATA/checkpoints/NAME")] = False,
+    search: Annotated[Optional[int], typer.Option(help="run an Optuna TPE + Hyperband search of this many trials")] = None,
+    study: Annotated[str, typer.Option(help="SQLite file of the search (resumes)")] = "out/td-search.sqlite",
+):
+    """Train a Tokyo Drift model into a model directory (card, safetensors weights, ONNX)."""
+    from rich.console import Console
+
+    from .learning.train import TrainSettings
+    from .learning.workflow import train_model
+
+    console = Console()
+    spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed) if pairs else None
+    settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
+                             max_minutes=max_minutes, seed=seed)
+    net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}
+    try:
+        if search:
+            from .learning.search import run_search
+
+            best = run_search(data, spec, settings, search, study, workers=workers, console=console)
+            console.print(f"best trial {best['number']}: validation loss {best['value']:.4f}, {best['params']}")
+            return
+        card = train_model(data, out, spec, settings, net, workers, resume, console)
+    except (ValueError, RuntimeError, FileNotFoundError) as e:
+        _fail(str(e))
+    t = card["training"]
+    console.print(f"wrote {out}: {card['parameters']} parameters, best epoch {t['best_epoch']} "
+                  f"({t['stopped']}), {t['total_minutes_data_and_training']:.1f} min with the data")
 
 
 @presets_app.command("list")

@@ -39,6 +39,7 @@ class Settings(BaseSettings):
     models_dir: Path = Path("models")
     state_file: Path = Path("lowfc-state.json")
     algorithm: str | None = None
+    model: str | None = Field(None, description="Tokyo Drift model to load at start (a directory in models_dir)")
     gain: float = Field(0.5, gt=0, le=1)
     leak: float = Field(1.0, gt=0, le=1)
 

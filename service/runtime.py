@@ -19,7 +19,11 @@ from .daemon.build import build_daemon
 from .daemon.zenoh_config import make_config
 from .files import instrument_from_spec
 
-__all__ = ["CorrectionService"]
+__all__ = ["CorrectionService", "ModelNotFound"]
+
+
+class ModelNotFound(LookupError):
+    """No such model directory in the models directory."""
 
 
 class CorrectionService:
@@ -29,9 +33,18 @@ class CorrectionService:
         saved = self._load_state()
         zconf = make_config(listen=settings.zenoh_listen, connect=settings.zenoh_connect,
                             config_file=settings.zenoh_config)
+        td = None
+        if saved.get("model"):  # the model of the last run, if it still loads
+            try:
+                td = self._read_td(saved["model"])
+            except (LookupError, ValueError):
+                td = None
+        td = td or self._startup_td(settings.model)
+        extra = {} if td is None else {"td": td}
         self.daemon = build_daemon(settings.instrument, self.instrument, zconf,
                                    algorithm=saved.get("algorithm", settings.algorithm),
-                                   gain=saved.get("gain", settings.gain), leak=saved.get("leak", settings.leak))
+                                   gain=saved.get("gain", settings.gain), leak=saved.get("leak", settings.leak),
+                                   extra_estimators=extra)
         self.pipeline = self.daemon.pipeline
 
     # -- persistence ---------------------------------------------------------------------
@@ -43,13 +56,13 @@ class CorrectionService:
             data = json.loads(p.read_text())
         except (OSError, json.JSONDecodeError):
             return {}  # a broken state file must not stop the service: defaults apply
-        return {k: data[k] for k in ("algorithm", "gain", "leak") if k in data}
+        return {k: data[k] for k in ("algorithm", "gain", "leak", "model") if k in data}
 
     def save_state(self) -> None:
         p = Path(self.settings.state_file)
         p.parent.mkdir(parents=True, exist_ok=True)
         doc = {"algorithm": self.pipeline.algorithm, "gain": self.pipeline.controller.gain,
-               "leak": self.pipeline.controller.leak}
+               "leak": self.pipeline.controller.leak, "model": self.pipeline.status()["model"]}
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
         with os.fdopen(fd, "w") as f:
             json.dump(doc, f)
@@ -95,14 +108,48 @@ class CorrectionService:
         return self.status()
 
     def models(self) -> list[dict]:
-        """Model cards found in the models directory (Tokyo Drift models, issue 5)."""
-        root = Path(self.settings.models_dir)
-        out = []
-        for card in sorted(root.glob("*/model_card.json")) if root.is_dir() else []:
+        """The Tokyo Drift model directories in the models directory, with their cards' summaries."""
+        from .learning.model_dir import list_models
+
+        return list_models(self.settings.models_dir)
+
+    def _model_path(self, name: str) -> Path:
+        if not name or name in (".", "..") or "/" in name or "\\" in name:
+            raise ModelNotFound(f"a model is named by its directory in the models directory, got {name!r}")
+        path = Path(self.settings.models_dir) / name
+        if not path.is_dir():
+            names = ", ".join(m["name"] for m in self.models()) or "empty"
+            raise ModelNotFound(f"no model {name!r} in the models directory ({names})")
+        return path
+
+    def _read_td(self, name: str):
+        """A TD estimator from the models directory (ModelNotFound, or ModelDirectoryError naming what is wrong)."""
+        from .learning.model_dir import load_td_estimator
+
+        return load_td_estimator(self._model_path(name), self.instrument)
+
+    def _startup_td(self, name: str | None):
+        """The TD estimator to start with: the configured model (its errors stop the start), or, for an
+        instrument with no training-free estimator, the first model in the directory that fits and loads."""
+        from .daemon.build import available_algorithms
+        from .learning.model_dir import ModelDirectoryError
+
+        if name is not None:
+            return self._read_td(name)
+        if available_algorithms(self.instrument):
+            return None
+        for m in self.models():
             try:
-                doc = json.loads(card.read_text())
-            except (OSError, json.JSONDecodeError):
+                return self._read_td(m["name"])
+            except (ModelDirectoryError, ModelNotFound):
                 continue
-            out.append({"name": card.parent.name, "preset": doc.get("preset"), "modes": doc.get("modes"),
-                        "metrics": doc.get("metrics", {})})
-        return out
+        return None
+
+    def load_model(self, name: str) -> dict:
+        """Load a TD model into the loop; a bad one is refused and the running estimator is kept."""
+        est = self._read_td(name)  # reads and checks outside the lock: the loop runs on meanwhile
+        with self.daemon.lock:
+            event = self.pipeline.install_estimator("td", est, name)
+        self.daemon.emit(event)
+        self.save_state()
+        return self.status()

@@ -96,10 +96,26 @@ def put_gains(body: GainsBody, svc: Service):
     return svc.set_gains(body.gain, body.leak)
 
 
+def _load(svc, name: str):
+    from ..learning.model_dir import ModelDirectoryError
+    from ..runtime import ModelNotFound
+
+    try:
+        return svc.load_model(name)
+    except ModelNotFound as e:
+        raise HTTPException(404, str(e)) from None
+    except (ModelDirectoryError, ValueError) as e:
+        raise HTTPException(409, f"model {name!r} refused, the running estimator is unchanged: {e}") from None
+
+
 @estimator.put("/estimator", dependencies=[Auth])
 def put_estimator(body: EstimatorBody, svc: Service):
-    if body.algorithm == "td":
-        raise HTTPException(409, "no Tokyo Drift model is loaded (POST /models/load first; none is trained yet)")
+    if body.model is not None:
+        if body.algorithm != "td":
+            raise HTTPException(422, "a model is given with algorithm 'td' only")
+        _load(svc, body.model)
+    if body.algorithm == "td" and "td" not in svc.pipeline.estimators:
+        raise HTTPException(409, "no Tokyo Drift model is loaded: POST /models/load, or give one here as 'model'")
     if body.algorithm not in svc.pipeline.estimators:
         raise HTTPException(409, f"{body.algorithm} does not apply to this instrument's "
                                  f"{svc.instrument.system.coronagraph} coronagraph; available: "
@@ -114,10 +130,7 @@ def get_models(svc: Service):
 
 @models.post("/models/load", dependencies=[Auth])
 def post_model_load(body: ModelBody, svc: Service):
-    names = {m["name"] for m in svc.models()}
-    if body.name not in names:
-        raise HTTPException(404, f"no model {body.name!r} in the models directory ({', '.join(sorted(names)) or 'empty'})")
-    raise HTTPException(501, "loading Tokyo Drift models arrives with issue 5")
+    return _load(svc, body.name)
 
 
 @telemetry.get("/telemetry/stream")

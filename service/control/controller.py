@@ -102,7 +102,10 @@ class IntegratorController:
         if c.shape != (self.dm.num_modes,) or not np.all(np.isfinite(c)):
             raise ValueError(f"an estimate has {self.dm.num_modes} finite coefficients, got shape {c.shape}")
         gain = self.gain if estimate.sign_resolved else min(self.gain, self.first_step_gain)
-        command, report = self.dm.clip(self.leak * self.command_rad - gain * c)
+        target = self.leak * self.command_rad - gain * c
+        if estimate.probe_rad is not None:
+            target = target + np.asarray(estimate.probe_rad, dtype=np.float64)
+        command, report = self.dm.clip(target)
         delta = command - self.command_rad
         self.command_rad = command
         diverging = self.monitor.update(estimate.residual_rms_rad)

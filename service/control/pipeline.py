@@ -118,6 +118,18 @@ class Pipeline:
         old, self._algorithm = self._algorithm, name
         return PipelineEvent("algorithm", f"algorithm {old} -> {name}, from the next frame", {"algorithm": name})
 
+    def install_estimator(self, name: str, estimator: Estimator, description: str = "") -> PipelineEvent:
+        """Add or replace an estimator (a loaded model); refused, changing nothing, if it does not fit.
+
+        Replacing the active one takes effect on the next frame; the frame history is kept.
+        """
+        if estimator.frame_shape != self.frame_shape or estimator.num_modes != self.num_modes:
+            raise ValueError(f"estimator {name!r} is for {estimator.frame_shape} frames and {estimator.num_modes} modes; "
+                             f"this loop has {self.frame_shape} and {self.num_modes}")
+        self.estimators[name] = estimator
+        return PipelineEvent("model", f"{name} estimator installed{': ' + description if description else ''}",
+                             {"algorithm": name, "model": description or None})
+
     def set_state(self, state: LoopState | str) -> PipelineEvent:
         new = LoopState(state)
         old, self.state = self.state, new
@@ -241,7 +253,9 @@ class Pipeline:
                           events=restart)
 
     def status(self) -> dict:
+        td = self.estimators.get("td")
         return {"state": self.state.value, "algorithm": self._algorithm, "gain": self.controller.gain,
+                "model": getattr(td, "model_name", None),
                 "leak": self.controller.leak, "frames_in": self.frames_in, "commands_out": self.commands_out,
                 "rejected": dict(self.rejected), "last_frame_id": self._last_frame_id,
                 "last_command_id": self._last_command_id,

@@ -22,12 +22,17 @@ def available_algorithms(instrument: Instrument) -> list[str]:
 
 
 def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: float = 0.5, leak: float = 1.0,
-                   first_step_gain: float = 0.2) -> Pipeline:
+                   first_step_gain: float = 0.2, extra_estimators: dict | None = None) -> Pipeline:
+    """The loop for an instrument: its training-free estimators plus ``extra_estimators`` (a loaded TD)."""
     algs = available_algorithms(instrument)
-    if not algs:
-        raise ValueError(f"no training-free estimator for a {instrument.system.coronagraph!r} coronagraph; "
-                         "load a Tokyo Drift model")
     estimators = {a: make_estimator(a, instrument) for a in algs}
+    estimators.update(extra_estimators or {})
+    if not estimators:
+        raise ValueError(f"no training-free estimator for a {instrument.system.coronagraph!r} coronagraph; "
+                         "give a Tokyo Drift model (LOWFC_MODEL, a directory in the models directory)")
+    algs = list(estimators)
+    if algorithm is not None and algorithm not in estimators:
+        algorithm = None  # e.g. a saved 'td' whose model is gone: the first available one
     ctl = IntegratorController(instrument.dm, gain=gain, leak=leak, first_step_gain=first_step_gain)
     return Pipeline(estimators, algorithm or algs[0], ctl, FrameCalibration.from_detector_config(instrument.config.detector),
                     accepted_dtypes=("uint16", "int32", "float32", "float64"))

@@ -92,6 +92,10 @@ class ModalEstimate:
     algorithm : str
     info : dict
         Estimator-specific diagnostics (iterations, pixels used, ...).
+    probe_rad : ndarray or None
+        A DM move the estimator asks for, added to the next command as it is (not scaled by a
+        gain): the diversity of a first step when the estimator cannot measure from one frame
+        (Tokyo Drift).
     """
 
     coefficients_rad: np.ndarray
@@ -99,6 +103,7 @@ class ModalEstimate:
     sign_resolved: bool
     algorithm: str
     info: dict = field(default_factory=dict)
+    probe_rad: np.ndarray | None = None
 
     @property
     def residual_rms_rad(self) -> float:

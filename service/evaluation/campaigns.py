@@ -10,6 +10,13 @@
   FastAndFurious run from the same initial states on the same instrument beside it.
 * ``first-step``: the two rules for the unresolved even signs of the first frame, for F&F
   and 2F2F, from 0.9 to 1.5 rad.
+* ``td``: Tokyo Drift on the NIRC2 L' vortex (the paper's section 3): 1000 random initial states
+  over 0.1-3.5 rad, 16 iterations, gain 0.6, rows per 0.1 rad bin. ``algorithms=("td", "2f2f")``
+  adds 2F2F from the same initial states; it is not defined on the vortex (a phase mask), so it
+  runs on the same Keck pupil and modes behind NIRC2's corona100 Lyot mask in K (labelled so).
+* ``td-robust``: the same loop (0.1-3.0 rad) with what an instrument adds: ``higher_order``
+  (static Noll 22-45, rad rms), ``photons``, ``bandwidth`` (fraction, 5 wavelengths),
+  ``lyot_shift`` (fraction of D along x); converged still means the corrected modes <= 0.1 rad.
 
 Every campaign is seeded; a row is ``{"x", "trials", "converged_fraction", "final_rms_mean",
 "final_rms_sem", "final_rms_median"}`` (x the initial rms in rad or the spot radius in
@@ -172,7 +179,95 @@ def campaign_first_step(trials=60, seed=0, photons=None, iterations=20, progress
                    {"x": "initial rms (rad)", "presets": "ff: keck-nirc2-k without coronagraph; 2f2f: keck-nirc2-k"}), rows
 
 
+DEFAULT_TD_MODEL = "models/nirc2-vortex-20"
+TD_PRESET = "keck-nirc2-lp-vortex"
+LINEAR_SIBLING = "keck-nirc2-k"
+
+
+def _binned_rows(result, bins: np.ndarray, algorithm: str) -> list[dict]:
+    """Rows per initial-rms bin (x its centre) of one run over random initial states."""
+    from .closed_loop import TrialResult
+
+    rows = []
+    idx = np.digitize(result.initial_rms_rad, bins) - 1
+    for b in range(len(bins) - 1):
+        sel = idx == b
+        if not sel.any():
+            continue
+        sub = TrialResult(result.initial_rms_rad[sel], result.final_rms_rad[sel], result.history_rms_rad[sel],
+                          result.estimate_ms, 0, None if result.final_residual_rad is None else result.final_residual_rad[sel])
+        row = summarise(round(0.5 * (bins[b] + bins[b + 1]), 3), sub)
+        row.pop("final_mode_abs_median_rad", None)
+        rows.append({"algorithm": algorithm, **row})
+    return rows
+
+
+def td_config(photons=None, bandwidth=None, lyot_shift=None, overrides=()) -> InstrumentConfig:
+    over = list(overrides) + _noise_overrides(photons)
+    if bandwidth:
+        over += [f"band.bandwidth_fraction={bandwidth:g}", "band.num_wavelengths=5"]
+    if lyot_shift:
+        over += [f"coronagraph.lyot_stop.shift_x_fraction={lyot_shift:g}"]
+    return apply_overrides(get_preset(TD_PRESET), over)
+
+
+def _higher_order_phases(inst: Instrument, rms: float, trials: int, seed: int, noll=(22, 45)) -> np.ndarray:
+    """Static phases over Noll 22-45 (orthonormal to the corrected modes), ``rms`` rad each trial."""
+    from ..optics.zernike import make_zernike_modes
+
+    first = inst.first_noll
+    modes = make_zernike_modes(noll[1] - first + 1, inst.system.pupil_grid, first)[noll[0] - first:]
+    c = np.random.default_rng([seed, 22]).normal(size=(trials, modes.shape[0]))
+    c *= rms / np.linalg.norm(c, axis=1, keepdims=True)
+    return c @ modes
+
+
+def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
+                algorithms=("td",), higher_order=None, bandwidth=None, lyot_shift=None, rms_range=(0.1, 3.5),
+                overrides=()):
+    """The paper's TD campaign on the NIRC2 vortex: random initial states over 0.1-3.5 rad, 16
+    iterations, gain 0.6, rows per 0.1 rad bin of the initial rms; other algorithms on the same states."""
+    from ..learning.model_dir import load_td_estimator
+
+    config = td_config(photons, bandwidth, lyot_shift, overrides)
+    settings = LoopSettings(iterations=iterations, gain=0.6, noise=photons is not None)
+    inst = Instrument(config, seed=seed)
+    rng = np.random.default_rng(seed)
+    rms = rng.uniform(*rms_range, trials)
+    initial = np.array([inst.random_aberration(r, rng) for r in rms])
+    extra = None if not higher_order else _higher_order_phases(inst, higher_order, trials, seed)
+    bins = np.round(np.arange(rms_range[0], rms_range[1] + 1e-9, 0.1), 3)
+    rows, times = [], {}
+    for alg in algorithms:
+        run_inst, label = inst, alg
+        if alg != "td":
+            # F&F and 2F2F are not defined on the vortex (a phase mask): they run on the same pupil,
+            # modes, noise and initial states behind NIRC2's smallest classical Lyot mask instead.
+            sibling = apply_overrides(get_preset(LINEAR_SIBLING), list(overrides) + _noise_overrides(photons))
+            run_inst, label = Instrument(sibling, seed=seed), f"{alg} ({LINEAR_SIBLING}, corona100)"
+        est = load_td_estimator(model, run_inst) if alg == "td" else make_estimator(alg, run_inst)
+        run_inst.detector.rng = np.random.default_rng([seed, 1])  # the same noise draws for every algorithm
+        res = run_trials(run_inst, est, initial, settings, progress, extra_phase_rad=extra)
+        rows += _binned_rows(res, bins, label)
+        times[label] = float(np.median(res.estimate_ms))
+    extra_h = {"model": model, "x": "initial rms (rad), 0.1 rad bins", "estimate_ms_median": times,
+               "higher_order_rms_rad": higher_order or 0.0, "lyot_shift_fraction_of_d": lyot_shift or 0.0,
+               "algorithms": list(algorithms)}
+    return _header(config, settings, "+".join(algorithms), extra_h), rows
+
+
+def campaign_td_robust(trials=500, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
+                       algorithms=("td",), higher_order=None, bandwidth=None, lyot_shift=None, overrides=()):
+    """TD with what an instrument adds (higher orders, noise, bandwidth, Lyot-stop shift), up to 3 rad."""
+    if not (higher_order or photons or bandwidth or lyot_shift):
+        raise ValueError("td-robust needs at least one of --higher-order, --photons, --bandwidth, --lyot-shift")
+    return campaign_td(trials, seed, photons, iterations, progress, model, algorithms, higher_order, bandwidth,
+                       lyot_shift, rms_range=(0.1, 3.0), overrides=overrides)
+
+
 CAMPAIGNS = {
+    "td": campaign_td,
+    "td-robust": campaign_td_robust,
     "2f2f-vs-rms": campaign_2f2f_vs_rms,
     "2f2f-vs-mask": campaign_2f2f_vs_mask,
     "2f2f-variants": campaign_2f2f_variants,
@@ -190,7 +285,7 @@ def _plot(name: str, header: dict, rows: list[dict], path: Path) -> None:
     fig, (ax, axc) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     groups = {}
     for r in rows:
-        groups.setdefault(r.get("variant", header["algorithm"]), []).append(r)
+        groups.setdefault(r.get("variant", r.get("algorithm", header["algorithm"])), []).append(r)
     for label, g in groups.items():
         x = np.array([r["x"] for r in g])
         ax.errorbar(x, [r["final_rms_mean"] for r in g], yerr=[r["final_rms_sem"] for r in g], marker="o",
@@ -242,6 +337,9 @@ def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     suffix = "" if photons is None else f"-{photons:.0e}".replace("+", "")
+    for opt, tag in (("higher_order", "ho"), ("bandwidth", "bw"), ("lyot_shift", "lyot")):
+        if options.get(opt):
+            suffix += f"-{tag}{options[opt]:g}"
     json_path, png_path = out / f"{name}{suffix}.json", out / f"{name}{suffix}.png"
     json_path.write_text(json.dumps(doc, indent=2))
     _plot(name, header, rows, png_path)

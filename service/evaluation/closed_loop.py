@@ -43,10 +43,19 @@ class TrialResult:
 
 
 def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSettings,
-               progress=None) -> TrialResult:
-    """Run the closed loop from each initial aberration (rows of ``initial_rad``)."""
+               progress=None, extra_phase_rad: np.ndarray | None = None) -> TrialResult:
+    """Run the closed loop from each initial aberration (rows of ``initial_rad``).
+
+    ``extra_phase_rad`` (T, pupil samples): a static phase outside the corrected modes per trial
+    (higher orders the DM does not correct); the residual is still measured over the corrected modes.
+    """
     ab = np.atleast_2d(np.asarray(initial_rad, dtype=np.float64))
     T, n = ab.shape
+    extra = None
+    if extra_phase_rad is not None:
+        import torch
+
+        extra = torch.as_tensor(np.asarray(extra_phase_rad).reshape(T, -1), dtype=torch.float32)
     calib = FrameCalibration.from_detector_config(instrument.config.detector)
     controllers = [IntegratorController(instrument.dm, settings.gain, settings.leak, settings.first_step_gain)
                    for _ in range(T)]
@@ -58,7 +67,10 @@ def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSet
     rejected = 0
     for it in range(settings.iterations):
         history[:, it] = np.linalg.norm(ab + commands, axis=1)
-        images = instrument.images(ab + commands)
+        if extra is None:
+            images = instrument.images(ab + commands)
+        else:
+            images = instrument.propagator.images(instrument.phases(ab + commands, include_extra=False) + extra).numpy()
         if settings.noise:
             adu = instrument.detector.expose(images)
             frames, masks = calib.to_power(adu), calib.saturated(adu)

@@ -73,13 +73,16 @@ def write_spec(directory, spec: DatasetSpec) -> None:
     os.replace(tmp, p)
 
 
-def generate_shard(spec: DatasetSpec, k: int, instrument=None) -> dict:
-    """Draw shard k (numpy arrays) with seed (spec.seed, k)."""
+def make_generator(spec: DatasetSpec) -> Generator:
     from ..optics.instrument import Instrument
 
-    inst = instrument or Instrument(spec.instrument_config, seed=0)
-    rng = np.random.default_rng([spec.seed, k])
-    return Generator(inst, spec.recipe, rng).sample(spec.shard_size).arrays()
+    return Generator(Instrument(spec.instrument_config, seed=0), spec.recipe)
+
+
+def generate_shard(spec: DatasetSpec, k: int, generator: Generator | None = None) -> dict:
+    """Draw shard k (numpy arrays) with seed (spec.seed, k)."""
+    gen = generator or make_generator(spec)
+    return gen.sample(spec.shard_size, np.random.default_rng([spec.seed, k])).arrays()
 
 
 def _write_shard(directory, k: int, arrays: dict) -> None:
@@ -91,14 +94,12 @@ def _write_shard(directory, k: int, arrays: dict) -> None:
 
 def generate(directory, spec: DatasetSpec, shards=None, progress=None) -> dict:
     """Make the shards (default: all) that are not on disk yet; returns timing figures."""
-    from ..optics.instrument import Instrument
-
     write_spec(directory, spec)
     todo = [k for k in (range(spec.num_shards) if shards is None else shards) if not shard_path(directory, k).exists()]
-    inst = Instrument(spec.instrument_config, seed=0) if todo else None
+    gen = make_generator(spec) if todo else None
     t0 = time.perf_counter()
     for k in todo:
-        _write_shard(directory, k, generate_shard(spec, k, inst))
+        _write_shard(directory, k, generate_shard(spec, k, gen))
         if progress is not None:
             progress(k)
     dt = time.perf_counter() - t0

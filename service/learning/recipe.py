@@ -15,7 +15,8 @@ One sample is a pair of frames and the DM change between them (the paper, "Model
 Domain randomisation (each a parameter; zero turns it off): static higher-order aberration
 outside the corrected modes (Noll ``higher_order_noll``) present in both frames and a varying
 part in the current frame only; pointing jitter (tip/tilt change not in the actuation);
-photon, read and background noise over a range of flux, with a flux calibration error;
+photon, read and background noise over a range of flux, with a flux calibration error and
+saturation at a full well;
 bandwidth; Lyot-stop and pupil shifts and rotations.
 
 Frames are stored as log10 of the pixel power over the unocculted, unaberrated peak (floored at
@@ -68,6 +69,7 @@ class DataRecipe(BaseModel):
     read_noise_e: Range = Field((0.0, 20.0), description="read-noise range (e- rms)")
     background_e_per_px: Range = Field((0.0, 10.0), description="background range (e-/px, subtracted)")
     flux_error: float = Field(0.0, ge=0, lt=1, description="max relative flux calibration error")
+    full_well_e: float | None = Field(None, gt=0, description="pixels clip here (saturation); None: never")
     bandwidths: tuple[float, ...] = Field((0.0,), description="fractional bandwidths drawn from (0: monochromatic)")
     bandwidth_probabilities: tuple[float, ...] | None = Field(None, description="their probabilities (None: equal)")
     bandwidth_wavelengths: int = Field(3, ge=2, description="wavelengths of a polychromatic sample")
@@ -106,7 +108,7 @@ class DataRecipe(BaseModel):
     def randomised(cls, **overrides) -> "DataRecipe":
         """The domain randomisation of the shipped models (a real instrument, not the ideal case)."""
         base = dict(jitter_rms_rad=0.02, higher_order_rms_rad=(0.0, 0.3), higher_order_varying_rms_rad=0.03,
-                    noise_free_fraction=0.3, photons_per_frame=(3e5, 3e9), flux_error=0.2,
+                    noise_free_fraction=0.3, photons_per_frame=(3e5, 3e9), flux_error=0.2, full_well_e=1e5,
                     bandwidths=(0.0, 0.1, 0.15), bandwidth_probabilities=(0.6, 0.2, 0.2),
                     lyot_shift_fraction=0.03, lyot_rotation_deg=2.0, pupil_shift_fraction=0.01,
                     misaligned_fraction=0.5)
@@ -149,14 +151,19 @@ def _log_uniform(rng: np.random.Generator, r: Range, n: int) -> np.ndarray:
 
 
 class Generator:
-    """Draws samples of a recipe for one instrument (an ``Instrument``; its detector is not used)."""
+    """Draws samples of a recipe for one instrument (an ``Instrument``; its detector is not used).
 
-    def __init__(self, instrument, recipe: DataRecipe, rng: np.random.Generator):
+    Built once per process (the propagators of the bandwidths); ``sample(n, rng)`` draws from
+    the generator it is given, misaligned stops and pupils included, so a shard depends on its
+    seed only.
+    """
+
+    def __init__(self, instrument, recipe: DataRecipe):
         from ..optics.propagator import BatchedPropagator
         from ..optics.system import band_wavelengths
         from ..optics.zernike import make_zernike_modes
 
-        self.instrument, self.recipe, self.rng = instrument, recipe, rng
+        self.instrument, self.recipe = instrument, recipe
         sysm = instrument.system
         self.num_modes = instrument.num_modes
         self.peak = instrument.unocculted_peak
@@ -182,9 +189,8 @@ class Generator:
         self._nominal_pupil = torch.as_tensor(np.asarray(sysm.pupil_field).reshape(n, n), dtype=torch.float32)
         self._nominal_stop = (None if sysm.lyot_stop is None else
                               torch.as_tensor(np.asarray(sysm.lyot_stop).reshape(n, n), dtype=torch.float32))
-        self._bank = self._misalignment_bank() if recipe.misaligned_fraction > 0 else None
 
-    def _misalignment_bank(self):
+    def _misalignment_bank(self, rng: np.random.Generator):
         """Shifted and rotated copies of the Lyot stop and the pupil (linear interpolation)."""
         from scipy import ndimage
 
@@ -194,19 +200,19 @@ class Generator:
         stop = None if sysm.lyot_stop is None else np.asarray(sysm.lyot_stop, dtype=np.float64).reshape(n, n)
         stops, pupils = [], []
         for _ in range(r.misalignment_bank):
-            dy, dx = self.rng.uniform(-1, 1, 2) * r.lyot_shift_fraction * n
-            rot = self.rng.uniform(-1, 1) * r.lyot_rotation_deg
+            dy, dx = rng.uniform(-1, 1, 2) * r.lyot_shift_fraction * n
+            rot = rng.uniform(-1, 1) * r.lyot_rotation_deg
             if stop is not None:
                 s = ndimage.rotate(stop, rot, reshape=False, order=1, mode="constant") if rot else stop
                 stops.append(np.clip(ndimage.shift(s, (dy, dx), order=1, mode="constant"), 0, 1))
-            py, px = self.rng.uniform(-1, 1, 2) * r.pupil_shift_fraction * n
+            py, px = rng.uniform(-1, 1, 2) * r.pupil_shift_fraction * n
             pupils.append(np.clip(ndimage.shift(amp, (py, px), order=1, mode="constant"), 0, None))
         as_t = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)  # noqa: E731
         return (as_t(stops) if stops else None), as_t(pupils)
 
-    def draw_errors(self, n: int) -> dict:
+    def draw_errors(self, n: int, rng: np.random.Generator) -> dict:
         """The modal part of n samples (no rendering): initial error, actuation, current error."""
-        r, rng, m = self.recipe, self.rng, self.num_modes
+        r, m = self.recipe, self.num_modes
         small = rng.random(n) < r.small_error_fraction
         rms = np.where(small, _log_uniform(rng, r.small_rms_rad, n), rng.uniform(*r.initial_rms_rad, n))
         e1 = _random_directions(rng, n, m, rms)
@@ -227,8 +233,8 @@ class Generator:
         e1, act, e2 = e1 * scale[:, None], act * scale[:, None], e2 * scale[:, None]
         return {"initial_rad": e1, "actuation_rad": act, "target_rad": e2, "gain": gain, "probe": probe}
 
-    def _noisy(self, power: torch.Tensor, photons: np.ndarray) -> torch.Tensor:
-        r, rng = self.recipe, self.rng
+    def _noisy(self, power: torch.Tensor, photons: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+        r = self.recipe
         n = power.shape[0]
         read = torch.as_tensor(rng.uniform(*r.read_noise_e, n), dtype=torch.float32).view(-1, 1, 1)
         bg = torch.as_tensor(rng.uniform(*r.background_e_per_px, n), dtype=torch.float32).view(-1, 1, 1)
@@ -237,12 +243,14 @@ class Generator:
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         electrons = torch.poisson(power.clamp_min(0) * ph * flux + bg, generator=gen)
         electrons = electrons + read * torch.randn(power.shape, generator=gen)
+        if r.full_well_e is not None:
+            electrons = electrons.clamp(max=r.full_well_e)
         return (electrons - bg) / ph  # calibrated with the nominal flux: the flux error stays
 
-    def sample(self, n: int) -> SampleBatch:
+    def sample(self, n: int, rng: np.random.Generator) -> SampleBatch:
         """Draw and render n training pairs."""
-        r, rng, inst = self.recipe, self.rng, self.instrument
-        d = self.draw_errors(n)
+        r, inst = self.recipe, self.instrument
+        d = self.draw_errors(n, rng)
         phases = [inst.phases(d["target_rad"], include_extra=False), inst.phases(d["initial_rad"], include_extra=False)]
         ho_rms = np.zeros(n)
         if self.higher is not None:
@@ -255,10 +263,10 @@ class Generator:
         probs = r.bandwidth_probabilities
         bw_idx = rng.choice(len(r.bandwidths), size=n, p=probs)
         bandwidth = np.asarray(r.bandwidths)[bw_idx]
-        misaligned = rng.random(n) < r.misaligned_fraction if self._bank is not None else np.zeros(n, bool)
+        misaligned = rng.random(n) < r.misaligned_fraction
         stops = pupils = None
         if misaligned.any():
-            bank_stops, bank_pupils = self._bank
+            bank_stops, bank_pupils = self._misalignment_bank(rng)
             pick = torch.as_tensor(rng.integers(0, bank_pupils.shape[0], n))
             which = torch.as_tensor(misaligned).view(-1, 1, 1)
             pupils = torch.where(which, bank_pupils[pick], self._nominal_pupil)
@@ -280,7 +288,7 @@ class Generator:
         if noisy.any():
             idx = torch.as_tensor(np.flatnonzero(noisy))
             for ch in range(2):
-                power[idx, ch] = self._noisy(power[idx, ch], photons[idx.numpy()])
+                power[idx, ch] = self._noisy(power[idx, ch], photons[idx.numpy()], rng)
         log_c = torch.log10(torch.clamp(power / self.peak, min=r.log_floor)).to(torch.float16).numpy()
         return SampleBatch(log_c, d["actuation_rad"].astype(np.float32), d["target_rad"].astype(np.float32),
                            d["initial_rad"].astype(np.float32), d["gain"].astype(np.float32), d["probe"],

@@ -35,7 +35,8 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
                        spider_width=p.spider_width, keck_gap_padding=p.keck_gap_padding, user_array=user_pupil)
     c = config.coronagraph
     stop = make_lyot_stop(c.lyot_stop.kind, pg, pupil, outer_diameter_fraction=c.lyot_stop.outer_diameter_fraction,
-                          inner_diameter_fraction=c.lyot_stop.inner_diameter_fraction)
+                          inner_diameter_fraction=c.lyot_stop.inner_diameter_fraction,
+                          shift_fraction=(c.lyot_stop.shift_x_fraction, c.lyot_stop.shift_y_fraction))
     wavelengths, weights = band_wavelengths(config.bandwidth_fraction, config.band.num_wavelengths)
     camera = make_camera_grid(config.detector.num_px, config.px_per_lod)
     return OpticalSystem(pupil_grid=pg, pupil=pupil, camera_grid=camera, wavelengths=wavelengths, weights=weights,

@@ -72,6 +72,8 @@ class LyotStopConfig(_Strict):
     kind: Literal["none", "circular", "pupil"] = "none"
     outer_diameter_fraction: float = Field(1.0, gt=0.0, le=1.0)
     inner_diameter_fraction: float = Field(0.0, ge=0.0, lt=1.0)
+    shift_x_fraction: float = Field(0.0, gt=-0.2, lt=0.2, description="misalignment along x, fraction of D")
+    shift_y_fraction: float = Field(0.0, gt=-0.2, lt=0.2, description="misalignment along y, fraction of D")
 
     @model_validator(mode="after")
     def _check(self):

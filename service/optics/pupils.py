@@ -79,15 +79,31 @@ def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spi
 
 
 def make_lyot_stop(kind: str, pupil_grid, pupil: np.ndarray, *, outer_diameter_fraction: float = 1.0,
-                   inner_diameter_fraction: float = 0.0) -> np.ndarray | None:
+                   inner_diameter_fraction: float = 0.0, shift_fraction: tuple[float, float] = (0.0, 0.0)
+                   ) -> np.ndarray | None:
     """Lyot stop transmission, or None for no stop.
 
     'circular': an annulus of outer/inner diameter fractions of D.
     'pupil': the pupil itself, scaled about its centre by ``outer_diameter_fraction``
     (an undersized, pupil-shaped stop), times the circular annulus.
+    ``shift_fraction`` (x, y): a misaligned stop, moved by these fractions of D (linear
+    interpolation of the aligned one).
     """
     if kind == "none":
         return None
+    stop = _aligned_lyot_stop(kind, pupil_grid, pupil, outer_diameter_fraction, inner_diameter_fraction)
+    dx, dy = shift_fraction
+    if dx == 0 and dy == 0:
+        return stop
+    from scipy.ndimage import shift
+
+    n = pupil_grid.shape[0]
+    d = float(pupil_grid.delta[0])
+    moved = shift(stop.reshape(n, n), (dy / d, dx / d), order=1, mode="constant", cval=0.0)
+    return np.clip(moved, 0.0, 1.0).ravel()
+
+
+def _aligned_lyot_stop(kind, pupil_grid, pupil, outer_diameter_fraction, inner_diameter_fraction) -> np.ndarray:
     annulus = make_obstructed_circular_aperture(outer_diameter_fraction, inner_diameter_fraction / max(outer_diameter_fraction, 1e-12))
     stop = _evaluate(annulus, pupil_grid)
     if kind == "circular":

@@ -1,0 +1,69 @@
+"""Tokyo Drift (the paper's section 3): a network over the last two frames and the DM change.
+
+For any coronagraph (the vortex included) and errors well beyond 1 rad rms. The network
+(``service.learning.network``) predicts each mode's magnitude and sign in the current frame
+from the current and the previous frame (normalised as its model card says) and the DM
+command change between them. Inference runs through ONNX Runtime (one thread by default:
+the loop's frames are small); torch stays the training tool.
+
+First frame (no previous frame): nothing can be measured; the estimate asks for a small
+diversity move (``probe_rad``, a fixed random direction of ``probe_rms_rad``) that the
+controller adds to the command, and the next frame pairs with this one.
+
+The estimator is built from the card and the ONNX bytes (no file access here:
+``service.learning.model_dir.read_model`` reads and verifies a model directory).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..learning.network import InputNormalisation
+from .base import Estimator, ModalEstimate
+
+__all__ = ["TokyoDrift"]
+
+
+class TokyoDrift(Estimator):
+    name = "td"
+
+    def __init__(self, card: dict, onnx_bytes: bytes, probe_rms_rad: float = 0.1, threads: int = 1,
+                 probe_seed: int = 0):
+        import onnxruntime as ort
+
+        ny, nx = card["frame_shape"]
+        modes = card["modes"]
+        super().__init__((ny, nx), modes["num_modes"], modes.get("first_noll", 2))
+        self.card = card
+        self.model_name = card.get("name")
+        self.norm = InputNormalisation(**card["normalisation"])
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads)
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(onnx_bytes, so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # ONNX Runtime raises its own types for a malformed graph
+            raise ValueError(f"the model's ONNX graph cannot be loaded: {e}") from None
+        d = np.random.default_rng(probe_seed).normal(size=self.num_modes)
+        self.probe = d * (probe_rms_rad / np.linalg.norm(d))
+
+    def predict(self, frames: np.ndarray, previous: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Batched inference: (B, ny, nx) power frames -> (coefficients (B, M), P(positive) (B, M))."""
+        x = np.stack([self.norm.frames(frames), self.norm.frames(previous)], axis=1).astype(np.float32)
+        a = np.asarray(self.norm.actuation(np.asarray(dm_change_rad, dtype=np.float64)), dtype=np.float32)
+        mag, logit = self.session.run(None, {"frames": x, "actuation": a})
+        p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
+        return mag.astype(np.float64) * np.where(logit >= 0, 1.0, -1.0), p
+
+    def first_step(self) -> ModalEstimate:
+        return ModalEstimate(np.zeros(self.num_modes), 0.0, False, self.name, {"probe": True, "model": self.model_name},
+                             probe_rad=self.probe.copy())
+
+    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
+        p, prev, d = self.check_inputs(frame, previous, dm_change_rad)
+        if prev is None:
+            return self.first_step()
+        c, prob = self.predict(p[None], prev[None], d[None])
+        confidence = float(np.mean(np.abs(2 * prob[0] - 1)))  # how sure the sign head is, in [0, 1]
+        return ModalEstimate(c[0], confidence, True, self.name, {"model": self.model_name})

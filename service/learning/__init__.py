@@ -1,0 +1,1 @@
+"""Tokyo Drift learning: training data (recipe, shards), the network, training, model directories."""

@@ -1,0 +1,171 @@
+"""A trained model is a directory: ``card.json``, ``weights.safetensors``, ``model.onnx``.
+
+The card says what the model is for (preset, instrument configuration, modes, frame shape), how
+its inputs are normalised, what data and training made it (recipe, pairs, seconds, hardware),
+the exact command that retrains it, the campaign metrics, and the SHA-256 of both weight files.
+Loading checks the hashes (a corrupted or truncated file is refused) and, through
+``check_matches``, that the card fits the running instrument, naming the field that differs.
+Weights are safetensors (never a pickle); the loop runs the ONNX export through ONNX Runtime.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from .network import InputNormalisation, NetworkConfig, TokyoDriftNet
+
+__all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network",
+           "load_td_estimator", "read_model", "save_model", "list_models"]
+
+CARD, WEIGHTS, ONNX = "card.json", "weights.safetensors", "model.onnx"
+CARD_FORMAT = "lowfc-td-model/1"
+
+
+class ModelDirectoryError(ValueError):
+    """A model directory that cannot be used, with the reason."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def export_onnx(net: TokyoDriftNet) -> bytes:
+    """The network as an ONNX graph with a dynamic batch axis (inputs frames, actuation)."""
+    import warnings
+
+    net = net.eval()
+    ny, nx = net.config.frame_shape
+    f, a = torch.zeros(1, 2, ny, nx), torch.zeros(1, net.config.num_modes)
+    buf = io.BytesIO()
+    axes = {k: {0: "batch"} for k in ("frames", "actuation", "magnitude", "sign_logits")}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exporter's deprecation notes about its own future
+        torch.onnx.export(net, (f, a), buf, input_names=["frames", "actuation"],
+                          output_names=["magnitude", "sign_logits"], dynamic_axes=axes, dynamo=False,
+                          opset_version=17)
+    return buf.getvalue()
+
+
+def save_model(directory, net: TokyoDriftNet, card: dict) -> dict:
+    """Write weights, ONNX and the card (with the hashes and the parameter count); returns the card."""
+    from safetensors.torch import save_file
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(d / WEIGHTS))
+    (d / ONNX).write_bytes(export_onnx(net))
+    card = {**card, "format": CARD_FORMAT, "network": net.config.to_dict(), "parameters": net.num_parameters(),
+            "files": {WEIGHTS: {"sha256": _sha256(d / WEIGHTS), "bytes": (d / WEIGHTS).stat().st_size},
+                      ONNX: {"sha256": _sha256(d / ONNX), "bytes": (d / ONNX).stat().st_size}}}
+    tmp = d / (CARD + ".part")
+    tmp.write_text(json.dumps(card, indent=1))
+    os.replace(tmp, d / CARD)
+    return card
+
+
+def load_card(directory) -> dict:
+    d = Path(directory)
+    p = d / CARD
+    if not p.exists():
+        raise ModelDirectoryError(f"{d} is not a model directory: {CARD} is missing")
+    try:
+        card = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ModelDirectoryError(f"{p} is not valid JSON: {e}") from None
+    if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
+        raise ModelDirectoryError(f"{p}: format is {card.get('format') if isinstance(card, dict) else None!r}, "
+                                  f"expected {CARD_FORMAT!r}")
+    for k in ("preset", "modes", "frame_shape", "normalisation", "network", "files"):
+        if k not in card:
+            raise ModelDirectoryError(f"{p}: the card has no {k!r} field")
+    return card
+
+
+def _verified(directory: Path, card: dict, name: str) -> Path:
+    p = directory / name
+    if not p.exists():
+        raise ModelDirectoryError(f"{directory}: {name} is missing")
+    want = card["files"].get(name, {}).get("sha256")
+    if want is None:
+        raise ModelDirectoryError(f"{directory}: the card gives no sha256 for {name}")
+    if _sha256(p) != want:
+        raise ModelDirectoryError(f"{directory}: {name} does not match the sha256 in its card (corrupted or replaced)")
+    return p
+
+
+def read_model(directory) -> tuple[dict, bytes]:
+    """(card, ONNX bytes) of a model directory, the ONNX file checked against its hash."""
+    d = Path(directory)
+    card = load_card(d)
+    return card, _verified(d, card, ONNX).read_bytes()
+
+
+def load_network(directory) -> tuple[dict, TokyoDriftNet]:
+    """(card, torch network) of a model directory, the weights checked against their hash."""
+    from safetensors.torch import load_file
+
+    d = Path(directory)
+    card = load_card(d)
+    net = TokyoDriftNet(NetworkConfig.from_dict(card["network"]))
+    try:
+        net.load_state_dict(load_file(str(_verified(d, card, WEIGHTS))))
+    except RuntimeError as e:
+        raise ModelDirectoryError(f"{d}: the weights do not fit the card's network: {e}") from None
+    return card, net.eval()
+
+
+def normalisation(card: dict) -> InputNormalisation:
+    return InputNormalisation(**card["normalisation"])
+
+
+def check_matches(card: dict, instrument) -> None:
+    """Raise ModelDirectoryError naming the first field where the card and the instrument differ."""
+    want = {"preset": instrument.config.name, "modes.num_modes": instrument.num_modes,
+            "modes.first_noll": instrument.first_noll, "frame_shape": list(instrument.frame_shape),
+            "coronagraph": instrument.config.coronagraph.kind}
+    have = {"preset": card.get("preset"), "modes.num_modes": card.get("modes", {}).get("num_modes"),
+            "modes.first_noll": card.get("modes", {}).get("first_noll"), "frame_shape": list(card.get("frame_shape", [])),
+            "coronagraph": card.get("coronagraph", want["coronagraph"])}
+    for k in want:
+        if have[k] != want[k]:
+            raise ModelDirectoryError(f"model {card.get('name')!r} was trained for {k} = {have[k]!r}; "
+                                      f"the running instrument has {want[k]!r}")
+
+
+def list_models(models_dir) -> list[dict]:
+    """Summaries of the model directories under ``models_dir`` (unreadable ones say why)."""
+    out = []
+    root = Path(models_dir)
+    if not root.is_dir():
+        return out
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        try:
+            c = load_card(d)
+            out.append({"name": d.name, "preset": c["preset"], "modes": c["modes"], "frame_shape": c["frame_shape"],
+                        "parameters": c.get("parameters"), "metrics": c.get("metrics", {})})
+        except ModelDirectoryError as e:
+            if (d / CARD).exists():
+                out.append({"name": d.name, "error": str(e)})
+    return out
+
+
+def load_td_estimator(directory, instrument, **options):
+    """A ``TokyoDrift`` estimator from a verified model directory that fits ``instrument``."""
+    from ..estimators.tokyo_drift import TokyoDrift
+
+    card, onnx_bytes = read_model(directory)
+    check_matches(card, instrument)
+    try:
+        return TokyoDrift(card, onnx_bytes, **options)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelDirectoryError(f"{directory}: the model cannot be built from its card: {e}") from None

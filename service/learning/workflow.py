@@ -1,0 +1,171 @@
+"""What ``lowfc data generate`` and ``lowfc train`` do: datasets from a preset, models from datasets.
+
+``make_dataset`` writes the shards missing from a dataset directory, in ``workers`` processes
+(one torch thread each: the batched propagator runs faster that way on two cores than one
+process with two threads). ``train_model`` makes any missing shards, trains, exports, and
+writes the model directory with a card that records the time spent on data and on training,
+the machine, and the command that retrains it.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import DatasetSpec, generate, read_spec, shard_path
+from .network import InputNormalisation, NetworkConfig
+from .recipe import DataRecipe
+
+__all__ = ["RECIPES", "load_recipe", "make_dataset", "train_model"]
+
+RECIPES = {"ideal": DataRecipe, "randomised": DataRecipe.randomised}
+
+
+def load_recipe(name_or_file: str) -> DataRecipe:
+    """A named recipe ('ideal', 'randomised') or a JSON file of DataRecipe fields."""
+    if name_or_file in RECIPES:
+        return RECIPES[name_or_file]()
+    p = Path(name_or_file)
+    if not p.exists():
+        raise ValueError(f"recipe {name_or_file!r} is neither {' nor '.join(RECIPES)} nor a JSON file")
+    return DataRecipe.model_validate(json.loads(p.read_text()))
+
+
+def _worker(directory: str, spec_doc: dict, shards: list[int], queue) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    spec = DatasetSpec.from_dict(spec_doc)
+    generate(directory, spec, shards, progress=lambda k: queue.put(k))
+
+
+def make_dataset(directory, spec: DatasetSpec, workers: int = 2, progress=None) -> dict:
+    """Make the missing shards of a dataset directory; returns {shards_made, seconds, pairs_per_s}."""
+    from .dataset import write_spec
+
+    write_spec(directory, spec)
+    todo = [k for k in range(spec.num_shards) if not shard_path(directory, k).exists()]
+    t0 = time.perf_counter()
+    if todo:
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        parts = [todo[i::workers] for i in range(max(1, min(workers, len(todo))))]
+        procs = [ctx.Process(target=_worker, args=(str(directory), spec.to_dict(), p, queue)) for p in parts]
+        for p in procs:
+            p.start()
+        done = 0
+        try:
+            while done < len(todo):
+                try:
+                    queue.get(timeout=5.0)
+                except Exception:
+                    if not any(p.is_alive() for p in procs):
+                        break
+                    continue
+                done += 1
+                if progress is not None:
+                    progress(done, len(todo))
+        finally:
+            for p in procs:
+                p.join(timeout=60)
+                if p.is_alive():
+                    p.kill()
+        missing = [k for k in todo if not shard_path(directory, k).exists()]
+        if missing:
+            raise RuntimeError(f"shard workers stopped with {len(missing)} shard(s) not made (first {missing[0]})")
+    dt = time.perf_counter() - t0
+    return {"shards_made": len(todo), "seconds": dt, "pairs_per_s": len(todo) * spec.shard_size / dt if todo else 0.0}
+
+
+def machine() -> dict:
+    import os
+
+    import torch
+
+    return {"cpu_count": os.cpu_count(), "machine": platform.machine(), "processor": platform.processor(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "gpu": False}
+
+
+def checkpoint_dir(data_dir, out_dir) -> Path:
+    """Where a training run keeps its checkpoint: beside the data, not in the (committed) model directory."""
+    return Path(data_dir) / "checkpoints" / Path(out_dir).name
+
+
+def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwargs: dict | None = None,
+                workers: int = 2, resume: bool = False, console=None, command: list[str] | None = None) -> dict:
+    """Generate what is missing, train, and write the model directory; returns its card."""
+    from rich.progress import Progress
+
+    from ..optics.instrument import Instrument
+    from .dataset import load_arrays
+    from .model_dir import save_model
+    from .train import train
+
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    t0 = time.perf_counter()
+    with Progress(console=console, transient=True) as bar:
+        if spec is not None:
+            task = bar.add_task("training data", total=spec.num_shards)
+            gen = make_dataset(data_dir, spec, workers, lambda d, n: bar.update(task, completed=spec.num_shards - n + d))
+        else:
+            gen = {"shards_made": 0, "seconds": 0.0, "pairs_per_s": 0.0}
+        spec = read_spec(data_dir)
+        shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
+        arrays = load_arrays(data_dir, shards)
+        inst = Instrument(spec.instrument_config, seed=0)
+        norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor)
+        net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, **(net_kwargs or {}))
+        task = bar.add_task("training", total=settings.epochs)
+        result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
+                       resume, progress=lambda e: bar.update(task, completed=e),
+                       epoch_callback=lambda e, row: console.print(
+                           f"epoch {e}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f} "
+                           f"(MAE {row['val_mae_rad']:.4f} rad, BCE {row['val_bce']:.4f}), "
+                           f"sign accuracy {row['val_sign_accuracy']:.3f}, {row['seconds'] / 60:.1f} min")
+                       if console is not None else None)
+    cfg = spec.instrument_config
+    card = {
+        "name": out_dir.name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
+        "coronagraph": cfg.coronagraph.kind,
+        "modes": {"basis": "zernike-noll", "first_noll": inst.first_noll, "num_modes": inst.num_modes, "units": "rad"},
+        "frame_shape": list(inst.frame_shape), "normalisation": norm.to_dict(),
+        "inputs": {"frames": "(B, 2, ny, nx): channel 0 the current frame, 1 the previous, normalised",
+                   "actuation": "(B, modes): DM command change previous -> current, / actuation_scale_rad"},
+        "outputs": {"magnitude": "(B, modes) rad", "sign_logits": "(B, modes): P(coefficient > 0) = sigmoid"},
+        "data": {"directory": str(data_dir), "recipe": spec.recipe.model_dump(mode="json"), "seed": spec.seed,
+                 "pairs": len(shards) * spec.shard_size, "shard_size": spec.shard_size,
+                 "generation_seconds_this_run": gen["seconds"], "generation_pairs_per_s": gen["pairs_per_s"],
+                 "workers": workers},
+        "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
+                     "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
+                     "total_minutes_data_and_training": (time.perf_counter() - t0) / 60, "hardware": machine()},
+        "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
+        "metrics": {},
+    }
+    card = save_model(out_dir, result.network, card)
+    return card
+
+
+def campaign_metrics_into_card(out_dir, name: str, rows: list[dict]) -> None:
+    """Record a campaign's rows in a model card (``metrics[name]``), rewriting its hash-free part only."""
+    import os
+
+    p = Path(out_dir) / "card.json"
+    card = json.loads(p.read_text())
+    card.setdefault("metrics", {})[name] = [{k: r[k] for k in ("x", "trials", "converged_fraction", "final_rms_mean",
+                                                                "final_rms_median") if k in r} for r in rows]
+    tmp = p.with_suffix(".part")
+    tmp.write_text(json.dumps(card, indent=1))
+    os.replace(tmp, p)
+
+
+def pairs_to_shards(pairs: int, shard_size: int) -> int:
+    return max(1, int(np.ceil(pairs / shard_size)))

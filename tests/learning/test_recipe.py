@@ -1,0 +1,93 @@
+"""The training-data recipe: the paper's statistics, the randomisation ranges, seeded shards."""
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from service.learning.dataset import DatasetSpec, generate, generate_shard, load_arrays, shard_path
+from service.learning.recipe import DataRecipe, Generator
+
+from .conftest import tiny_config
+
+
+def test_modal_statistics_follow_the_paper(tiny_instrument):
+    r = DataRecipe()
+    d = Generator(tiny_instrument, r).draw_errors(40_000, np.random.default_rng(1))
+    e1, a, e2, g, probe = d["initial_rad"], d["actuation_rad"], d["target_rad"], d["gain"], d["probe"]
+    assert abs(probe.mean() - r.probe_fraction) < 0.01
+    corr = ~probe
+    assert g[corr].min() >= r.gain_range[0] and g[corr].max() <= r.gain_range[1]
+    assert abs(np.mean(g[corr] > 1.0) - 0.5) < 0.02  # over-correction as often as under-correction
+    assert abs(np.mean(e2 > 0) - 0.5) < 0.01  # balanced sign targets
+    # With the per-mode flips, the actuation sign does not give the target sign away: without
+    # them the target sign is -sign(actuation) whenever the gain is below 1 (half of the samples).
+    same = np.mean(np.sign(a[corr]) == np.sign(e2[corr]))
+    assert 0.6 < same < 0.9
+    np.testing.assert_allclose(e1 + a, e2, atol=1e-12)  # no jitter in the ideal recipe
+    rms1 = np.linalg.norm(e1, axis=1)
+    assert rms1.max() <= r.initial_rms_rad[1] + 1e-9
+    assert np.linalg.norm(e2, axis=1).max() <= r.max_current_rms_rad + 1e-9
+    assert 0.2 < np.mean(rms1 < 0.5) < 0.4  # the small-error share is there (0.25 + uniform's 0.13 x 0.75)
+    flat = Generator(tiny_instrument, DataRecipe(sign_flip_probability=0.0)).draw_errors(20_000, np.random.default_rng(1))
+    c = ~flat["probe"]
+    same_unflipped = np.mean(np.sign(flat["actuation_rad"][c]) == np.sign(flat["target_rad"][c]))
+    assert 0.5 < same_unflipped < same - 0.05  # the flips are applied, and change the statistics
+
+
+def test_randomisation_ranges_are_drawn(tiny_instrument):
+    r = DataRecipe.randomised(bandwidth_wavelengths=2)
+    b = Generator(tiny_instrument, r).sample(400, np.random.default_rng(2))
+    assert b.log_contrast.shape == (400, 2, 32, 32) and b.log_contrast.dtype == np.float16
+    assert b.log_contrast.min() >= np.log10(r.log_floor) - 1e-3 and b.log_contrast.max() <= 0.5
+    noisy = b.photons > 0
+    assert abs(noisy.mean() - (1 - r.noise_free_fraction)) < 0.08
+    assert b.photons[noisy].min() >= r.photons_per_frame[0] and b.photons[noisy].max() <= r.photons_per_frame[1]
+    assert b.higher_order_rms_rad.min() >= 0 and b.higher_order_rms_rad.max() <= r.higher_order_rms_rad[1]
+    assert b.higher_order_rms_rad.std() > 0.05
+    drawn = {round(float(v), 3) for v in np.unique(b.bandwidth)}
+    assert drawn <= {round(v, 3) for v in r.bandwidths} and len(drawn) > 1
+    assert abs(b.misaligned.mean() - r.misaligned_fraction) < 0.1
+    jit = b.target_rad - b.initial_rad - b.actuation_rad  # jitter: tip and tilt only
+    assert np.abs(jit[:, 2:]).max() < 1e-5 and np.abs(jit[:, :2]).max() > 1e-3
+
+
+def test_frames_carry_the_error_and_the_noise(tiny_instrument):
+    """Channel 0 is the current frame (target), channel 1 the previous (initial); noise-free is exact."""
+    r = DataRecipe()  # ideal: noise-free, aligned, monochromatic
+    b = Generator(tiny_instrument, r).sample(8, np.random.default_rng(3))
+    for k in range(2):
+        for ch, coeffs in ((0, b.target_rad[k]), (1, b.initial_rad[k])):
+            img = tiny_instrument.images(coeffs[None].astype(np.float64), include_extra=False)[0]
+            want = np.log10(np.maximum(img / tiny_instrument.unocculted_peak, r.log_floor))
+            np.testing.assert_allclose(b.log_contrast[k, ch].astype(np.float64), want, atol=4e-3)
+
+
+def test_shards_are_seeded_and_resumable(tmp_path):
+    spec = DatasetSpec(tiny_config(), DataRecipe(), seed=3, shard_size=16, num_shards=3)
+    a, b = generate_shard(spec, 1), generate_shard(spec, 1)
+    np.testing.assert_array_equal(a["log_contrast"], b["log_contrast"])
+    assert not np.array_equal(a["target_rad"], generate_shard(spec, 2)["target_rad"])
+    first = generate(tmp_path, spec, shards=[0, 2])
+    assert first["shards_made"] == 2 and not shard_path(tmp_path, 1).exists()
+    again = generate(tmp_path, spec)
+    assert again["shards_made"] == 1  # only the missing one
+    np.testing.assert_array_equal(load_arrays(tmp_path, [1])["target_rad"], a["target_rad"])
+    other = DatasetSpec(tiny_config(), DataRecipe(probe_fraction=0.5), seed=3, shard_size=16, num_shards=3)
+    with pytest.raises(ValueError, match="different recipe"):
+        generate(tmp_path, other)
+
+
+@pytest.mark.parametrize("fields,word", [
+    ({"gain_range": (1.5, 0.5)}, "gain_range"),
+    ({"photons_per_frame": (0, 10)}, "photons_per_frame"),
+    ({"bandwidths": (0.0, 0.1), "bandwidth_probabilities": (0.5,)}, "bandwidth_probabilities"),
+    ({"sign_flip_probability": 1.5}, "sign_flip_probability"),
+])
+def test_bad_recipes_are_refused_naming_the_field(fields, word):
+    with pytest.raises(ValidationError, match=word):
+        DataRecipe(**fields)
+
+
+def test_higher_orders_must_stay_outside_the_corrected_modes(tiny_instrument):
+    with pytest.raises(ValueError, match="inside the corrected modes"):
+        Generator(tiny_instrument, DataRecipe(higher_order_rms_rad=(0, 0.1), higher_order_noll=(10, 30)))

@@ -1,0 +1,73 @@
+"""Tokyo Drift in the running service: model loading over REST, refusals, the loop over real Zenoh."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from clients.simulator import Simulator
+from service.api import create_app
+from service.config import Settings
+from service.daemon.zenoh_config import make_config
+from service.optics.instrument import Instrument
+from tests.net import free_endpoint, wait_for
+
+from .conftest import tiny_config
+
+AUTH = {"Authorization": "Bearer tok"}
+
+
+@pytest.fixture()
+def service_settings(tmp_path, tiny_model):
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copytree(tiny_model, models / "tiny-vortex")
+    broken = shutil.copytree(tiny_model, models / "broken")
+    (broken / "model.onnx").write_bytes(b"\0" * 64)
+    wrong = shutil.copytree(tiny_model, models / "other-preset")
+    card = json.loads((wrong / "card.json").read_text())
+    card["preset"] = "subaru-vampires-vvc"
+    (wrong / "card.json").write_text(json.dumps(card))
+    inst_file = tmp_path / "tiny-vortex.json"
+    inst_file.write_text(tiny_config().model_dump_json())
+    endpoint = free_endpoint()
+    return Settings(instrument="tdtest", preset=str(inst_file), zenoh_listen=[endpoint], models_dir=models,
+                    state_file=tmp_path / "state.json", api_token="tok"), endpoint
+
+
+def test_a_vortex_service_starts_on_the_model_that_fits_and_refuses_bad_ones(service_settings):
+    settings, _ = service_settings
+    with TestClient(create_app(settings)) as c:
+        st = c.get("/status").json()
+        assert st["algorithm"] == "td" and st["model"] == "tiny-vortex" and st["algorithms"] == ["td"]
+        names = {m["name"]: m for m in c.get("/models").json()["models"]}
+        assert set(names) == {"tiny-vortex", "broken", "other-preset"} and names["tiny-vortex"]["frame_shape"] == [32, 32]
+        r = c.post("/models/load", json={"name": "broken"}, headers=AUTH)
+        assert r.status_code == 409 and "sha256" in r.json()["detail"] and "unchanged" in r.json()["detail"]
+        r = c.put("/estimator", json={"algorithm": "td", "model": "other-preset"}, headers=AUTH)
+        assert r.status_code == 409 and "preset" in r.json()["detail"]
+        assert c.post("/models/load", json={"name": "missing"}, headers=AUTH).status_code == 404
+        assert c.post("/models/load", json={"name": "tiny-vortex"}).status_code == 401
+        st = c.get("/status").json()
+        assert st["model"] == "tiny-vortex" and st["algorithm"] == "td"  # the running estimator is kept
+        r = c.post("/models/load", json={"name": "tiny-vortex"}, headers=AUTH)
+        assert r.status_code == 200 and r.json()["model"] == "tiny-vortex"
+    assert json.loads(settings.state_file.read_text())["model"] == "tiny-vortex"
+
+
+def test_td_closes_the_loop_over_zenoh(service_settings):
+    settings, endpoint = service_settings
+    inst = Instrument(tiny_config(), seed=3)
+    inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(3)))
+    with TestClient(create_app(settings)) as c:
+        assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
+        sim = Simulator(inst, "tdtest", make_config(listen=[], connect=[endpoint]), rate_hz=40.0)
+        with sim:
+            assert wait_for(lambda: c.get("/status").json()["commands_out"] >= 6, timeout=30)
+        st = c.get("/status").json()
+        assert st["rejected"] == {} and st["last_estimate"]["coefficients_rad"] is not None
+        assert sim.commands_received >= 6
+        # the first command is TD's probe: 0.1 rad rms
+        assert st["algorithm"] == "td"

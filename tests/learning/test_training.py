@@ -1,0 +1,155 @@
+"""Training, checkpoints, model directories, ONNX parity and the TD estimator."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from service.control import IntegratorController
+from service.estimators.tokyo_drift import TokyoDrift
+from service.learning.dataset import load_arrays, read_spec
+from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
+                                        load_td_estimator, read_model)
+from service.learning.network import TokyoDriftNet
+from service.learning.train import TrainSettings, _Data, evaluate_loss, train
+from service.optics.instrument import Instrument
+
+from .conftest import tiny_config, tiny_net_config, tiny_norm
+
+
+def _data(tiny_dataset):
+    spec = read_spec(tiny_dataset)
+    return load_arrays(tiny_dataset), [spec.shard_size] * spec.num_shards, spec
+
+
+def test_a_tiny_seeded_run_lowers_both_losses(tiny_dataset, tiny_instrument):
+    arrays, sizes, spec = _data(tiny_dataset)
+    norm = tiny_norm(tiny_instrument, spec.recipe)
+    settings = TrainSettings(epochs=6, batch_size=50, learning_rate=3e-3, seed=1, patience=10)
+    torch.manual_seed(settings.seed)
+    before = evaluate_loss(TokyoDriftNet(tiny_net_config(tiny_instrument)), _Data(arrays, norm), np.arange(400), settings)
+    res = train(arrays, sizes, tiny_net_config(tiny_instrument), norm, settings)
+    after = evaluate_loss(res.network, _Data(arrays, norm), np.arange(400), settings)  # the training shards
+    assert after["val_mae_rad"] < 0.8 * before["val_mae_rad"]
+    assert after["val_bce"] < before["val_bce"] - 0.01
+    assert len(res.history) == 6 and {"val_loss", "val_sign_accuracy", "train_mae_rad"} <= set(res.history[0])
+
+
+def test_checkpoints_resume_to_the_same_weights(tiny_dataset, tiny_instrument, tmp_path):
+    arrays, sizes, spec = _data(tiny_dataset)
+    norm, cfg = tiny_norm(tiny_instrument, spec.recipe), tiny_net_config(tiny_instrument)
+    full = TrainSettings(epochs=3, batch_size=100, seed=2, patience=10)
+    straight = train(arrays, sizes, cfg, norm, full)
+    first = train(arrays, sizes, cfg, norm, TrainSettings(epochs=3, batch_size=100, seed=2, patience=10,
+                                                          max_minutes=0.0), tmp_path / "ck")
+    assert len(first.history) == 1  # the time budget stopped it after one epoch, checkpoint written
+    assert (tmp_path / "ck" / "checkpoint.safetensors").exists()
+    resumed = train(arrays, sizes, cfg, norm, full, tmp_path / "ck", resume=True)
+    assert [h["epoch"] for h in resumed.history] == [0, 1, 2]
+    for k, v in straight.network.state_dict().items():
+        torch.testing.assert_close(resumed.network.state_dict()[k], v, rtol=1e-4, atol=1e-5)
+
+
+def test_model_directory_card_and_onnx_parity(tiny_model, tiny_instrument):
+    card, net = load_network(tiny_model)
+    assert card["preset"] == "keck-nirc2-lp-vortex" and card["frame_shape"] == [32, 32]
+    assert card["modes"] == {"basis": "zernike-noll", "first_noll": 2, "num_modes": 20, "units": "rad"}
+    assert card["data"]["recipe"]["higher_order_rms_rad"] == [0.0, 0.3] and card["data"]["pairs"] == 600
+    assert card["training"]["hardware"]["gpu"] is False and card["command"].startswith("lowfc train")
+    assert list_models(tiny_model.parent)[0]["name"] == "tiny-vortex"
+    td = load_td_estimator(tiny_model, tiny_instrument)
+    rng = np.random.default_rng(0)
+    frames = np.abs(rng.normal(size=(5, 32, 32))) * 1e-4
+    prev = np.abs(rng.normal(size=(5, 32, 32))) * 1e-4
+    act = rng.normal(size=(5, 20)) * 0.3
+    coeffs, _ = td.predict(frames, prev, act)
+    x = torch.as_tensor(np.stack([td.norm.frames(frames), td.norm.frames(prev)], axis=1))
+    with torch.no_grad():
+        mag, logit = net(x, torch.as_tensor(act, dtype=torch.float32))
+    want = mag.numpy() * np.where(logit.numpy() >= 0, 1, -1)
+    np.testing.assert_allclose(coeffs, want, atol=1e-5)
+
+
+def test_first_step_asks_for_a_probe_and_the_controller_applies_it(tiny_model, tiny_instrument):
+    td = load_td_estimator(tiny_model, tiny_instrument)
+    frame = tiny_instrument.image() + 1e-6
+    est = td.estimate(frame)
+    assert not est.sign_resolved and np.allclose(est.coefficients_rad, 0)
+    assert np.linalg.norm(est.probe_rad) == pytest.approx(0.1)
+    ctl = IntegratorController(tiny_instrument.dm, gain=0.6)
+    step = ctl.update(est)
+    np.testing.assert_allclose(step.command_rad, est.probe_rad)
+    second = td.estimate(frame, frame, step.command_rad)
+    assert second.sign_resolved and second.coefficients_rad.shape == (20,) and 0 <= second.quality <= 1
+    assert second.probe_rad is None
+
+
+def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrument):
+    card, _ = read_model(tiny_model)
+    other = Instrument(tiny_config().model_copy(update={"name": "subaru-vampires-vvc"}))
+    with pytest.raises(ModelDirectoryError, match="preset"):
+        check_matches(card, other)
+    for field, value in (("frame_shape", [64, 64]), ("modes", {"num_modes": 12, "first_noll": 2})):
+        with pytest.raises(ModelDirectoryError, match=field if field == "frame_shape" else "num_modes"):
+            check_matches({**card, field: value}, tiny_instrument)
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_corrupted_model_directories_are_refused(tiny_model, tiny_instrument, tmp_path):
+    bad = _copy(tiny_model, tmp_path / "flipped")
+    blob = bytearray((bad / "model.onnx").read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    (bad / "model.onnx").write_bytes(bytes(blob))
+    with pytest.raises(ModelDirectoryError, match="sha256"):
+        load_td_estimator(bad, tiny_instrument)
+    gone = _copy(tiny_model, tmp_path / "gone")
+    (gone / "weights.safetensors").unlink()
+    with pytest.raises(ModelDirectoryError, match="weights.safetensors is missing"):
+        load_network(gone)
+    junk = _copy(tiny_model, tmp_path / "junk")
+    (junk / "card.json").write_text("{nope")
+    with pytest.raises(ModelDirectoryError, match="not valid JSON"):
+        load_td_estimator(junk, tiny_instrument)
+    old = _copy(tiny_model, tmp_path / "old")
+    card = json.loads((old / "card.json").read_text())
+    card["format"] = "something-else/0"
+    (old / "card.json").write_text(json.dumps(card))
+    with pytest.raises(ModelDirectoryError, match="format"):
+        load_td_estimator(old, tiny_instrument)
+    with pytest.raises(ValueError, match="ONNX graph"):
+        TokyoDrift(read_model(tiny_model)[0], b"not an onnx graph")
+
+
+def test_cli_data_train_and_the_td_campaign(tmp_path):
+    """lowfc data generate -> lowfc train -> lowfc evaluate td, as a scientist would run them."""
+    from tests.test_cli import lowfc
+
+    inst = tmp_path / "tiny.json"
+    inst.write_text(tiny_config().model_dump_json())
+    data, model, out = tmp_path / "data", tmp_path / "models" / "tiny", tmp_path / "ev"
+    res = lowfc("data", "generate", str(data), "--preset", str(inst), "--recipe", "ideal", "--pairs", "120",
+                "--shard-size", "60", "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    assert "2 shard(s) made" in res.stdout and (data / "shard-00001.npz").exists()
+    res = lowfc("train", "--data", str(data), "--out", str(model), "--epochs", "1", "--batch-size", "30",
+                "--channels", "4,8", "--dense", "16")
+    assert res.returncode == 0, res.stderr
+    card = json.loads((model / "card.json").read_text())
+    assert card["network"]["channels"] == [4, 8] and card["command"].startswith("lowfc train --data")
+    res = lowfc("evaluate", "td", "--model", str(model), "--trials", "8", "--iterations", "2", "--set", "pupil_px=64",
+                "--set", "detector.num_px=32", "--algorithm", "td", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((out / "td.json").read_text())
+    assert doc["header"]["gain"] == 0.6 and doc["header"]["iterations"] == 2
+    assert sum(r["trials"] for r in doc["rows"]) <= 8 and all(r["algorithm"] == "td" for r in doc["rows"])
+    assert (out / "td.png").exists()
+    res = lowfc("evaluate", "2f2f-vs-rms", "--model", str(model), "--out", str(out))
+    assert res.returncode == 2 and "does not take --model" in res.stderr
+    res = lowfc("train", "--data", str(tmp_path / "nothing"), "--out", str(model))
+    assert res.returncode == 2 and "not a dataset directory" in res.stderr
