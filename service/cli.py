@@ -235,9 +235,11 @@ def bench_propagate(
 def bench_estimators(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
     frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64,128",
-    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f")] = "ff,2f2f",
+    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f,td")] = "ff,2f2f,td",
     modes: Annotated[int, typer.Option(help="corrected modes")] = 20,
     repeats: Annotated[int, typer.Option(help="timed estimates per case")] = 200,
+    model: Annotated[str, typer.Option(help="td: the model directory (its own instrument and frame size)")] =
+        "models/nirc2-vortex-20",
 ):
     """Per-frame estimate time (median, p99) of each algorithm, one BLAS thread."""
     from .bench import estimators
@@ -248,7 +250,7 @@ def bench_estimators(
         _fail(f"unknown algorithm(s) {bad}; choose from {', '.join(estimators.ALGORITHMS)}")
     try:
         estimators.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), modes=modes,
-                       repeats=repeats)
+                       repeats=repeats, model=model)
     except ValueError as e:
         _fail(str(e))
 

@@ -66,7 +66,7 @@ def run_demo(preset: str = "keck-nirc2-k", overrides: list[str] | None = None, r
             raise RuntimeError("the control plane did not start")
         console.print(f"[bold]lowfc demo[/]: {sim_inst.config.name}, {rms_rad:.2f} rad rms injected, "
                       f"{rate_hz:g} frames/s")
-        console.print(f"  API docs   {base}/docs\n  status     {base}/status\n"
+        console.print(f"  dashboard  {base}/\n  API docs   {base}/docs\n  status     {base}/status\n"
                       f"  Zenoh      {endpoint} (keys lowfc/demo/...)")
         with Simulator(sim_inst, "demo", make_config(listen=[], connect=[endpoint]), rate_hz, seed=seed) as sim, \
                 httpx.Client(base_url=base, timeout=5.0) as http:

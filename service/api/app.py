@@ -12,8 +12,11 @@ import secrets
 from contextlib import asynccontextmanager
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Request
-from fastapi.responses import StreamingResponse
+from pathlib import Path
+
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
+from fastapi.responses import FileResponse, StreamingResponse
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..config import Settings
@@ -134,13 +137,23 @@ def post_model_load(body: ModelBody, svc: Service):
 
 
 @telemetry.get("/telemetry/stream")
-async def get_stream(request: Request, svc: Service):
-    """Server-sent events: every telemetry and event document of the daemon."""
+async def get_stream(request: Request, svc: Service,
+                     telemetry_hz: float = Query(20.0, ge=0, le=10000,
+                                                 description="most telemetry documents a second (the latest "
+                                                             "is sent); 0: every one")):
+    """Server-sent events for dashboards: ``status`` first, then ``telemetry`` (coalesced to at most
+    ``telemetry_hz`` a second whatever the loop rate), every ``event``, and ``frame`` (the camera
+    frame as 8-bit log10 contrast, a few a second)."""
     queue: asyncio.Queue = asyncio.Queue(maxsize=256)
     loop_ = asyncio.get_running_loop()
+    latest: dict = {}
+    period = 0.0 if telemetry_hz == 0 else 1.0 / telemetry_hz
 
     def listener(kind, doc):
         def put():
+            if kind == "telemetry" and period > 0:
+                latest["telemetry"] = doc  # coalesced: only the newest waits
+                return
             if queue.full():
                 queue.get_nowait()  # a slow dashboard loses old documents, never the daemon's time
             queue.put_nowait((kind, doc))
@@ -150,19 +163,34 @@ async def get_stream(request: Request, svc: Service):
     svc.daemon.add_listener(listener)
 
     async def stream():
+        last_tel = 0.0
         try:
             yield "event: status\ndata: " + json.dumps(svc.status()) + "\n\n"
             while not await request.is_disconnected():
                 try:
-                    kind, doc = await asyncio.wait_for(queue.get(), timeout=1.0)
+                    kind, doc = await asyncio.wait_for(queue.get(), timeout=period or 1.0)
+                    yield f"event: {kind}\ndata: {json.dumps(doc)}\n\n"
                 except asyncio.TimeoutError:
-                    yield ": keep-alive\n\n"
-                    continue
-                yield f"event: {kind}\ndata: {json.dumps(doc)}\n\n"
+                    if not latest:
+                        yield ": keep-alive\n\n"
+                now = loop_.time()
+                if "telemetry" in latest and now - last_tel >= period:
+                    last_tel = now
+                    yield "event: telemetry\ndata: " + json.dumps(latest.pop("telemetry")) + "\n\n"
         finally:
             svc.daemon.remove_listener(listener)
 
     return StreamingResponse(stream(), media_type="text/event-stream")
+
+
+STATIC = Path(__file__).with_name("static")
+dashboard = APIRouter(tags=["dashboard"])
+
+
+@dashboard.get("/", include_in_schema=False)
+def get_dashboard():
+    """The operator's dashboard (static files in the package; no build step, nothing fetched at run time)."""
+    return FileResponse(STATIC / "index.html", media_type="text/html")
 
 
 def create_app(settings: Settings | None = None, service: CorrectionService | None = None) -> FastAPI:
@@ -182,6 +210,7 @@ def create_app(settings: Settings | None = None, service: CorrectionService | No
     app = FastAPI(title="lowfc control plane", version="0.1.0", lifespan=lifespan,
                   description="Low-order wavefront control: loop state, algorithm, gains, models, telemetry.")
     app.state.settings = settings
-    for r in (health, loop, estimator, models, telemetry):
+    for r in (health, loop, estimator, models, telemetry, dashboard):
         app.include_router(r)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app

@@ -3,6 +3,10 @@
 Frames are rendered by the Instrument (0.5 rad rms over the corrected modes, a previous frame
 0.1 rad rms of DM change before, so that the sign equation runs as in a closed loop); each
 estimate is timed on its own and the median and 99th percentile reported.
+
+``td`` rows time a trained model (``--model``, default ``models/nirc2-vortex-20``) on its own
+instrument at batch 1: the estimator the loop runs (ONNX Runtime, one thread) and the same
+network in torch (one thread) beside it, with the weights' size.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from .common import machine_info, write_json
 
 __all__ = ["run"]
 
-ALGORITHMS = ("ff", "2f2f")
+ALGORITHMS = ("ff", "2f2f", "td")
+DEFAULT_MODEL = "models/nirc2-vortex-20"
 
 
 def _config(algorithm: str, frame_px: int, modes: int):
@@ -50,8 +55,60 @@ def time_algorithm(algorithm: str, frame_px: int, modes: int = 20, repeats: int 
             "p99_ms": float(np.percentile(t, 99))}
 
 
+def _td_pairs(inst, modes: int, seed: int):
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for _ in range(8):
+        inst.set_aberration(inst.random_aberration(1.0, rng))
+        change = rng.normal(size=modes)
+        change *= 0.3 / np.linalg.norm(change)
+        pairs.append((inst.image(np.zeros(modes)), inst.image(-change), change))
+    return pairs
+
+
+def _timed(fn, pairs, repeats: int) -> np.ndarray:
+    fn(*pairs[0])
+    times = []
+    for k in range(repeats):
+        p, prev, change = pairs[k % len(pairs)]
+        t0 = time.perf_counter()
+        fn(p, prev, change)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * np.asarray(times)
+
+
+def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
+    """ONNX Runtime (the loop's path) and torch, batch 1, one thread each."""
+    import torch
+
+    from ..learning.model_dir import WEIGHTS, load_network, load_td_estimator
+    from ..optics.presets import InstrumentConfig
+
+    card, net = load_network(model_dir)
+    inst = Instrument(InstrumentConfig.model_validate(card["instrument"]), seed=seed)
+    est = load_td_estimator(model_dir, inst)
+    pairs = _td_pairs(inst, inst.num_modes, seed)
+    base = {"algorithm": "td", "model": card["name"], "frame_px": inst.frame_shape[0], "modes": inst.num_modes,
+            "parameters": card["parameters"], "weights_mb": card["files"][WEIGHTS]["bytes"] / 1e6}
+    t_onnx = _timed(est.estimate, pairs, repeats)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        def torch_estimate(p, prev, change):
+            x = torch.as_tensor(np.stack([est.norm.frames(p), est.norm.frames(prev)])[None])
+            with torch.no_grad():
+                mag, logit = net(x, torch.as_tensor(est.norm.actuation(change)[None], dtype=torch.float32))
+            return (mag * torch.where(logit >= 0, 1.0, -1.0)).numpy()[0]
+
+        t_torch = _timed(torch_estimate, pairs, repeats)
+    finally:
+        torch.set_num_threads(threads)
+    return [{**base, "runtime": rt, "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
+            for rt, t in (("onnxruntime", t_onnx), ("torch", t_torch))]
+
+
 def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128), modes: int = 20,
-        repeats: int = 200, console=None) -> dict:
+        repeats: int = 200, model: str = DEFAULT_MODEL, console=None) -> dict:
     from rich.console import Console
     from rich.table import Table
     from threadpoolctl import threadpool_limits
@@ -60,6 +117,10 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
     rows = []
     with threadpool_limits(limits=1, user_api="blas"):
         for alg in algorithms:
+            if alg == "td":
+                with console.status(f"estimators: td ({model})"):
+                    rows += time_td(model, repeats)
+                continue
             for n in frames:
                 with console.status(f"estimators: {alg}, {n}x{n}"):
                     rows.append(time_algorithm(alg, n, modes, repeats))
@@ -67,10 +128,11 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
                                                       "dm_change_rms_rad": 0.1},
               "machine": machine_info(), "rows": rows}
     table = Table(title="lowfc bench estimators (one BLAS thread, one frame at a time)")
-    for col in ("algorithm", "frame px", "modes", "median ms", "p99 ms"):
+    for col in ("algorithm", "frame px", "modes", "median ms", "p99 ms", "runtime", "weights MB"):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}")
+        table.add_row(r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}",
+                      r.get("runtime", "numpy"), f"{r['weights_mb']:.1f}" if "weights_mb" in r else "")
     console.print(table)
     write_json(result, json_path, console)
     return result

@@ -48,4 +48,5 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, **p
                 "modes": {"basis": "zernike-noll", "first_noll": instrument.first_noll, "count": instrument.num_modes},
                 "algorithms": sorted(pipeline.estimators)}
 
-    return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, first_noll=instrument.first_noll)
+    return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, first_noll=instrument.first_noll,
+                  frame_peak=instrument.unocculted_peak)

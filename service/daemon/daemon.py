@@ -25,7 +25,29 @@ from ..control.pipeline import Pipeline, PipelineEvent, StepResult
 from .codec import CommandMessage, WireError, decode_frame, encode_command
 from .zenoh_config import close_session, declare_loop_publisher, key
 
-__all__ = ["Daemon", "LatestSlot"]
+__all__ = ["Daemon", "LatestSlot", "frame_document"]
+
+
+def frame_document(power: np.ndarray, frame_id: int, peak: float | None, floor: float = 1e-7,
+                   max_px: int = 128) -> dict:
+    """log10 of the frame's contrast (power / peak; / its maximum without a peak) as 8-bit base64.
+
+    Frames larger than ``max_px`` are binned down. ``log10_min`` and ``log10_max`` give the
+    colour bar: a byte b is ``log10_min + b / 255 * (log10_max - log10_min)``.
+    """
+    import base64
+
+    a = np.asarray(power, dtype=np.float64)
+    k = max(1, int(np.ceil(max(a.shape) / max_px)))
+    if k > 1:
+        ny, nx = (a.shape[0] // k) * k, (a.shape[1] // k) * k
+        a = a[:ny, :nx].reshape(ny // k, k, nx // k, k).mean(axis=(1, 3))
+    scale = peak if peak else max(float(a.max()), 1e-300)
+    log = np.log10(np.maximum(a / scale, floor))
+    lo, hi = float(log.min()), float(log.max())
+    b = np.zeros(log.shape, np.uint8) if hi <= lo else np.round((log - lo) / (hi - lo) * 255).astype(np.uint8)
+    return {"frame_id": int(frame_id), "shape": list(b.shape), "log10_min": lo, "log10_max": hi,
+            "units": "log10 contrast" if peak else "log10 of the frame maximum", "data": base64.b64encode(b.tobytes()).decode()}
 
 
 class LatestSlot:
@@ -86,7 +108,8 @@ class Daemon:
         Static part of the status document (instrument, preset, modes...).
     """
 
-    def __init__(self, instrument: str, pipeline: Pipeline, zenoh_config, describe=None, first_noll: int = 2):
+    def __init__(self, instrument: str, pipeline: Pipeline, zenoh_config, describe=None, first_noll: int = 2,
+                 frame_peak: float | None = None, frame_interval_s: float = 0.25):
         self.instrument = instrument
         self.pipeline = pipeline
         self.first_noll = int(first_noll)
@@ -100,6 +123,9 @@ class Daemon:
         self.latency = _Latency([])
         self.decode_rejects = 0
         self._listeners: list = []
+        self.frame_peak = frame_peak  # pixel power of the unocculted peak: frames shown as contrast
+        self.frame_interval_s = float(frame_interval_s)
+        self._last_frame_doc = 0.0
 
     @property
     def session(self):
@@ -212,6 +238,8 @@ class Daemon:
         self.latency.add(latency_ms)
         for ev in result.events:
             self.emit(ev)
+        if self._listeners and result.accepted:
+            self._maybe_frame_doc(msg)
         est = result.estimate
         self._send(self._pub_tel, "telemetry", {
             "frame_id": msg.frame_id, "command_id": result.command_id, "algorithm": self.pipeline.algorithm,
@@ -220,6 +248,15 @@ class Daemon:
             "residual_rms_rad": None if est is None else est.residual_rms_rad,
             "quality": None if est is None else est.quality, "latency_ms": latency_ms,
             "command_rad": None if result.command_rad is None else result.command_rad.tolist()})
+
+    def _maybe_frame_doc(self, msg) -> None:
+        """A decimated picture of the camera frame for dashboards (listeners only, never on Zenoh)."""
+        now = time.monotonic()
+        if now - self._last_frame_doc < self.frame_interval_s:
+            return
+        self._last_frame_doc = now
+        for fn in list(self._listeners):
+            fn("frame", frame_document(self.pipeline.calibration.to_power(msg.image), msg.frame_id, self.frame_peak))
 
     def status(self) -> dict:
         with self.lock:

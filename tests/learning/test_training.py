@@ -153,3 +153,19 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
     assert res.returncode == 2 and "does not take --model" in res.stderr
     res = lowfc("train", "--data", str(tmp_path / "nothing"), "--out", str(model))
     assert res.returncode == 2 and "not a dataset directory" in res.stderr
+
+
+def test_search_runs_tpe_with_hyperband_and_resumes_from_sqlite(tiny_dataset, tmp_path):
+    import optuna
+
+    from service.learning.search import run_search
+
+    db = tmp_path / "study.sqlite"
+    settings = TrainSettings(epochs=2, batch_size=100, seed=0, patience=5)
+    first = run_search(tiny_dataset, None, settings, 2, db)
+    assert first["trials"] == 2 and np.isfinite(first["value"]) and "learning_rate" in first["params"]
+    assert (first["sampler"], first["pruner"]) == ("TPESampler", "HyperbandPruner")
+    again = run_search(tiny_dataset, None, settings, 3, db)  # three in all: one more
+    assert again["trials"] == 3
+    study = optuna.load_study(study_name="lowfc-td", storage=f"sqlite:///{db}")
+    assert all(t.state.is_finished() for t in study.trials)

@@ -1,0 +1,121 @@
+"""The dashboard in a real headless Chromium (Debian's), against `lowfc serve` and `lowfc sim` processes."""
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.net import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync",
+         "--disable-default-apps", "--disable-extensions"]
+
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (.ci/run installs it)")
+
+
+def exe():
+    return shutil.which("lowfc") or str(Path(sys.executable).with_name("lowfc"))
+
+
+def _wait_http(url, proc, timeout=60):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if httpx.get(url, timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            time.sleep(0.1)
+        if proc.poll() is not None:
+            break
+    raise AssertionError(f"{url} did not come up: {proc.stderr.read() if proc.stderr else ''}")
+
+
+@pytest.fixture()
+def stack(tmp_path):
+    zport, aport = free_port(), free_port()
+    env = {**os.environ, "LOWFC_INSTRUMENT": "dash", "LOWFC_ZENOH_LISTEN": f"tcp/127.0.0.1:{zport}",
+           "LOWFC_API_PORT": str(aport), "LOWFC_STATE_FILE": str(tmp_path / "state.json"),
+           "LOWFC_API_TOKEN": "tok", "LOWFC_OVERRIDES": "detector.photons_per_frame=1e8",
+           "LOWFC_MODELS_DIR": str(tmp_path / "models")}
+    procs = [subprocess.Popen([exe(), "serve"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)]
+    base = f"http://127.0.0.1:{aport}"
+    try:
+        _wait_http(base + "/health", procs[0])
+        procs.append(subprocess.Popen([exe(), "sim", "--instrument", "dash", "--rate", "20", "--rms", "0.4",
+                                       "--connect", f"tcp/127.0.0.1:{zport}", "--set", "detector.photons_per_frame=1e8"],
+                                      env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        yield base
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    base = stack
+    errors = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(base + "/")
+            # frames and telemetry arrive through the SSE stream and are drawn
+            page.wait_for_function("Number(document.body.dataset.frames || 0) >= 2", timeout=30_000)
+            page.wait_for_function("document.getElementById('conn').dataset.ok === 'true'", timeout=10_000)
+            assert page.inner_text("#v-algorithm") == "2f2f" and page.inner_text("#state") == "open"
+            assert errors == [], errors  # the page loads and draws with no console error
+            # a wrong token: the refusal is shown, the loop stays open
+            page.fill("#token", "wrong")
+            page.click("#btn-close")
+            page.wait_for_function("document.body.dataset.refused === '403'", timeout=10_000)
+            assert "refused" in page.inner_text("#refusal") and "403" in page.inner_text("#refusal")
+            assert httpx.get(base + "/status").json()["state"] == "open"
+            # the right token closes the loop: GET /status says so, the residual plot fills
+            page.fill("#token", "tok")
+            page.click("#btn-close")
+            page.wait_for_function("document.body.dataset.state === 'closed'", timeout=10_000)
+            assert httpx.get(base + "/status").json()["state"] == "closed"
+            t0 = int(page.evaluate("Number(document.body.dataset.telemetry || 0)"))
+            page.wait_for_function(f"Number(document.body.dataset.telemetry || 0) >= {t0 + 10}", timeout=30_000)
+            page.wait_for_function("document.getElementById('v-residual').textContent.includes('rad')", timeout=10_000)
+            drawn = page.evaluate("""() => {
+                const c = document.getElementById('residual').getContext('2d').getImageData(0, 0, 640, 180).data;
+                let lit = 0; for (let i = 0; i < c.length; i += 4) if (c[i] + c[i + 1] + c[i + 2] > 120) lit++;
+                return lit; }""")
+            assert drawn > 50  # the residual curve is on the canvas
+            frame_px = page.evaluate("""() => {
+                const c = document.getElementById('frame').getContext('2d').getImageData(0, 0, 320, 320).data;
+                const seen = new Set(); for (let i = 0; i < c.length; i += 4 * 97) seen.add(c[i] * 65536 + c[i + 1] * 256 + c[i + 2]);
+                return seen.size; }""")
+            assert frame_px > 5  # an image, not a blank canvas
+            page.fill("#gain", "0.3")
+            page.click("#btn-gains")
+            page.wait_for_function("document.getElementById('v-gains').textContent.startsWith('0.3')", timeout=10_000)
+            assert httpx.get(base + "/status").json()["gain"] == 0.3
+            page.click("#btn-open")
+            page.wait_for_function("document.body.dataset.state === 'open'", timeout=10_000)
+            assert page.locator("#events li").count() >= 2
+            page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
+            shot = os.environ.get("LOWFC_DASHBOARD_SCREENSHOT")
+            if shot:
+                page.screenshot(path=shot, full_page=True)
+        finally:
+            browser.close()
+    # after load, the only console messages are Chromium's notes of the refused (403) request we made
+    assert all("status of 403" in e for e in errors), errors
