@@ -142,7 +142,8 @@ def serve(
     except (ValueError, LookupError) as e:
         _fail(str(e))
     typer.echo(f"lowfc serve: instrument {settings.instrument}, preset {settings.preset}; Zenoh listens on "
-               f"{', '.join(settings.zenoh_listen) or '-'}; API http://{settings.api_host}:{settings.api_port}/docs")
+               f"{', '.join(settings.zenoh_listen) or '-'}; dashboard http://{settings.api_host}:{settings.api_port}/, "
+               f"API http://{settings.api_host}:{settings.api_port}/docs")
     uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning")
 
 

@@ -81,3 +81,35 @@ def test_a_broken_state_file_does_not_stop_the_service(settings):
     settings.state_file.write_text("{not json")
     with TestClient(create_app(settings)) as c:
         assert c.get("/status").json()["gain"] == 0.5
+
+
+def test_the_dashboard_is_served_with_nothing_from_outside(settings):
+    from service.api.app import STATIC
+
+    with TestClient(create_app(settings)) as c:
+        r = c.get("/")
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+        assert "/static/dashboard.js" in r.text
+        for name in ("dashboard.js", "dashboard.css"):
+            assert c.get(f"/static/{name}").status_code == 200
+    for f in STATIC.iterdir():  # no script, style or font fetched from the network at run time
+        text = f.read_text()
+        assert "http://" not in text and "https://" not in text and "//cdn" not in text, f.name
+
+
+def test_frame_documents_are_8_bit_log_contrast():
+    import base64
+
+    import numpy as np
+
+    from service.daemon.daemon import frame_document
+
+    power = np.full((64, 64), 1e-6)
+    power[32, 32] = 1e-2
+    doc = frame_document(power, 7, peak=1e-2)
+    assert doc["shape"] == [64, 64] and doc["frame_id"] == 7 and doc["units"] == "log10 contrast"
+    assert doc["log10_max"] == 0.0 and doc["log10_min"] == -4.0
+    b = np.frombuffer(base64.b64decode(doc["data"]), np.uint8).reshape(64, 64)
+    assert b[32, 32] == 255 and b[0, 0] == 0
+    big = frame_document(np.ones((256, 256)), 1, peak=None)
+    assert big["shape"] == [128, 128] and big["units"] == "log10 of the frame maximum"
