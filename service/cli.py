@@ -83,6 +83,7 @@ def evaluate(
     bandwidth: Annotated[Optional[float], typer.Option(help="td, td-robust: fractional bandwidth")] = None,
     lyot_shift: Annotated[Optional[float], typer.Option(help="td, td-robust: Lyot-stop shift, fraction of D")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="td, td-robust: override an instrument field")] = None,
+    record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,
     out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
 ):
     """Closed-loop campaigns that reproduce the paper's figures (JSON table + PNG plot)."""
@@ -111,11 +112,23 @@ def evaluate(
             if k not in accepted:
                 flag = {"algorithms": "algorithm", "overrides": "set"}.get(k, k).replace("_", "-")
                 _fail(f"campaign {name} does not take --{flag}")
+    if record and name not in ("td", "td-robust"):
+        _fail("--record writes a Tokyo Drift model card: td and td-robust only")
     try:
         with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
-            run_campaign(name, out, trials=trials, seed=seed, photons=photons, **options)
+            doc = run_campaign(name, out, trials=trials, seed=seed, photons=photons, **options)
     except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
+    if record:
+        from pathlib import Path
+
+        from .evaluation.campaigns import DEFAULT_TD_MODEL
+        from .learning.workflow import campaign_metrics_into_card
+
+        model_dir = model or DEFAULT_TD_MODEL
+        campaign_metrics_into_card(model_dir, Path(doc["json_path"]).stem,
+                                   [r for r in doc["rows"] if r.get("algorithm", "td") == "td"])
+        typer.echo(f"recorded in {model_dir}/card.json")
 
 
 @app.command()
@@ -144,7 +157,8 @@ def serve(
     typer.echo(f"lowfc serve: instrument {settings.instrument}, preset {settings.preset}; Zenoh listens on "
                f"{', '.join(settings.zenoh_listen) or '-'}; dashboard http://{settings.api_host}:{settings.api_port}/, "
                f"API http://{settings.api_host}:{settings.api_port}/docs")
-    uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning")
+    # an open dashboard stream never ends by itself: give it 2 s, then stop (daemon, Zenoh) all the same
+    uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning", timeout_graceful_shutdown=2)
 
 
 @app.command()
@@ -260,7 +274,7 @@ def bench_estimators(
 def bench_loop(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
     frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64,128",
-    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f")] = "ff,2f2f",
+    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f,td (td: 64 px only)")] = "ff,2f2f,td",
     seconds: Annotated[float, typer.Option(help="throughput run per case (s)")] = 60.0,
     latency_frames: Annotated[int, typer.Option(help="frames timed one at a time per case")] = 300,
     offer_hz: Annotated[float, typer.Option(help="frame rate offered in the throughput phase (0: as fast as possible)")] = 1000.0,
@@ -336,6 +350,8 @@ def train(
     batch_size: Annotated[int, typer.Option()] = 256,
     learning_rate: Annotated[float, typer.Option()] = 2e-3,
     patience: Annotated[int, typer.Option(help="early stop after this many epochs without improvement")] = 4,
+    relative_floor: Annotated[Optional[float], typer.Option(
+        help="weigh each sample's magnitude error by 1 / (its rms + this, rad): precision relative to the error")] = None,
     max_minutes: Annotated[Optional[float], typer.Option(help="stop after this much training time")] = None,
     channels: Annotated[str, typer.Option(help="conv channels, comma-separated")] = "16,32,64,128",
     dense: Annotated[str, typer.Option(help="dense layers, comma-separated")] = "512,512",
@@ -352,7 +368,7 @@ def train(
     console = Console()
     spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed) if pairs else None
     settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
-                             max_minutes=max_minutes, seed=seed)
+                             max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor)
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}
     try:
         if search:

@@ -52,7 +52,8 @@ def run_demo(preset: str = "keck-nirc2-k", overrides: list[str] | None = None, r
     sim_inst.set_aberration(ab)
     strehl0, contrast0 = sim_inst.strehl(), sim_inst.raw_contrast()
 
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
+                                           timeout_graceful_shutdown=2))
     thread = threading.Thread(target=server.run, name="lowfc-api", daemon=True)
     thread.start()
     base = f"http://127.0.0.1:{port}"

@@ -2,8 +2,9 @@
 
 ``CorrectionService(settings)`` builds everything from the settings; the control plane
 calls its methods, which take the daemon's lock so a change lands between two frames. The
-loop configuration (algorithm, gain, leak) survives a restart through a small JSON state file
-written atomically; a restarted daemon always starts with the loop open.
+loop configuration (algorithm, gain, leak, Tokyo Drift model) survives a restart through a
+small JSON state file written atomically (a configured ``LOWFC_MODEL`` wins over it); a
+restarted daemon always starts with the loop open.
 """
 
 from __future__ import annotations
@@ -34,12 +35,12 @@ class CorrectionService:
         zconf = make_config(listen=settings.zenoh_listen, connect=settings.zenoh_connect,
                             config_file=settings.zenoh_config)
         td = None
-        if saved.get("model"):  # the model of the last run, if it still loads
+        if settings.model is None and saved.get("model"):  # the model of the last run, if it still loads
             try:
                 td = self._read_td(saved["model"])
             except (LookupError, ValueError):
                 td = None
-        td = td or self._startup_td(settings.model)
+        td = td or self._startup_td(settings.model)  # a configured LOWFC_MODEL wins over the state file
         extra = {} if td is None else {"td": td}
         self.daemon = build_daemon(settings.instrument, self.instrument, zconf,
                                    algorithm=saved.get("algorithm", settings.algorithm),
@@ -61,8 +62,10 @@ class CorrectionService:
     def save_state(self) -> None:
         p = Path(self.settings.state_file)
         p.parent.mkdir(parents=True, exist_ok=True)
-        doc = {"algorithm": self.pipeline.algorithm, "gain": self.pipeline.controller.gain,
-               "leak": self.pipeline.controller.leak, "model": self.pipeline.status()["model"]}
+        with self.daemon.lock:
+            td = self.pipeline.estimators.get("td")
+            doc = {"algorithm": self.pipeline.algorithm, "gain": self.pipeline.controller.gain,
+                   "leak": self.pipeline.controller.leak, "model": getattr(td, "model_name", None)}
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
         with os.fdopen(fd, "w") as f:
             json.dump(doc, f)
@@ -126,7 +129,9 @@ class CorrectionService:
         """A TD estimator from the models directory (ModelNotFound, or ModelDirectoryError naming what is wrong)."""
         from .learning.model_dir import load_td_estimator
 
-        return load_td_estimator(self._model_path(name), self.instrument)
+        est = load_td_estimator(self._model_path(name), self.instrument)
+        est.model_name = name  # the directory's name, what /models lists and the state file keeps
+        return est
 
     def _startup_td(self, name: str | None):
         """The TD estimator to start with: the configured model (its errors stop the start), or, for an

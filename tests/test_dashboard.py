@@ -53,7 +53,7 @@ def stack(tmp_path):
         procs.append(subprocess.Popen([exe(), "sim", "--instrument", "dash", "--rate", "20", "--rms", "0.4",
                                        "--connect", f"tcp/127.0.0.1:{zport}", "--set", "detector.photons_per_frame=1e8"],
                                       env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
-        yield base
+        yield base, procs
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -66,7 +66,7 @@ def stack(tmp_path):
 def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
     from playwright.sync_api import sync_playwright
 
-    base = stack
+    base, procs = stack
     errors = []
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
@@ -96,9 +96,10 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
             page.wait_for_function("document.getElementById('v-residual').textContent.includes('rad')", timeout=10_000)
             drawn = page.evaluate("""() => {
                 const c = document.getElementById('residual').getContext('2d').getImageData(0, 0, 640, 180).data;
-                let lit = 0; for (let i = 0; i < c.length; i += 4) if (c[i] + c[i + 1] + c[i + 2] > 120) lit++;
-                return lit; }""")
-            assert drawn > 50  # the residual curve is on the canvas
+                let curve = 0;  // pixels of the curve's colour (#5fb3ff), not the grey floor line or the labels
+                for (let i = 0; i < c.length; i += 4) if (c[i + 2] > 200 && c[i] < 150 && c[i + 1] > 120) curve++;
+                return curve; }""")
+            assert drawn > 20  # the residual curve is on the canvas
             frame_px = page.evaluate("""() => {
                 const c = document.getElementById('frame').getContext('2d').getImageData(0, 0, 320, 320).data;
                 const seen = new Set(); for (let i = 0; i < c.length; i += 4 * 97) seen.add(c[i] * 65536 + c[i + 1] * 256 + c[i + 2]);
@@ -115,7 +116,14 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
             shot = os.environ.get("LOWFC_DASHBOARD_SCREENSHOT")
             if shot:
                 page.screenshot(path=shot, full_page=True)
+            # the service goes away with the page open: it still stops promptly, and the page says so
+            serve = procs[0]
+            serve.terminate()
+            serve.wait(timeout=15)
+            page.wait_for_function("document.getElementById('conn').dataset.ok === 'false'", timeout=15_000)
         finally:
             browser.close()
     # after load, the only console messages are Chromium's notes of the refused (403) request we made
-    assert all("status of 403" in e for e in errors), errors
+    # and of the requests that found the service gone at the end
+    assert all("status of 403" in e or "ERR_CONNECTION_REFUSED" in e or "ERR_INCOMPLETE_CHUNKED" in e
+               or "EventSource" in e for e in errors), errors

@@ -136,21 +136,25 @@ def post_model_load(body: ModelBody, svc: Service):
     return _load(svc, body.name)
 
 
+KEEPALIVE_S = 15.0
+
+
 @telemetry.get("/telemetry/stream")
 async def get_stream(request: Request, svc: Service,
-                     telemetry_hz: float = Query(20.0, ge=0, le=10000,
+                     telemetry_hz: float = Query(20.0, ge=0, le=200,
                                                  description="most telemetry documents a second (the latest "
                                                              "is sent); 0: every one")):
     """Server-sent events for dashboards: ``status`` first, then ``telemetry`` (coalesced to at most
     ``telemetry_hz`` a second whatever the loop rate), every ``event``, and ``frame`` (the camera
     frame as 8-bit log10 contrast, a few a second)."""
-    queue: asyncio.Queue = asyncio.Queue(maxsize=256)
-    loop_ = asyncio.get_running_loop()
-    latest: dict = {}
     period = 0.0 if telemetry_hz == 0 else 1.0 / telemetry_hz
 
-    def listener(kind, doc):
-        def put():
+    async def stream():
+        queue: asyncio.Queue = asyncio.Queue(maxsize=256)
+        loop_ = asyncio.get_running_loop()
+        latest: dict = {}
+
+        def put(kind, doc):
             if kind == "telemetry" and period > 0:
                 latest["telemetry"] = doc  # coalesced: only the newest waits
                 return
@@ -158,26 +162,35 @@ async def get_stream(request: Request, svc: Service,
                 queue.get_nowait()  # a slow dashboard loses old documents, never the daemon's time
             queue.put_nowait((kind, doc))
 
-        loop_.call_soon_threadsafe(put)
+        def listener(kind, doc):
+            if kind == "telemetry" and period > 0 and "telemetry" in latest:
+                latest["telemetry"] = doc  # a wake-up is already scheduled: no more event-loop work
+                return
+            loop_.call_soon_threadsafe(put, kind, doc)
 
-    svc.daemon.add_listener(listener)
-
-    async def stream():
+        svc.daemon.add_listener(listener)
+        getter = None
         last_tel = 0.0
         try:
             yield "event: status\ndata: " + json.dumps(svc.status()) + "\n\n"
             while not await request.is_disconnected():
-                try:
-                    kind, doc = await asyncio.wait_for(queue.get(), timeout=period or 1.0)
+                now = loop_.time()
+                wait = max(0.0, last_tel + period - now) if "telemetry" in latest else KEEPALIVE_S
+                getter = getter or asyncio.ensure_future(queue.get())
+                done, _ = await asyncio.wait({getter}, timeout=min(wait, 1.0))
+                if getter in done:  # an item is never lost to a timeout: the same get waits on
+                    kind, doc = getter.result()
+                    getter = None
                     yield f"event: {kind}\ndata: {json.dumps(doc)}\n\n"
-                except asyncio.TimeoutError:
-                    if not latest:
-                        yield ": keep-alive\n\n"
                 now = loop_.time()
                 if "telemetry" in latest and now - last_tel >= period:
                     last_tel = now
                     yield "event: telemetry\ndata: " + json.dumps(latest.pop("telemetry")) + "\n\n"
+                elif not done and "telemetry" not in latest and wait >= KEEPALIVE_S:
+                    yield ": keep-alive\n\n"
         finally:
+            if getter is not None:
+                getter.cancel()
             svc.daemon.remove_listener(listener)
 
     return StreamingResponse(stream(), media_type="text/event-stream")

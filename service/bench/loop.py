@@ -4,7 +4,9 @@ The daemon runs in this process with the loop closed; a second process plays the
 it renders frames of its own Instrument (applying every command it receives, so the loop is
 physically closed), publishes them, and times the command that answers each frame. In the
 same run, on the same two processes, it times the raw Zenoh echo of the same payload (this
-process republishes it): that round trip is the floor.
+process republishes it): that round trip is the floor. F&F runs on the Keck pupil without a
+coronagraph, 2F2F behind NIRC2's corona100 in K, TD with the shipped model
+(``models/nirc2-vortex-20``) on the L' vortex, at 64 x 64 only (the model's frame size).
 
 * latency: one frame at a time, waiting for its command: p50 and p99 of frame -> command;
 * throughput: frames offered at ``offer_hz`` (default 1000 Hz, twice the bar; 0: as fast as the
@@ -31,7 +33,8 @@ from .common import machine_info, write_json
 
 __all__ = ["run"]
 
-ALGORITHMS = ("ff", "2f2f")
+ALGORITHMS = ("ff", "2f2f", "td")
+TD_MODEL = "models/nirc2-vortex-20"
 RING_FRAMES = 32
 OFFER_HZ = 1000.0
 
@@ -41,7 +44,8 @@ def _config(algorithm: str, frame_px: int):
     from ..files import apply_overrides
     from ..optics.presets import get_preset
 
-    base = ff_config() if algorithm == "ff" else get_preset("keck-nirc2-k")
+    base = {"ff": ff_config, "td": lambda: get_preset("keck-nirc2-lp-vortex")}.get(algorithm,
+                                                                                   lambda: get_preset("keck-nirc2-k"))()
     return apply_overrides(base, [f"detector.num_px={frame_px}", "detector.photons_per_frame=1e8"])
 
 
@@ -159,8 +163,14 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
 
     config = _config(algorithm, frame_px)
     endpoint = _free_endpoint()
-    daemon = build_daemon("bench", Instrument(config), make_config(listen=[endpoint], connect=[]),
-                          algorithm=algorithm)
+    inst = Instrument(config)
+    extra = {}
+    if algorithm == "td":  # the shipped model, on its own instrument (its frame size only)
+        from ..learning.model_dir import load_td_estimator
+
+        extra["td"] = load_td_estimator(TD_MODEL, inst)
+    daemon = build_daemon("bench", inst, make_config(listen=[endpoint], connect=[]), algorithm=algorithm,
+                          extra_estimators=extra)
     daemon.pipeline.controller.monitor.frames = 10**9  # a benchmark measures; it never trips the interlock
     daemon.start()
     echo_pub = declare_loop_publisher(daemon.session, "lowfc/bench/echo/pong")
@@ -187,7 +197,12 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
         daemon.stop()
         if proc.is_alive():
             proc.kill()
-    est_ms = time_algorithm(algorithm, frame_px, repeats=100)["median_ms"]
+    if algorithm == "td":
+        from .estimators import time_td
+
+        est_ms = time_td(TD_MODEL, repeats=100)[0]["median_ms"]
+    else:
+        est_ms = time_algorithm(algorithm, frame_px, repeats=100)["median_ms"]
     lat = np.asarray(res["latency_ms"])
     return {"algorithm": algorithm, "frame_px": frame_px, "p50_ms": float(np.percentile(lat, 50)),
             "p99_ms": float(np.percentile(lat, 99)), "frames_per_s": res["commands"] / res["seconds"],
@@ -206,6 +221,8 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
     rows = []
     for alg in algorithms:
         for n in frames:
+            if alg == "td" and n != 64:
+                continue  # the shipped model reads 64 x 64 frames
             with console.status(f"loop: {alg}, {n}x{n}, {seconds:g} s of throughput"):
                 rows.append(run_case(alg, n, seconds, latency_frames, offer_hz=offer_hz))
     floor = float(np.median([r["echo_p50_ms"] for r in rows]))

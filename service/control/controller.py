@@ -108,5 +108,6 @@ class IntegratorController:
         command, report = self.dm.clip(target)
         delta = command - self.command_rad
         self.command_rad = command
-        diverging = self.monitor.update(estimate.residual_rms_rad)
+        # a probe (no measurement) says nothing about divergence
+        diverging = False if estimate.probe_rad is not None else self.monitor.update(estimate.residual_rms_rad)
         return ControlStep(command, delta, gain, report, diverging)

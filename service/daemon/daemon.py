@@ -197,8 +197,7 @@ class Daemon:
 
     def _send(self, publisher, kind: str, doc: dict) -> None:
         publisher.put(json.dumps(doc).encode())
-        for fn in list(self._listeners):
-            fn(kind, doc)
+        self._notify(kind, doc)
 
     def emit(self, event: PipelineEvent) -> None:
         self._send(self._pub_evt, "event", {"kind": event.kind, "message": event.message, "data": event.data,
@@ -245,7 +244,8 @@ class Daemon:
             "frame_id": msg.frame_id, "command_id": result.command_id, "algorithm": self.pipeline.algorithm,
             "state": self.pipeline.state.value, "accepted": result.accepted, "reject_reason": result.reject_reason,
             "estimate_rad": None if est is None else est.coefficients_rad.tolist(),
-            "residual_rms_rad": None if est is None else est.residual_rms_rad,
+            "residual_rms_rad": None if est is None or est.probe_rad is not None else est.residual_rms_rad,
+            "probe": est is not None and est.probe_rad is not None,
             "quality": None if est is None else est.quality, "latency_ms": latency_ms,
             "command_rad": None if result.command_rad is None else result.command_rad.tolist()})
 
@@ -255,8 +255,16 @@ class Daemon:
         if now - self._last_frame_doc < self.frame_interval_s:
             return
         self._last_frame_doc = now
+        self._notify("frame", frame_document(self.pipeline.calibration.to_power(msg.image), msg.frame_id,
+                                             self.frame_peak))
+
+    def _notify(self, kind: str, doc: dict) -> None:
+        """Hand a document to the listeners; one that fails is dropped, the loop thread goes on."""
         for fn in list(self._listeners):
-            fn("frame", frame_document(self.pipeline.calibration.to_power(msg.image), msg.frame_id, self.frame_peak))
+            try:
+                fn(kind, doc)
+            except Exception:
+                self.remove_listener(fn)
 
     def status(self) -> dict:
         with self.lock:

@@ -85,7 +85,8 @@ class ModalEstimate:
     coefficients_rad : ndarray
         Residual aberration in the current frame, rad rms per mode (Noll from first_noll).
     quality : float
-        Fraction of the frame's signal the estimator's model explains, in [0, 1].
+        In [0, 1]: for F&F and 2F2F the fraction of the frame's signal their model explains; for
+        Tokyo Drift the sign head's confidence (0 for a probe).
     sign_resolved : bool
         False when the even-mode signs could not be resolved (first frame, no even
         diversity): the even part then carries an arbitrary global sign.

@@ -6,9 +6,11 @@ from the current and the previous frame (normalised as its model card says) and 
 command change between them. Inference runs through ONNX Runtime (one thread by default:
 the loop's frames are small); torch stays the training tool.
 
-First frame (no previous frame): nothing can be measured; the estimate asks for a small
-diversity move (``probe_rad``, a fixed random direction of ``probe_rms_rad``) that the
-controller adds to the command, and the next frame pairs with this one.
+First frame (no previous frame), or a DM that did not move between the two frames (below
+``min_diversity_rad``: the first frame after the loop closes): nothing can be measured;
+the estimate asks for a small diversity move (``probe_rad``, a fixed random direction of
+``probe_rms_rad``) that the controller adds to the command, and the next frame pairs with this
+one. The quality of a TD estimate is the sign head's confidence, mean |2 P(positive) - 1|.
 
 The estimator is built from the card and the ONNX bytes (no file access here:
 ``service.learning.model_dir.read_model`` reads and verifies a model directory).
@@ -28,7 +30,7 @@ class TokyoDrift(Estimator):
     name = "td"
 
     def __init__(self, card: dict, onnx_bytes: bytes, probe_rms_rad: float = 0.1, threads: int = 1,
-                 probe_seed: int = 0):
+                 probe_seed: int = 0, min_diversity_rad: float = 1e-6):
         import onnxruntime as ort
 
         ny, nx = card["frame_shape"]
@@ -45,12 +47,33 @@ class TokyoDrift(Estimator):
             self.session = ort.InferenceSession(onnx_bytes, so, providers=["CPUExecutionProvider"])
         except Exception as e:  # ONNX Runtime raises its own types for a malformed graph
             raise ValueError(f"the model's ONNX graph cannot be loaded: {e}") from None
+        self._check_graph(ny, nx)
         d = np.random.default_rng(probe_seed).normal(size=self.num_modes)
         self.probe = d * (probe_rms_rad / np.linalg.norm(d))
+        self.min_diversity_rad = float(min_diversity_rad)
+        self._last = None  # (the last current frame as given, its network input)
+
+    def _check_graph(self, ny: int, nx: int) -> None:
+        """The graph must take what the card says (refused here, not on the first frame of a loop)."""
+        shapes = {i.name: list(i.shape) for i in self.session.get_inputs()}
+        want = {"frames": [2, ny, nx], "actuation": [self.num_modes]}
+        for name, tail in want.items():
+            if name not in shapes or shapes[name][1:] != tail:
+                raise ValueError(f"the ONNX graph's input {name!r} is {shapes.get(name)}, the card says (batch, "
+                                 f"{', '.join(map(str, tail))})")
+        try:
+            mag, logit = self.session.run(None, {"frames": np.zeros((1, 2, ny, nx), np.float32),
+                                                 "actuation": np.zeros((1, self.num_modes), np.float32)})
+        except Exception as e:
+            raise ValueError(f"the ONNX graph does not run: {e}") from None
+        if mag.shape != (1, self.num_modes) or logit.shape != (1, self.num_modes):
+            raise ValueError(f"the ONNX graph gives {mag.shape} and {logit.shape}, not (1, {self.num_modes}) twice")
 
     def predict(self, frames: np.ndarray, previous: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Batched inference: (B, ny, nx) power frames -> (coefficients (B, M), P(positive) (B, M))."""
-        x = np.stack([self.norm.frames(frames), self.norm.frames(previous)], axis=1).astype(np.float32)
+        return self._run(np.stack([self.norm.frames(frames), self.norm.frames(previous)], axis=1), dm_change_rad)
+
+    def _run(self, x: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a = np.asarray(self.norm.actuation(np.asarray(dm_change_rad, dtype=np.float64)), dtype=np.float32)
         mag, logit = self.session.run(None, {"frames": x, "actuation": a})
         p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
@@ -62,8 +85,12 @@ class TokyoDrift(Estimator):
 
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
         p, prev, d = self.check_inputs(frame, previous, dm_change_rad)
-        if prev is None:
+        current = self.norm.frames(p)
+        last, self._last = self._last, (frame, current)
+        if prev is None or np.linalg.norm(d) < self.min_diversity_rad:
             return self.first_step()
-        c, prob = self.predict(p[None], prev[None], d[None])
+        # In a loop the previous frame is the array given as the current one last time: its input is known.
+        prev_in = last[1] if last is not None and last[0] is previous else self.norm.frames(prev)
+        c, prob = self._run(np.stack([current, prev_in])[None], d[None])
         confidence = float(np.mean(np.abs(2 * prob[0] - 1)))  # how sure the sign head is, in [0, 1]
         return ModalEstimate(c[0], confidence, True, self.name, {"model": self.model_name})

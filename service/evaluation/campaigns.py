@@ -202,13 +202,18 @@ def _binned_rows(result, bins: np.ndarray, algorithm: str) -> list[dict]:
     return rows
 
 
-def td_config(photons=None, bandwidth=None, lyot_shift=None, overrides=()) -> InstrumentConfig:
+def _effects(photons=None, bandwidth=None, lyot_shift=None, overrides=()) -> list[str]:
+    """Overrides of what an instrument adds, the same for TD's instrument and the comparison one."""
     over = list(overrides) + _noise_overrides(photons)
     if bandwidth:
         over += [f"band.bandwidth_fraction={bandwidth:g}", "band.num_wavelengths=5"]
     if lyot_shift:
         over += [f"coronagraph.lyot_stop.shift_x_fraction={lyot_shift:g}"]
-    return apply_overrides(get_preset(TD_PRESET), over)
+    return over
+
+
+def td_config(photons=None, bandwidth=None, lyot_shift=None, overrides=()) -> InstrumentConfig:
+    return apply_overrides(get_preset(TD_PRESET), _effects(photons, bandwidth, lyot_shift, overrides))
 
 
 def _higher_order_phases(inst: Instrument, rms: float, trials: int, seed: int, noll=(22, 45)) -> np.ndarray:
@@ -242,9 +247,10 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
         run_inst, label = inst, alg
         if alg != "td":
             # F&F and 2F2F are not defined on the vortex (a phase mask): they run on the same pupil,
-            # modes, noise and initial states behind NIRC2's smallest classical Lyot mask instead.
-            sibling = apply_overrides(get_preset(LINEAR_SIBLING), list(overrides) + _noise_overrides(photons))
-            run_inst, label = Instrument(sibling, seed=seed), f"{alg} ({LINEAR_SIBLING}, corona100)"
+            # modes, initial states, noise, bandwidth, stop shift and higher orders behind NIRC2's
+            # smallest classical Lyot mask in K instead.
+            sibling = apply_overrides(get_preset(LINEAR_SIBLING), _effects(photons, bandwidth, lyot_shift, overrides))
+            run_inst, label = Instrument(sibling, seed=seed), f"{alg} (K, corona100)"
         est = load_td_estimator(model, run_inst) if alg == "td" else make_estimator(alg, run_inst)
         run_inst.detector.rng = np.random.default_rng([seed, 1])  # the same noise draws for every algorithm
         res = run_trials(run_inst, est, initial, settings, progress, extra_phase_rad=extra)
@@ -351,4 +357,4 @@ def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int 
         table.add_row(*[f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols])
     console.print(table)
     console.print(f"wrote {json_path} and {png_path}")
-    return doc
+    return {**doc, "json_path": str(json_path)}

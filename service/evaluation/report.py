@@ -24,6 +24,24 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _pivot(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """Rows of several algorithms side by side: x, then trials, converged, median per algorithm."""
+    algs = list(dict.fromkeys(r["algorithm"] for r in rows))
+    by = {(r["algorithm"], r["x"]): r for r in rows}
+    xs = sorted({r["x"] for r in rows})
+    head = ["x"]
+    for a in algs:
+        head += [f"{a}: trials", f"{a}: converged", f"{a}: final rms median (rad)"]
+    body = []
+    for x in xs:
+        line = [_fmt(x)]
+        for a in algs:
+            r = by.get((a, x))
+            line += ["" if r is None else _fmt(r[k]) for k in ("trials", "converged_fraction", "final_rms_median")]
+        body.append(line)
+    return head, body
+
+
 def markdown_table(doc: dict) -> str:
     rows = doc["rows"]
     cols = [c for c in _LABELS if c in rows[0]]
@@ -32,8 +50,13 @@ def markdown_table(doc: dict) -> str:
     lines = [f"`{h['campaign']}` ({h['algorithm']}; {h['preset']}; {h['band']} band, {h['num_wavelengths']} "
              f"wavelength(s); {noise}; {h['iterations']} iterations, gain {h['gain']}, first step "
              f"{h['first_step_gain']}; seed {h['seed']}; x = {h['x']}; {h['elapsed_s']} s)", "",
-             "| " + " | ".join(_LABELS[c] for c in cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in rows]
+             ]
+    if "algorithm" in rows[0]:
+        head, body = _pivot(rows)
+    else:
+        head, body = [_LABELS[c] for c in cols], [[_fmt(r[c]) for c in cols] for r in rows]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(b) + " |" for b in body]
     return "\n".join(lines)
 
 

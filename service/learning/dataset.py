@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 import time
 from pathlib import Path
 
@@ -67,10 +68,35 @@ def write_spec(directory, spec: DatasetSpec) -> None:
         for k in ("instrument", "recipe", "seed", "shard_size"):
             if old.get(k) != doc[k]:
                 raise ValueError(f"{directory} already holds a dataset with a different {k}; choose another directory")
-        doc["num_shards"] = max(int(old.get("num_shards", 0)), spec.num_shards)
-    tmp = p.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, p)
+        if int(old.get("num_shards", 0)) >= spec.num_shards:
+            return  # the same data, as large or larger: nothing to write
+        doc["num_shards"] = spec.num_shards
+    _atomic_write(p, json.dumps(doc, indent=1).encode())
+
+
+def record_generation(directory, seconds: float, shards: int) -> dict:
+    """Add the wall time spent making shards to dataset.json (what a model card reports as the
+    cost of its data, whichever run made them); returns the totals."""
+    p = Path(directory) / SPEC_FILE
+    doc = json.loads(p.read_text())
+    g = doc.setdefault("generation", {"seconds": 0.0, "shards": 0})
+    g["seconds"] = float(g["seconds"]) + float(seconds)
+    g["shards"] = int(g["shards"]) + int(shards)
+    _atomic_write(p, json.dumps(doc, indent=1).encode())
+    return g
+
+
+def generation_record(directory) -> dict:
+    return json.loads((Path(directory) / SPEC_FILE).read_text()).get("generation", {"seconds": 0.0, "shards": 0})
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write under a unique temporary name in the same directory, then rename: whole or absent,
+    whatever other processes write beside it."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".part")
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
 
 
 def make_generator(spec: DatasetSpec) -> Generator:
@@ -86,15 +112,20 @@ def generate_shard(spec: DatasetSpec, k: int, generator: Generator | None = None
 
 
 def _write_shard(directory, k: int, arrays: dict) -> None:
-    path = shard_path(directory, k)
-    tmp = path.with_name(path.stem + ".part.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    _atomic_write(shard_path(directory, k), buf.getvalue())
 
 
-def generate(directory, spec: DatasetSpec, shards=None, progress=None) -> dict:
-    """Make the shards (default: all) that are not on disk yet; returns timing figures."""
-    write_spec(directory, spec)
+def generate(directory, spec: DatasetSpec, shards=None, progress=None, write_dataset_file: bool = True) -> dict:
+    """Make the shards (default: all) that are not on disk yet; returns timing figures.
+
+    ``write_dataset_file=False`` for workers of a run that wrote (and checked) dataset.json first.
+    """
+    if write_dataset_file:
+        write_spec(directory, spec)
     todo = [k for k in (range(spec.num_shards) if shards is None else shards) if not shard_path(directory, k).exists()]
     gen = make_generator(spec) if todo else None
     t0 = time.perf_counter()

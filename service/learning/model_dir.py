@@ -136,6 +136,16 @@ def check_matches(card: dict, instrument) -> None:
     have = {"preset": card.get("preset"), "modes.num_modes": card.get("modes", {}).get("num_modes"),
             "modes.first_noll": card.get("modes", {}).get("first_noll"), "frame_shape": list(card.get("frame_shape", [])),
             "coronagraph": card.get("coronagraph", want["coronagraph"])}
+    cfg, ci = instrument.config, card.get("instrument") or {}
+    optics = {"band.name": cfg.band.name, "coronagraph.charge": cfg.coronagraph.charge,
+              "detector.pixel_scale_mas": cfg.detector.pixel_scale_mas, "detector.binning": cfg.detector.binning,
+              "telescope_diameter_m": cfg.telescope_diameter_m}
+    for k, v in optics.items():  # the optics behind the frames, where the card records them
+        node = ci
+        for part in k.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None:
+            want[k], have[k] = v, node
     for k in want:
         if have[k] != want[k]:
             raise ModelDirectoryError(f"model {card.get('name')!r} was trained for {k} = {have[k]!r}; "

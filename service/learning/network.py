@@ -43,7 +43,14 @@ class InputNormalisation:
         return (log_c + half) / half
 
     def frames(self, power: np.ndarray) -> np.ndarray:
-        return self.frames_from_log(self.log_contrast(power)).astype(np.float32)
+        """Pixel power -> network input, float32 (the same map as ``frames_from_log(log_contrast)``)."""
+        a = np.asarray(power, dtype=np.float32) * np.float32(1.0 / self.peak)
+        np.maximum(a, np.float32(self.log_floor), out=a)
+        np.log10(a, out=a)
+        half = np.float32(-0.5 * np.log10(self.log_floor))
+        a += half
+        a *= np.float32(1.0) / half
+        return a
 
     def actuation(self, a):
         return a / self.actuation_scale_rad
@@ -119,8 +126,20 @@ class TokyoDriftNet(nn.Module):
 
 
 def magnitude_sign_loss(magnitude: torch.Tensor, sign_logits: torch.Tensor, target_rad: torch.Tensor,
-                        sign_weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(total, MAE of the magnitudes in rad, BCE of the signs) for a batch of targets."""
-    mae = (magnitude - target_rad.abs()).abs().mean()
+                        sign_weight: float = 1.0, relative_floor_rad: float | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, MAE of the magnitudes in rad, BCE of the signs) for a batch of targets.
+
+    ``relative_floor_rad``: the magnitude term of the total weighs each sample by
+    1 / (its error rms + floor), so that the network is as precise, relative to the error, on
+    small errors (where a loop converges or stalls) as on large ones; the MAE returned stays the
+    plain one, in rad.
+    """
+    dev = (magnitude - target_rad.abs()).abs()
+    mae = dev.mean()
     bce = nn.functional.binary_cross_entropy_with_logits(sign_logits, (target_rad > 0).to(sign_logits.dtype))
-    return mae + sign_weight * bce, mae, bce
+    if relative_floor_rad is None:
+        return mae + sign_weight * bce, mae, bce
+    w = 1.0 / (target_rad.norm(dim=1) + relative_floor_rad)
+    weighted = (dev.mean(dim=1) * w).sum() / w.sum() * (relative_floor_rad * 10)  # ~ rad scale at 0.1 rad rms
+    return weighted + sign_weight * bce, mae, bce

@@ -17,7 +17,7 @@ outside the corrected modes (Noll ``higher_order_noll``) present in both frames 
 part in the current frame only; pointing jitter (tip/tilt change not in the actuation);
 photon, read and background noise over a range of flux, with a flux calibration error and
 saturation at a full well;
-bandwidth; Lyot-stop and pupil shifts and rotations.
+bandwidth; Lyot-stop shifts and rotations and pupil shifts.
 
 Frames are stored as log10 of the pixel power over the unocculted, unaberrated peak (floored at
 ``log_floor``): the network's normalisation (``network.InputNormalisation``) maps them linearly.
@@ -77,7 +77,7 @@ class DataRecipe(BaseModel):
     lyot_rotation_deg: float = Field(0.0, ge=0, description="max Lyot-stop rotation (deg)")
     pupil_shift_fraction: float = Field(0.0, ge=0, lt=0.2, description="max pupil shift per axis (fraction of D)")
     misaligned_fraction: float = Field(0.0, ge=0, le=1, description="samples with a misaligned stop and pupil")
-    misalignment_bank: int = Field(64, ge=1, description="misaligned stops/pupils drawn per generator")
+    misalignment_bank: int = Field(64, ge=1, description="misaligned stops/pupils drawn per shard")
     log_floor: float = Field(1e-7, gt=0, lt=1e-2, description="floor of the stored contrast")
 
     @model_validator(mode="after")

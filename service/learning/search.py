@@ -4,7 +4,8 @@ Optuna's TPE sampler proposes the learning rate, batch size, conv channels, dens
 depth, and the sign-loss weight; its Hyperband pruner stops trials whose validation loss after
 an epoch is behind. The study lives in a SQLite file, so a search that is interrupted, or run
 again with more trials, resumes where it stopped. Every trial trains on the same dataset (made
-first if ``spec`` is given); the objective is the best validation loss.
+first if ``spec`` is given); the objective is the best validation MAE + BCE (``objective_value``).
+``n_trials`` counts the trials of the study in all, finished ones included.
 """
 
 from __future__ import annotations
@@ -13,6 +14,12 @@ from dataclasses import replace
 from pathlib import Path
 
 __all__ = ["run_search", "suggest"]
+
+
+def objective_value(row: dict) -> float:
+    """What trials are compared on: validation MAE (rad) + BCE, unweighted, whatever each trial's
+    sign_weight (a training setting only, or the search would learn to lower the weight)."""
+    return row["val_mae_rad"] + row["val_bce"]
 
 
 def suggest(trial) -> tuple[dict, dict]:
@@ -51,23 +58,26 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
     norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor)
     Path(storage_file).parent.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(
-        study_name=study_name, storage=f"sqlite:///{Path(storage_file).resolve()}", load_if_exists=True,
-        direction="minimize", sampler=optuna.samplers.TPESampler(seed=settings.seed),
-        pruner=optuna.pruners.HyperbandPruner(min_resource=1, max_resource=settings.epochs, reduction_factor=3))
+    storage = f"sqlite:///{Path(storage_file).resolve()}"
+    pruner = optuna.pruners.HyperbandPruner(min_resource=1, max_resource=settings.epochs, reduction_factor=3)
+    study = optuna.create_study(study_name=study_name, storage=storage, load_if_exists=True, direction="minimize",
+                                pruner=pruner)
+    # The sampler's state is not stored: seed it past the trials already run, so a resumed search
+    # does not propose its first trials again.
+    study.sampler = optuna.samplers.TPESampler(seed=settings.seed + len(study.trials))
 
     def objective(trial):
         train_fields, net_fields = suggest(trial)
         net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, **net_fields)
 
         def report(epoch, row):
-            trial.report(row["val_loss"], epoch)
+            trial.report(objective_value(row), epoch)
             if trial.should_prune():
                 raise optuna.TrialPruned()
 
         res = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, replace(settings, **train_fields),
                     epoch_callback=report)
-        best = min(h["val_loss"] for h in res.history)
+        best = min(objective_value(h) for h in res.history)
         trial.set_user_attr("parameters", res.network.num_parameters())
         trial.set_user_attr("val_sign_accuracy", max(h["val_sign_accuracy"] for h in res.history))
         if console is not None:

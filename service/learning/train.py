@@ -2,10 +2,11 @@
 
 The data of a dataset directory is loaded in memory (frames stay float16 until a batch is
 made), split by shard (the last shards validate), and the network trained with AdamW under a
-cosine learning rate. Each epoch logs the training and validation losses (MAE of the magnitudes
+one-cycle learning rate (15 % warm-up, then cosine annealing). Each epoch logs the training and validation losses (MAE of the magnitudes
 in rad, BCE of the signs) and the validation sign accuracy over the modes with |target| above
-``sign_accuracy_min_rad``. A checkpoint is written at the end of every epoch (safetensors for the
-tensors, JSON for the rest: no pickle) and ``resume`` carries on from it; training stops
+``sign_accuracy_min_rad``. A checkpoint is written at the end of every epoch (one safetensors file:
+the tensors, and the rest as JSON in its metadata; no pickle) and ``resume`` carries on from it,
+refusing a checkpoint of another run (settings, network, data size); training stops
 early when the validation loss has not improved for ``patience`` epochs or the time budget
 runs out, and the best epoch's weights are kept.
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,6 +28,8 @@ from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude
 
 __all__ = ["TrainSettings", "TrainResult", "train", "evaluate_loss"]
 
+CHECKPOINT = "checkpoint.safetensors"
+
 
 @dataclass(frozen=True)
 class TrainSettings:
@@ -34,6 +38,7 @@ class TrainSettings:
     learning_rate: float = 2e-3
     weight_decay: float = 1e-4
     sign_weight: float = 1.0
+    relative_floor_rad: float | None = None  # see network.magnitude_sign_loss
     patience: int = 4
     max_minutes: float | None = None
     validation_fraction: float = 0.05
@@ -89,11 +94,12 @@ def _split(num_samples_per_shard: list[int], fraction: float) -> tuple[np.ndarra
 def evaluate_loss(net: TokyoDriftNet, data: _Data, idx: np.ndarray, settings: TrainSettings,
                   batch: int = 1024) -> dict:
     net.eval()
-    tot = {"mae": 0.0, "bce": 0.0, "correct": 0, "counted": 0}
+    tot = {"loss": 0.0, "mae": 0.0, "bce": 0.0, "correct": 0, "counted": 0}
     for i in range(0, len(idx), batch):
         f, a, t = data.batch(torch.as_tensor(idx[i:i + batch]))
         mag, logit = net(f, a)
-        _, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight)
+        loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
+        tot["loss"] += float(loss) * len(t)
         tot["mae"] += float(mae) * len(t)
         tot["bce"] += float(bce) * len(t)
         sel = t.abs() > settings.sign_accuracy_min_rad
@@ -101,12 +107,13 @@ def evaluate_loss(net: TokyoDriftNet, data: _Data, idx: np.ndarray, settings: Tr
         tot["counted"] += int(sel.sum())
     n = max(len(idx), 1)
     return {"val_mae_rad": tot["mae"] / n, "val_bce": tot["bce"] / n,
-            "val_loss": (tot["mae"] + settings.sign_weight * tot["bce"]) / n,
+            "val_loss": tot["loss"] / n,
             "val_sign_accuracy": tot["correct"] / max(tot["counted"], 1)}
 
 
 # -- checkpoints: safetensors for tensors, JSON for the rest ------------------------------
 def _save_checkpoint(directory: Path, net, opt, sched, best_state, meta: dict) -> None:
+    """One safetensors file: the tensors, and the rest as JSON in its metadata (written whole, atomically)."""
     from safetensors.torch import save_file
 
     tensors = {f"model.{k}": v.detach().clone().contiguous() for k, v in net.state_dict().items()}
@@ -116,19 +123,26 @@ def _save_checkpoint(directory: Path, net, opt, sched, best_state, meta: dict) -
         for k, v in st.items():
             tensors[f"optim.{pid}.{k}"] = (v if torch.is_tensor(v) else torch.tensor(v)).clone().contiguous()
     directory.mkdir(parents=True, exist_ok=True)
-    tmp = directory / "checkpoint.part.safetensors"
-    save_file(tensors, str(tmp))
-    os.replace(tmp, directory / "checkpoint.safetensors")
     doc = {**meta, "optim_param_groups": osd["param_groups"], "scheduler": sched.state_dict()}
-    (directory / "checkpoint.part.json").write_text(json.dumps(doc))
-    os.replace(directory / "checkpoint.part.json", directory / "checkpoint.json")
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix="checkpoint.", suffix=".part")
+    os.close(fd)
+    save_file(tensors, tmp, metadata={"lowfc": json.dumps(doc)})
+    os.replace(tmp, directory / CHECKPOINT)
 
 
-def _load_checkpoint(directory: Path, net, opt, sched):
+def _load_checkpoint(directory: Path, net, opt, sched, expect: dict):
+    """Restore a checkpoint; refused (ValueError naming the field) when it is of another run."""
+    from safetensors import safe_open
     from safetensors.torch import load_file
 
-    meta = json.loads((directory / "checkpoint.json").read_text())
-    t = load_file(str(directory / "checkpoint.safetensors"))
+    path = directory / CHECKPOINT
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads(f.metadata()["lowfc"])
+    for k, v in expect.items():
+        if meta.get(k) != v:
+            raise ValueError(f"{path} is a checkpoint of another run: its {k} is {meta.get(k)!r}, this run's {v!r}; "
+                             "train without --resume, or into another model directory")
+    t = load_file(str(path))
     net.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
     best = {k[5:]: v for k, v in t.items() if k.startswith("best.")}
     state: dict = {}
@@ -138,6 +152,7 @@ def _load_checkpoint(directory: Path, net, opt, sched):
             state.setdefault(int(pid), {})[name] = v
     opt.load_state_dict({"state": state, "param_groups": meta["optim_param_groups"]})
     sched.load_state_dict(meta["scheduler"])
+    torch.set_rng_state(torch.tensor(meta["torch_rng_state"], dtype=torch.uint8))
     return meta, best
 
 
@@ -162,14 +177,20 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     history, start_epoch, best_loss, best_epoch, spent = [], 0, float("inf"), -1, 0.0
     best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
-    if resume and ckdir is not None and (ckdir / "checkpoint.json").exists():
-        meta, best_state = _load_checkpoint(ckdir, net, opt, sched)
+    run_id = {"settings": {k: v for k, v in settings.to_dict().items() if k not in ("max_minutes", "threads")},
+              "network": net_config.to_dict(), "normalisation": norm.to_dict(), "samples": len(data)}
+    stopped = "epochs"
+    if resume and ckdir is not None and (ckdir / CHECKPOINT).exists():
+        meta, best_state = _load_checkpoint(ckdir, net, opt, sched, run_id)
         history, start_epoch = meta["history"], meta["epoch"] + 1
         best_loss, best_epoch, spent = meta["best_loss"], meta["best_epoch"], meta["seconds"]
+        stopped = meta.get("stopped") or stopped
+        if meta.get("stopped"):  # that run had ended: nothing more to train
+            start_epoch = settings.epochs
     gen = torch.Generator().manual_seed(settings.seed)
     for _ in range(start_epoch):  # the same shuffles as an uninterrupted run
         torch.randperm(len(tr), generator=gen)
-    stopped, seen = "epochs", 0
+    seen = 0
     t_start = time.perf_counter() - spent
     for epoch in range(start_epoch, settings.epochs):
         net.train()
@@ -179,7 +200,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             idx = order[s * settings.batch_size:(s + 1) * settings.batch_size]
             f, a, t = data.batch(idx)
             mag, logit = net(f, a)
-            loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight)
+            loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -195,18 +216,21 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         if row["val_loss"] < best_loss:
             best_loss, best_epoch = row["val_loss"], epoch
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        end = None
+        if epoch - best_epoch >= settings.patience:
+            end = f"early stop: no validation improvement for {settings.patience} epochs"
+        elif settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes:
+            end = f"time budget of {settings.max_minutes:g} min"
         if ckdir is not None:
             _save_checkpoint(ckdir, net, opt, sched, best_state,
-                             {"epoch": epoch, "history": history, "best_loss": best_loss, "best_epoch": best_epoch,
-                              "seconds": row["seconds"], "settings": settings.to_dict(),
-                              "network": net_config.to_dict(), "normalisation": norm.to_dict()})
+                             {**run_id, "epoch": epoch, "history": history, "best_loss": best_loss,
+                              "best_epoch": best_epoch, "seconds": row["seconds"],
+                              "stopped": end if end and end.startswith("early") else None,  # a budget resumes
+                              "torch_rng_state": torch.get_rng_state().tolist()})
         if epoch_callback is not None:
             epoch_callback(epoch, row)
-        if epoch - best_epoch >= settings.patience:
-            stopped = f"early stop: no validation improvement for {settings.patience} epochs"
-            break
-        if settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes:
-            stopped = f"time budget of {settings.max_minutes:g} min"
+        if end is not None:
+            stopped = end
             break
     net.load_state_dict(best_state)
     net.eval()

@@ -43,7 +43,7 @@ def _worker(directory: str, spec_doc: dict, shards: list[int], queue) -> None:
 
     torch.set_num_threads(1)
     spec = DatasetSpec.from_dict(spec_doc)
-    generate(directory, spec, shards, progress=lambda k: queue.put(k))
+    generate(directory, spec, shards, progress=lambda k: queue.put(k), write_dataset_file=False)
 
 
 def make_dataset(directory, spec: DatasetSpec, workers: int = 2, progress=None) -> dict:
@@ -81,6 +81,10 @@ def make_dataset(directory, spec: DatasetSpec, workers: int = 2, progress=None) 
         if missing:
             raise RuntimeError(f"shard workers stopped with {len(missing)} shard(s) not made (first {missing[0]})")
     dt = time.perf_counter() - t0
+    if todo:
+        from .dataset import record_generation
+
+        record_generation(directory, dt, len(todo))
     return {"shards_made": len(todo), "seconds": dt, "pairs_per_s": len(todo) * spec.shard_size / dt if todo else 0.0}
 
 
@@ -105,7 +109,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     from rich.progress import Progress
 
     from ..optics.instrument import Instrument
-    from .dataset import load_arrays
+    from .dataset import generation_record, load_arrays
     from .model_dir import save_model
     from .train import train
 
@@ -143,10 +147,11 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "data": {"directory": str(data_dir), "recipe": spec.recipe.model_dump(mode="json"), "seed": spec.seed,
                  "pairs": len(shards) * spec.shard_size, "shard_size": spec.shard_size,
                  "generation_seconds_this_run": gen["seconds"], "generation_pairs_per_s": gen["pairs_per_s"],
-                 "workers": workers},
+                 "generation_seconds": generation_record(data_dir)["seconds"], "workers": workers},
         "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
-                     "total_minutes_data_and_training": (time.perf_counter() - t0) / 60, "hardware": machine()},
+                     "total_minutes_data_and_training": (generation_record(data_dir)["seconds"] + result.seconds) / 60,
+                     "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine()},
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
         "metrics": {},
     }

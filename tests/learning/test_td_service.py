@@ -27,9 +27,10 @@ def service_settings(tmp_path, tiny_model):
     broken = shutil.copytree(tiny_model, models / "broken")
     (broken / "model.onnx").write_bytes(b"\0" * 64)
     wrong = shutil.copytree(tiny_model, models / "other-preset")
-    card = json.loads((wrong / "card.json").read_text())
-    card["preset"] = "subaru-vampires-vvc"
-    (wrong / "card.json").write_text(json.dumps(card))
+    for d, changes in ((broken, {}), (wrong, {"preset": "subaru-vampires-vvc"})):
+        card = json.loads((d / "card.json").read_text())  # each card its own name: a wrong install would show
+        card.update(name=d.name, **changes)
+        (d / "card.json").write_text(json.dumps(card))
     inst_file = tmp_path / "tiny-vortex.json"
     inst_file.write_text(tiny_config().model_dump_json())
     endpoint = free_endpoint()
@@ -57,7 +58,8 @@ def test_a_vortex_service_starts_on_the_model_that_fits_and_refuses_bad_ones(ser
     assert json.loads(settings.state_file.read_text())["model"] == "tiny-vortex"
 
 
-def test_td_closes_the_loop_over_zenoh(service_settings):
+def test_td_runs_the_loop_over_zenoh(service_settings):
+    """Frames in, TD estimates and commands out through real Zenoh (the tiny model does not converge)."""
     settings, endpoint = service_settings
     inst = Instrument(tiny_config(), seed=3)
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(3)))
@@ -68,6 +70,5 @@ def test_td_closes_the_loop_over_zenoh(service_settings):
             assert wait_for(lambda: c.get("/status").json()["commands_out"] >= 6, timeout=30)
         st = c.get("/status").json()
         assert st["rejected"] == {} and st["last_estimate"]["coefficients_rad"] is not None
-        assert sim.commands_received >= 6
-        # the first command is TD's probe: 0.1 rad rms
-        assert st["algorithm"] == "td"
+        assert sim.commands_received >= 6 and st["algorithm"] == "td"
+        assert np.linalg.norm(inst.dm_command_rad) > 0  # the simulated DM moved

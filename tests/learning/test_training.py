@@ -45,11 +45,16 @@ def test_checkpoints_resume_to_the_same_weights(tiny_dataset, tiny_instrument, t
     first = train(arrays, sizes, cfg, norm, TrainSettings(epochs=3, batch_size=100, seed=2, patience=10,
                                                           max_minutes=0.0), tmp_path / "ck")
     assert len(first.history) == 1  # the time budget stopped it after one epoch, checkpoint written
-    assert (tmp_path / "ck" / "checkpoint.safetensors").exists()
+    assert (tmp_path / "ck" / "checkpoint.safetensors").exists() and not (tmp_path / "ck" / "checkpoint.json").exists()
     resumed = train(arrays, sizes, cfg, norm, full, tmp_path / "ck", resume=True)
     assert [h["epoch"] for h in resumed.history] == [0, 1, 2]
+    for a, b in zip(resumed.history, straight.history):  # every epoch as in the uninterrupted run
+        assert a["val_loss"] == pytest.approx(b["val_loss"], rel=1e-4)
+        assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
     for k, v in straight.network.state_dict().items():
         torch.testing.assert_close(resumed.network.state_dict()[k], v, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="another run: its settings"):
+        train(arrays, sizes, cfg, norm, TrainSettings(epochs=5, batch_size=100, seed=2), tmp_path / "ck", resume=True)
 
 
 def test_model_directory_card_and_onnx_parity(tiny_model, tiny_instrument):
@@ -84,6 +89,8 @@ def test_first_step_asks_for_a_probe_and_the_controller_applies_it(tiny_model, t
     second = td.estimate(frame, frame, step.command_rad)
     assert second.sign_resolved and second.coefficients_rad.shape == (20,) and 0 <= second.quality <= 1
     assert second.probe_rad is None
+    still = td.estimate(frame, frame, np.zeros(20))  # the DM did not move: no diversity, probe again
+    assert not still.sign_resolved and still.probe_rad is not None
 
 
 def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrument):
@@ -94,6 +101,10 @@ def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrum
     for field, value in (("frame_shape", [64, 64]), ("modes", {"num_modes": 12, "first_noll": 2})):
         with pytest.raises(ModelDirectoryError, match=field if field == "frame_shape" else "num_modes"):
             check_matches({**card, field: value}, tiny_instrument)
+    other_band = {**card["instrument"], "band": {**card["instrument"]["band"], "name": "K"}}
+    with pytest.raises(ModelDirectoryError, match="band.name"):
+        check_matches({**card, "instrument": other_band}, tiny_instrument)
+    check_matches(card, tiny_instrument)  # and the right one passes
 
 
 def _copy(src, dst):
@@ -147,8 +158,15 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
     assert res.returncode == 0, res.stderr
     doc = json.loads((out / "td.json").read_text())
     assert doc["header"]["gain"] == 0.6 and doc["header"]["iterations"] == 2
-    assert sum(r["trials"] for r in doc["rows"]) <= 8 and all(r["algorithm"] == "td" for r in doc["rows"])
+    assert sum(r["trials"] for r in doc["rows"]) == 8 and all(r["algorithm"] == "td" for r in doc["rows"])
     assert (out / "td.png").exists()
+    res = lowfc("evaluate", "td-robust", "--model", str(model), "--trials", "4", "--iterations", "1", "--set",
+                "pupil_px=64", "--set", "detector.num_px=32", "--lyot-shift", "0.02", "--record", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    metrics = json.loads((model / "card.json").read_text())["metrics"]
+    assert [r["x"] for r in metrics["td-robust-lyot0.02"]] == [r["x"] for r in
+                                                              json.loads((out / "td-robust-lyot0.02.json").read_text())["rows"]]
+    assert json.loads((out / "td-robust-lyot0.02.json").read_text())["header"]["lyot_shift_fraction_of_d"] == 0.02
     res = lowfc("evaluate", "2f2f-vs-rms", "--model", str(model), "--out", str(out))
     assert res.returncode == 2 and "does not take --model" in res.stderr
     res = lowfc("train", "--data", str(tmp_path / "nothing"), "--out", str(model))
@@ -169,3 +187,14 @@ def test_search_runs_tpe_with_hyperband_and_resumes_from_sqlite(tiny_dataset, tm
     assert again["trials"] == 3
     study = optuna.load_study(study_name="lowfc-td", storage=f"sqlite:///{db}")
     assert all(t.state.is_finished() for t in study.trials)
+
+
+def test_the_previous_frame_input_is_reused_exactly(tiny_model, tiny_instrument):
+    cached, fresh = (load_td_estimator(tiny_model, tiny_instrument) for _ in range(2))
+    rng = np.random.default_rng(4)
+    f1, f2 = (tiny_instrument.images(rng.normal(0, 0.2, (1, 20)))[0].astype(np.float64) for _ in range(2))
+    d = rng.normal(0, 0.1, 20)
+    cached.estimate(f1)  # a loop's first frame: remembered
+    a = cached.estimate(f2, f1, d)  # f1 comes back as the previous frame: its input is reused
+    b = fresh.estimate(f2, f1.copy(), d)
+    np.testing.assert_allclose(a.coefficients_rad, b.coefficients_rad, atol=1e-6)

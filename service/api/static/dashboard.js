@@ -4,7 +4,7 @@
 
 const HISTORY = 300;            // points kept in the time plots
 const hist = { t: [], residual: [], latency: [], estimates: [] };
-const view = { status: null, lastCounts: null, frames: 0, telemetry: 0 };
+const view = { status: null, lastCounts: null, frames: 0, telemetry: 0, streamOpen: false };
 const $ = (id) => document.getElementById(id);
 
 // ---------------------------------------------------------------- colour maps
@@ -197,6 +197,7 @@ async function pollStatus() {
     const r = await fetch("/status", { cache: "no-store" });
     if (!r.ok) throw new Error(`status ${r.status}`);
     showStatus(await r.json());
+    setConnected(view.streamOpen);
   } catch (e) {
     setConnected(false);
   }
@@ -219,12 +220,13 @@ let source = null;
 function connect() {
   if (source) source.close();
   source = new EventSource("/telemetry/stream");
-  source.addEventListener("open", () => setConnected(true));
+  source.addEventListener("open", () => { view.streamOpen = true; setConnected(true); });
   source.addEventListener("status", (e) => showStatus(JSON.parse(e.data)));
   source.addEventListener("telemetry", (e) => onTelemetry(JSON.parse(e.data)));
   source.addEventListener("frame", (e) => drawFrame(JSON.parse(e.data)));
   source.addEventListener("event", (e) => logEvent(JSON.parse(e.data)));
   source.addEventListener("error", () => {
+    view.streamOpen = false;
     setConnected(false);
     if (source.readyState === EventSource.CLOSED) setTimeout(connect, 2000);  // the service went away: try again
   });
