@@ -26,6 +26,13 @@ const LUT = Array.from({ length: 256 }, (_, i) => lerpStops(INFERNO, i / 255));
 // ---------------------------------------------------------------- drawing
 function clear(ctx, w, h) { ctx.fillStyle = "#0b0f13"; ctx.fillRect(0, 0, w, h); }
 
+// A plot canvas draws at the width it is shown at (crisp lines and text at any window size).
+function fit(cv) {
+  const w = Math.round(cv.clientWidth);
+  if (w > 0 && cv.width !== w) cv.width = w;
+  return cv;
+}
+
 function drawFrame(doc) {
   const [ny, nx] = doc.shape;
   const bytes = Uint8Array.from(atob(doc.data), (c) => c.charCodeAt(0));
@@ -66,7 +73,7 @@ function drawColorbar(lo, hi) {
 }
 
 function drawLines(id, series, { log = false, colors = ["#5fb3ff", "#ffb35f"], floor = null } = {}) {
-  const cv = $(id), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
+  const cv = fit($(id)), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
   clear(ctx, w, h);
   const vals = series.flat().filter((v) => Number.isFinite(v) && (!log || v > 0));
   if (!vals.length) return;
@@ -93,7 +100,7 @@ function drawLines(id, series, { log = false, colors = ["#5fb3ff", "#ffb35f"], f
 }
 
 function drawModes() {
-  const cv = $("modes"), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
+  const cv = fit($("modes")), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
   clear(ctx, w, h);
   const est = hist.estimates;
   if (!est.length) return;
@@ -111,7 +118,7 @@ function drawModes() {
 }
 
 function drawCommand(cmd) {
-  const cv = $("command"), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
+  const cv = fit($("command")), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
   clear(ctx, w, h);
   if (!cmd || !cmd.length) return;
   const amax = Math.max(1e-6, ...cmd.map(Math.abs)), mid = (h - 14) / 2, bw = w / cmd.length;
