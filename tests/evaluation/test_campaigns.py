@@ -16,7 +16,8 @@ ROW_KEYS = {"x", "trials", "converged_fraction", "final_rms_mean", "final_rms_se
 def test_2f2f_variants_reduced(tmp_path):
     doc = run_campaign("2f2f-variants", tmp_path, trials=2, iterations=3)
     assert (tmp_path / "2f2f-variants.png").read_bytes()[:4] == b"\x89PNG"
-    assert json.loads((tmp_path / "2f2f-variants.json").read_text()) == doc
+    assert doc["json_path"] == str(tmp_path / "2f2f-variants.json")
+    assert json.loads((tmp_path / "2f2f-variants.json").read_text()) == {k: doc[k] for k in ("header", "rows")}
     assert {r["variant"] for r in doc["rows"]} == {"exact", "literal"}
     for r in doc["rows"]:
         assert ROW_KEYS <= set(r) and r["trials"] == 2
