@@ -53,7 +53,7 @@ def stack(tmp_path):
         procs.append(subprocess.Popen([exe(), "sim", "--instrument", "dash", "--rate", "20", "--rms", "0.4",
                                        "--connect", f"tcp/127.0.0.1:{zport}", "--set", "detector.photons_per_frame=1e8"],
                                       env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
-        yield base, procs
+        yield base, procs, env
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -66,7 +66,7 @@ def stack(tmp_path):
 def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
     from playwright.sync_api import sync_playwright
 
-    base, procs = stack
+    base, procs, env = stack
     errors = []
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
@@ -121,6 +121,13 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
             serve.terminate()
             serve.wait(timeout=15)
             page.wait_for_function("document.getElementById('conn').dataset.ok === 'false'", timeout=15_000)
+            # ... and when it comes back on the same address, the page reconnects by itself
+            procs[0] = subprocess.Popen([exe(), "serve"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.PIPE, text=True)
+            _wait_http(base + "/health", procs[0])
+            page.wait_for_function("document.getElementById('conn').dataset.ok === 'true'", timeout=30_000)
+            n = int(page.evaluate("Number(document.body.dataset.frames || 0)"))
+            page.wait_for_function(f"Number(document.body.dataset.frames || 0) > {n}", timeout=30_000)
         finally:
             browser.close()
     # after load, the only console messages are Chromium's notes of the refused (403) request we made
