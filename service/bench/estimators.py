@@ -5,7 +5,8 @@ Frames are rendered by the Instrument (0.5 rad rms over the corrected modes, a p
 estimate is timed on its own and the median and 99th percentile reported.
 
 ``td`` rows time a trained model (``--model``, default ``models/nirc2-vortex-20``) on its own
-instrument at batch 1: the estimator the loop runs (ONNX Runtime, one thread) and the same
+instrument at batch 1 (frames of 1.0 rad rms, 0.3 rad of DM change): the estimator the loop runs
+(ONNX Runtime, one thread) and the same
 network in torch (one thread) beside it, with the weights' size.
 """
 
@@ -33,40 +34,21 @@ def _config(algorithm: str, frame_px: int, modes: int):
     return apply_overrides(base, [f"detector.num_px={frame_px}", f"dm.num_modes={modes}"])
 
 
-def time_algorithm(algorithm: str, frame_px: int, modes: int = 20, repeats: int = 200, seed: int = 0) -> dict:
-    inst = Instrument(_config(algorithm, frame_px, modes), seed=seed)
-    est = make_estimator(algorithm, inst)
+def _pairs(inst, seed: int, rms_rad: float, change_rms_rad: float):
+    """Eight (frame, previous frame, DM change) triples at a given error and DM change."""
     rng = np.random.default_rng(seed)
+    modes = inst.num_modes
     pairs = []
     for _ in range(8):
-        inst.set_aberration(inst.random_aberration(0.5, rng))
+        inst.set_aberration(inst.random_aberration(rms_rad, rng))
         change = rng.normal(size=modes)
-        change *= 0.1 / np.linalg.norm(change)
-        pairs.append((inst.image(np.zeros(modes)), inst.image(-change), change))
-    est.estimate(*pairs[0])
-    times = []
-    for k in range(repeats):
-        p, prev, change = pairs[k % len(pairs)]
-        t0 = time.perf_counter()
-        est.estimate(p, prev, change)
-        times.append(time.perf_counter() - t0)
-    t = 1e3 * np.asarray(times)
-    return {"algorithm": algorithm, "frame_px": frame_px, "modes": modes, "median_ms": float(np.median(t)),
-            "p99_ms": float(np.percentile(t, 99))}
-
-
-def _td_pairs(inst, modes: int, seed: int):
-    rng = np.random.default_rng(seed)
-    pairs = []
-    for _ in range(8):
-        inst.set_aberration(inst.random_aberration(1.0, rng))
-        change = rng.normal(size=modes)
-        change *= 0.3 / np.linalg.norm(change)
+        change *= change_rms_rad / np.linalg.norm(change)
         pairs.append((inst.image(np.zeros(modes)), inst.image(-change), change))
     return pairs
 
 
 def _timed(fn, pairs, repeats: int) -> np.ndarray:
+    """Milliseconds of each of ``repeats`` calls fn(frame, previous, change), after one untimed call."""
     fn(*pairs[0])
     times = []
     for k in range(repeats):
@@ -75,6 +57,13 @@ def _timed(fn, pairs, repeats: int) -> np.ndarray:
         fn(p, prev, change)
         times.append(time.perf_counter() - t0)
     return 1e3 * np.asarray(times)
+
+
+def time_algorithm(algorithm: str, frame_px: int, modes: int = 20, repeats: int = 200, seed: int = 0) -> dict:
+    inst = Instrument(_config(algorithm, frame_px, modes), seed=seed)
+    t = _timed(make_estimator(algorithm, inst).estimate, _pairs(inst, seed, 0.5, 0.1), repeats)
+    return {"algorithm": algorithm, "frame_px": frame_px, "modes": modes, "median_ms": float(np.median(t)),
+            "p99_ms": float(np.percentile(t, 99))}
 
 
 def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
@@ -87,7 +76,7 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     card, net = load_network(model_dir)
     inst = Instrument(InstrumentConfig.model_validate(card["instrument"]), seed=seed)
     est = load_td_estimator(model_dir, inst)
-    pairs = _td_pairs(inst, inst.num_modes, seed)
+    pairs = _pairs(inst, seed, 1.0, 0.3)
     base = {"algorithm": "td", "model": card["name"], "frame_px": inst.frame_shape[0], "modes": inst.num_modes,
             "parameters": card["parameters"], "weights_mb": card["files"][WEIGHTS]["bytes"] / 1e6}
     t_onnx = _timed(est.estimate, pairs, repeats)
