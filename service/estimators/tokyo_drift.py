@@ -51,7 +51,9 @@ class TokyoDrift(Estimator):
         d = np.random.default_rng(probe_seed).normal(size=self.num_modes)
         self.probe = d * (probe_rms_rad / np.linalg.norm(d))
         self.min_diversity_rad = float(min_diversity_rad)
-        self._last = None  # (the last current frame as given, its network input)
+        self._last = None  # (the last current frame as given, the buffer holding its input)
+        self._inputs = [np.empty((1, 2, ny, nx), np.float32) for _ in range(2)]
+        self._slot = 0
 
     def _check_graph(self, ny: int, nx: int) -> None:
         """The graph must take what the card says (refused here, not on the first frame of a loop)."""
@@ -85,12 +87,18 @@ class TokyoDrift(Estimator):
 
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
         p, prev, d = self.check_inputs(frame, previous, dm_change_rad)
-        current = self.norm.frames(p)
-        last, self._last = self._last, (frame, current)
+        # Two input buffers, used in turn: the current frame goes into one; in a loop the previous
+        # frame is the array given as the current one last time, whose input is the other buffer.
+        slot = self._slot = 1 - self._slot
+        self.norm.frames(p, out=self._inputs[slot][0, 0])
+        last, self._last = self._last, (frame, slot)
         if prev is None or np.linalg.norm(d) < self.min_diversity_rad:
             return self.first_step()
-        # In a loop the previous frame is the array given as the current one last time: its input is known.
-        prev_in = last[1] if last is not None and last[0] is previous else self.norm.frames(prev)
-        c, prob = self._run(np.stack([current, prev_in])[None], d[None])
+        x = self._inputs[slot]
+        if last is not None and last[0] is previous:
+            x[0, 1] = self._inputs[last[1]][0, 0]
+        else:
+            self.norm.frames(prev, out=x[0, 1])
+        c, prob = self._run(x, d[None])
         confidence = float(np.mean(np.abs(2 * prob[0] - 1)))  # how sure the sign head is, in [0, 1]
         return ModalEstimate(c[0], confidence, True, self.name, {"model": self.model_name})

@@ -42,9 +42,10 @@ class InputNormalisation:
         half = -0.5 * np.log10(self.log_floor)
         return (log_c + half) / half
 
-    def frames(self, power: np.ndarray) -> np.ndarray:
-        """Pixel power -> network input, float32 (the same map as ``frames_from_log(log_contrast)``)."""
-        a = np.asarray(power, dtype=np.float32) * np.float32(1.0 / self.peak)
+    def frames(self, power: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Pixel power -> network input, float32 (the same map as ``frames_from_log(log_contrast)``),
+        into ``out`` when given (a preallocated float32 buffer of the frame's shape)."""
+        a = np.multiply(power, np.float32(1.0 / self.peak), out=out, dtype=np.float32, casting="same_kind")
         np.maximum(a, np.float32(self.log_floor), out=a)
         np.log10(a, out=a)
         half = np.float32(-0.5 * np.log10(self.log_floor))
