@@ -286,8 +286,11 @@ def bench_loop(
     if any(a not in loop.ALGORITHMS for a in algs) or seconds <= 0 or latency_frames < 10 or offer_hz < 0:
         _fail(f"choose algorithms from {', '.join(loop.ALGORITHMS)}, --seconds > 0, --latency-frames >= 10, "
               "--offer-hz >= 0")
-    loop.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), seconds=seconds,
-             latency_frames=latency_frames, offer_hz=offer_hz)
+    try:
+        loop.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), seconds=seconds,
+                 latency_frames=latency_frames, offer_hz=offer_hz)
+    except ValueError as e:  # e.g. the TD model is missing or does not fit
+        _fail(str(e))
 
 
 def _dataset_spec(preset, set_, recipe, pairs, shard_size, seed):
@@ -366,9 +369,15 @@ def train(
     from .learning.workflow import train_model
 
     console = Console()
-    spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed) if pairs else None
-    settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
-                             max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor)
+    try:
+        spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed) if pairs else None
+    except ValueError as e:
+        _fail(str(e))
+    try:
+        settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
+                                 max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor)
+    except ValueError as e:
+        _fail(str(e))
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}
     try:
         if search:

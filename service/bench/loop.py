@@ -153,8 +153,6 @@ def _rss_mb() -> float:
 
 def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frames: int = 300, echo_n: int = 300,
              offer_hz: float = OFFER_HZ) -> dict:
-    import zenoh
-
     from ..control.pipeline import LoopState
     from ..daemon.build import build_daemon
     from ..daemon.zenoh_config import declare_loop_publisher, make_config

@@ -6,6 +6,10 @@ Shard k is drawn with seed (base seed, k): any shard can be made alone, in any p
 order (N local processes or a cluster job array writing to one directory), and a run is
 reproducible. ``generate`` writes a shard to a temporary name and renames it, so a shard file is
 either whole or absent, and shards already present are skipped: an interrupted run resumes.
+The wall time of a run of ``workflow.make_dataset`` (one host, N processes) is added to
+dataset.json (what a model card reports as the cost of its data); slices made as separate jobs
+(``lowfc data generate --shards``) do not record theirs, so that concurrent jobs never write the
+same file.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from .network import InputNormalisation, NetworkConfig, TokyoDriftNet
+from .network import NetworkConfig, TokyoDriftNet
 
 __all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network",
            "load_td_estimator", "read_model", "save_model", "list_models"]
@@ -122,10 +122,6 @@ def load_network(directory) -> tuple[dict, TokyoDriftNet]:
     except RuntimeError as e:
         raise ModelDirectoryError(f"{d}: the weights do not fit the card's network: {e}") from None
     return card, net.eval()
-
-
-def normalisation(card: dict) -> InputNormalisation:
-    return InputNormalisation(**card["normalisation"])
 
 
 def check_matches(card: dict, instrument) -> None:

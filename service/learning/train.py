@@ -46,6 +46,14 @@ class TrainSettings:
     seed: int = 0
     threads: int | None = None
 
+    def __post_init__(self):
+        for name in ("epochs", "batch_size", "patience"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.learning_rate > 0 or not 0 < self.validation_fraction < 1:
+            raise ValueError(f"learning_rate must be > 0 and validation_fraction in (0, 1), got "
+                             f"{self.learning_rate} and {self.validation_fraction}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 

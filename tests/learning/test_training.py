@@ -198,3 +198,9 @@ def test_the_previous_frame_input_is_reused_exactly(tiny_model, tiny_instrument)
     a = cached.estimate(f2, f1, d)  # f1 comes back as the previous frame: its input is reused
     b = fresh.estimate(f2, f1.copy(), d)
     np.testing.assert_allclose(a.coefficients_rad, b.coefficients_rad, atol=1e-6)
+
+
+def test_bad_training_settings_are_refused_naming_the_field():
+    for fields, word in (({"epochs": 0}, "epochs"), ({"batch_size": 0}, "batch_size"), ({"learning_rate": 0}, "learning_rate")):
+        with pytest.raises(ValueError, match=word):
+            TrainSettings(**fields)
