@@ -5,6 +5,9 @@ calls its methods, which take the daemon's lock so a change lands between two fr
 loop configuration (algorithm, gain, leak, Tokyo Drift model) survives a restart through a
 small JSON state file written atomically (a configured ``LOWFC_MODEL`` wins over it); a
 restarted daemon always starts with the loop open.
+
+The model-based estimators (``model``, ``hybrid``) are built when first selected (a few
+seconds: one propagation per pupil sample), outside the lock, while the loop runs on.
 """
 
 from __future__ import annotations
@@ -20,7 +23,9 @@ from .daemon.build import build_daemon
 from .daemon.zenoh_config import make_config
 from .files import instrument_from_spec
 
-__all__ = ["CorrectionService", "ModelNotFound"]
+__all__ = ["CorrectionService", "ModelNotFound", "MODEL_BASED"]
+
+MODEL_BASED = ("model", "hybrid")
 
 
 class ModelNotFound(LookupError):
@@ -42,8 +47,14 @@ class CorrectionService:
                 td = None
         td = td or self._startup_td(settings.model)  # a configured LOWFC_MODEL wins over the state file
         extra = {} if td is None else {"td": td}
-        self.daemon = build_daemon(settings.instrument, self.instrument, zconf,
-                                   algorithm=saved.get("algorithm", settings.algorithm),
+        self._model_based = None
+        algorithm = saved.get("algorithm", settings.algorithm)
+        if algorithm in MODEL_BASED:
+            try:
+                extra[algorithm] = self._build_model_based(algorithm, td)
+            except ValueError:
+                algorithm = None  # e.g. a saved hybrid whose TD model is gone: the first available one
+        self.daemon = build_daemon(settings.instrument, self.instrument, zconf, algorithm=algorithm,
                                    gain=saved.get("gain", settings.gain), leak=saved.get("leak", settings.leak),
                                    extra_estimators=extra)
         self.pipeline = self.daemon.pipeline
@@ -96,7 +107,23 @@ class CorrectionService:
             self.daemon.emit(ev)
         return self.status()
 
+    def _build_model_based(self, algorithm: str, td):
+        """The 'model' estimator (built once, shared) or a 'hybrid' of ``td`` and it."""
+        from .estimators import Hybrid, make_estimator
+
+        if algorithm == "hybrid" and td is None:
+            raise ValueError("the hybrid needs a Tokyo Drift model: POST /models/load, or give one as 'model'")
+        if self._model_based is None:
+            self._model_based = make_estimator("model", self.instrument)
+        return self._model_based if algorithm == "model" else Hybrid(td, self._model_based)
+
     def set_algorithm(self, algorithm: str) -> dict:
+        if algorithm in MODEL_BASED and algorithm not in self.pipeline.estimators:
+            with self.daemon.lock:
+                td = self.pipeline.estimators.get("td")
+            est = self._build_model_based(algorithm, td)  # seconds, outside the lock: the loop runs on
+            with self.daemon.lock:
+                self.daemon.emit(self.pipeline.install_estimator(algorithm, est, "model-based"))
         with self.daemon.lock:
             event = self.pipeline.set_algorithm(algorithm)
         self.daemon.emit(event)
@@ -155,6 +182,8 @@ class CorrectionService:
         est = self._read_td(name)  # reads and checks outside the lock: the loop runs on meanwhile
         with self.daemon.lock:
             event = self.pipeline.install_estimator("td", est, name)
+            if "hybrid" in self.pipeline.estimators:  # the hybrid follows the loaded model
+                self.pipeline.install_estimator("hybrid", self._build_model_based("hybrid", est), name)
         self.daemon.emit(event)
         self.save_state()
         return self.status()

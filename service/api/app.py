@@ -20,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..config import Settings
-from ..runtime import CorrectionService
+from ..runtime import MODEL_BASED, CorrectionService
 
 __all__ = ["create_app"]
 
@@ -32,7 +32,7 @@ class LoopBody(BaseModel):
 
 class EstimatorBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    algorithm: Literal["ff", "2f2f", "td"]
+    algorithm: Literal["ff", "2f2f", "td", "model", "hybrid"]
     model: str | None = None
 
 
@@ -114,11 +114,17 @@ def _load(svc, name: str):
 @estimator.put("/estimator", dependencies=[Auth])
 def put_estimator(body: EstimatorBody, svc: Service):
     if body.model is not None:
-        if body.algorithm != "td":
-            raise HTTPException(422, "a model is given with algorithm 'td' only")
+        if body.algorithm not in ("td", "hybrid"):
+            raise HTTPException(422, "a model is given with algorithm 'td' or 'hybrid' only")
         _load(svc, body.model)
-    if body.algorithm == "td" and "td" not in svc.pipeline.estimators:
-        raise HTTPException(409, "no Tokyo Drift model is loaded: POST /models/load, or give one here as 'model'")
+    if body.algorithm in ("td", "hybrid") and "td" not in svc.pipeline.estimators:
+        raise HTTPException(409, f"{body.algorithm} needs a Tokyo Drift model and none is loaded: POST /models/load, "
+                                 "or give one here as 'model'")
+    if body.algorithm in MODEL_BASED:
+        try:
+            return svc.set_algorithm(body.algorithm)
+        except ValueError as e:
+            raise HTTPException(409, f"{body.algorithm} cannot be built for this instrument: {e}") from None
     if body.algorithm not in svc.pipeline.estimators:
         raise HTTPException(409, f"{body.algorithm} does not apply to this instrument's "
                                  f"{svc.instrument.system.coronagraph} coronagraph; available: "

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Estimator", "FrameCalibration", "FrameError", "ModalEstimate", "validate_frame"]
+__all__ = ["Estimator", "FrameCalibration", "FrameError", "ModalEstimate", "diversity_probe", "validate_frame"]
 
 
 class FrameError(ValueError):
@@ -42,6 +42,12 @@ def validate_frame(frame, shape: tuple[int, int], what: str = "frame") -> np.nda
     if not np.any(a > 0):
         raise FrameError("empty", f"{what} has no positive pixel (no light)")
     return a
+
+
+def diversity_probe(num_modes: int, rms_rad: float, seed: int = 0) -> np.ndarray:
+    """A fixed random DM move of ``rms_rad`` over the modes: the diversity of a loop's first step."""
+    d = np.random.default_rng(seed).normal(size=int(num_modes))
+    return d * (float(rms_rad) / np.linalg.norm(d))
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..learning.network import InputNormalisation
-from .base import Estimator, ModalEstimate
+from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["TokyoDrift"]
 
@@ -48,8 +48,7 @@ class TokyoDrift(Estimator):
         except Exception as e:  # ONNX Runtime raises its own types for a malformed graph
             raise ValueError(f"the model's ONNX graph cannot be loaded: {e}") from None
         self._check_graph(ny, nx)
-        d = np.random.default_rng(probe_seed).normal(size=self.num_modes)
-        self.probe = d * (probe_rms_rad / np.linalg.norm(d))
+        self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
         self.min_diversity_rad = float(min_diversity_rad)
         self._last = None  # (the last current frame as given, the buffer holding its input)
         self._inputs = [np.empty((1, 2, ny, nx), np.float32) for _ in range(2)]

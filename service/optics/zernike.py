@@ -48,7 +48,7 @@ def noll_parity(noll_index: int) -> str:
     return "even" if n % 2 == 0 else "odd"
 
 
-def make_zernike_modes(num_modes: int, pupil_grid, first_noll: int = 2) -> np.ndarray:
+def make_zernike_modes(num_modes: int, pupil_grid, first_noll: int = 2, evaluate_on=None) -> np.ndarray:
     """Zernike modes as an array of shape (num_modes, num_pupil_px**2).
 
     Parameters
@@ -60,6 +60,9 @@ def make_zernike_modes(num_modes: int, pupil_grid, first_noll: int = 2) -> np.nd
         Pupil grid in units of D.
     first_noll : int
         Noll index of the first mode (2: tip; piston is never corrected).
+    evaluate_on : hcipy.Grid, optional
+        Evaluate the modes, as normalised on ``pupil_grid``, on this grid instead, without the
+        cut at the disk's edge (a coarser model grid that interpolates onto ``pupil_grid``).
     """
     if num_modes < 1:
         raise ValueError(f"num_modes must be positive, got {num_modes}")
@@ -71,7 +74,12 @@ def make_zernike_modes(num_modes: int, pupil_grid, first_noll: int = 2) -> np.nd
     inside = np.hypot(np.asarray(pupil_grid.x), np.asarray(pupil_grid.y)) <= 0.5
     sampled = modes[:, inside]
     gram = sampled @ sampled.T / inside.sum()
-    return np.linalg.solve(np.linalg.cholesky(gram), modes)
+    chol = np.linalg.cholesky(gram)
+    if evaluate_on is None:
+        return np.linalg.solve(chol, modes)
+    # The same modes (this grid's normalisation) on another grid, not cut at the disk's edge.
+    other = make_zernike_basis(num_modes, 1.0, evaluate_on, starting_mode=first_noll, radial_cutoff=False)
+    return np.linalg.solve(chol, np.array(other.transformation_matrix.T, dtype=np.float64))
 
 
 def modal_rms_rad(coefficients) -> np.ndarray:

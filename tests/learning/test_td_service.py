@@ -72,3 +72,48 @@ def test_td_runs_the_loop_over_zenoh(service_settings):
         assert st["rejected"] == {} and st["last_estimate"]["coefficients_rad"] is not None
         assert sim.commands_received >= 6 and st["algorithm"] == "td"
         assert np.linalg.norm(inst.dm_command_rad) > 0  # the simulated DM moved
+
+
+def test_model_and_hybrid_over_rest_close_the_loop_over_zenoh(service_settings):
+    """'model' is built when first selected and corrects a vortex over real Zenoh; 'hybrid' pairs it with the
+    loaded TD model; both survive a restart through the state file."""
+    settings, endpoint = service_settings
+    inst = Instrument(tiny_config(), seed=4)
+    inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(4)))
+    with TestClient(create_app(settings)) as c:
+        r = c.put("/estimator", json={"algorithm": "model", "model": "tiny-vortex"}, headers=AUTH)
+        assert r.status_code == 422 and "'td' or 'hybrid'" in r.json()["detail"]
+        st = c.put("/estimator", json={"algorithm": "model"}, headers=AUTH).json()
+        assert st["algorithm"] == "model" and "model" in st["algorithms"]
+        assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
+        sim = Simulator(inst, "tdtest", make_config(listen=[], connect=[endpoint]), rate_hz=40.0)
+        with sim:
+            assert wait_for(lambda: inst.residual_rms_rad < 0.05, timeout=60), inst.residual_rms_rad
+        st = c.get("/status").json()
+        assert st["rejected"] == {} and st["last_estimate"]["residual_rms_rad"] < 0.1
+        st = c.put("/estimator", json={"algorithm": "hybrid", "model": "tiny-vortex"}, headers=AUTH).json()
+        assert st["algorithm"] == "hybrid" and st["model"] == "tiny-vortex"
+    assert json.loads(settings.state_file.read_text())["algorithm"] == "hybrid"
+    with TestClient(create_app(settings)) as c:
+        st = c.get("/status").json()
+        assert st["algorithm"] == "hybrid" and {"td", "hybrid"} <= set(st["algorithms"])
+
+
+def test_the_hybrid_needs_a_td_model(tmp_path):
+    """On a Lyot instrument with no model loaded, 'hybrid' is refused with the reason; 'model' works."""
+    settings = Settings(instrument="nomodel", preset=str(_small_lyot(tmp_path)), zenoh_listen=[free_endpoint()],
+                        models_dir=tmp_path / "models", state_file=tmp_path / "state.json", api_token="tok")
+    with TestClient(create_app(settings)) as c:
+        r = c.put("/estimator", json={"algorithm": "hybrid"}, headers=AUTH)
+        assert r.status_code == 409 and "Tokyo Drift model" in r.json()["detail"]
+        assert c.get("/status").json()["algorithm"] == "2f2f"
+        assert c.put("/estimator", json={"algorithm": "model"}, headers=AUTH).json()["algorithm"] == "model"
+
+
+def _small_lyot(tmp_path):
+    from service.files import apply_overrides
+    from service.optics.presets import get_preset
+
+    path = tmp_path / "small-lyot.json"
+    path.write_text(apply_overrides(get_preset("keck-nirc2-k"), ["pupil_px=64", "detector.num_px=32"]).model_dump_json())
+    return path

@@ -1,0 +1,429 @@
+"""A model-based sequential phase-diversity estimator, for any coronagraph (the vortex included).
+
+It fits the modal coefficients c directly to the two most recent frames, the current one and
+the previous one taken with the known DM change between them, through the instrument's own
+optical model: no training and no symmetry assumption.
+
+The model. For a scalar coronagraph the camera field is linear in the pupil field, so the
+whole instrument (pupil, focal-plane mask, Lyot stop, camera) is one matrix P from the pupil
+samples to the camera pixels, and a frame is ``|P (A exp(i Z c))|^2`` (Z the modes on the
+pupil samples, A the pupil amplitude folded into P). P is built once by propagating each
+pupil sample through the batched propagator, and kept as its low-rank factors U Wh (a camera
+of F lambda/D behind a stop of area S D^2 has about F^2 S degrees of freedom: a few hundred for
+a 64 x 64 frame), exact to ``rtol`` of the largest singular value. A vector vortex is two
+such channels (charges +l and -l) plus its unconverted leak; a band is one channel per
+wavelength (``polychromatic``), the phase scaled by lambda_0 / lambda.
+
+The fit. Damped Gauss-Newton (Levenberg-Marquardt) on the noise-weighted misfit of both frames,
+sum_j sum_p w_jp (p_jp - I_j(c + o_j))^2, with o_current = 0 and o_previous = -(DM change)
+(residual = aberration + command). Weights are Poisson with a read-noise and model-error
+floor: w = 1 / (p / N + sigma_read^2 / N^2 + (model_error * peak)^2). The analytic Jacobian,
+dI/dc_k = 2 Re(conj(E) P (i Z_k A exp(i Z c))), is the expensive part (one product per mode);
+the time per frame is bounded by a fixed budget: ``jacobians`` Jacobian evaluations of the
+current frame, each followed by up to ``chord_steps`` damped steps that re-evaluate the misfit
+but keep the Jacobian (a chord method). The previous frame's Jacobian is the one computed when
+that frame was the current one (kept per stream), so a frame costs one Jacobian in a loop.
+
+The start. The best, by the two-frame misfit, of: the previous estimate propagated through the
+last DM change (c_prev + change), zero, any seeds given (Tokyo Drift's estimate in the hybrid),
+and the twin of the best (even modes' signs flipped: the image of a point-symmetric system
+cannot tell phi(r) from -phi(-r); the previous frame can). The first frame, or a DM that did
+not move, cannot be measured: the estimate asks for a small diversity probe, as Tokyo Drift
+does.
+
+Extra modes (``extra_noll``, Noll 22-45 say) are fitted beside the corrected ones so that
+higher orders the DM does not correct do not bias them; they are reported in
+``info['extra_rad']`` and not corrected (to correct them, give the DM those modes).
+
+The pupil (amplitude with its segment gaps, the stop, the masks) is modelled at the instrument's
+own sampling; the phasor exp(i Z c), smooth, is carried on a coarser grid (``pupil_px``, 64
+across D by default: a quarter of the samples of a 128-px pupil) and interpolated bilinearly,
+the interpolation folded into P. That bounds the time per frame at a model error that
+vanishes with the aberration. (Resampling the pupil itself to 64 px instead left a bias of
+0.02-0.03 rad, and of 0.15 rad with higher orders present.)
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..optics.propagator import BatchedPropagator
+from ..optics.zernike import make_zernike_modes, noll_parity
+from .base import Estimator, ModalEstimate, diversity_probe
+
+__all__ = ["FieldChannel", "FieldOperator", "ModelBased", "build_field_operator"]
+
+
+@dataclass(frozen=True, eq=False)
+class FieldChannel:
+    """One incoherent channel of the image: weight * |U (Wh exp(i phase_scale Z c))|^2."""
+
+    weight: float
+    phase_scale: float
+    U: np.ndarray  # (pixels, rank) complex64
+    Wh: np.ndarray  # (rank, pupil samples) complex64
+
+    @property
+    def rank(self) -> int:
+        return int(self.U.shape[1])
+
+
+@dataclass(frozen=True, eq=False)
+class FieldOperator:
+    """The instrument's pupil-to-camera model on the pupil samples inside the aperture.
+
+    Attributes
+    ----------
+    shape : camera frame shape
+    Z : (pupil samples, modes) float32, corrected modes first, then the extra ones
+    channels : incoherent channels summed into the image
+    num_corrected : modes the DM corrects (the first of Z's columns)
+    noll : Noll index of each column of Z
+    peak : unocculted, unaberrated peak pixel power (the model-error floor's unit)
+    pupil_px : pupil samples across D of the model
+    """
+
+    shape: tuple[int, int]
+    Z: np.ndarray
+    channels: tuple[FieldChannel, ...]
+    num_corrected: int
+    noll: tuple[int, ...]
+    peak: float
+    pupil_px: int
+
+    @property
+    def num_fitted(self) -> int:
+        return int(self.Z.shape[1])
+
+    @property
+    def even(self) -> np.ndarray:
+        """True for the modes even under r -> -r (their signs flip in the twin image)."""
+        return np.array([noll_parity(j) == "even" for j in self.noll])
+
+    def fields(self, C: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per channel, camera fields E (pixels, B) and pupil phasors f (samples, B) of coefficients C (B, modes).
+
+        Batched: the factors are read from memory once for all B columns (a matrix-vector
+        product here is bound by memory, not arithmetic).
+        """
+        phase = self.Z @ np.asarray(C, np.float32).T
+        out = []
+        for ch in self.channels:
+            arg = phase if ch.phase_scale == 1.0 else phase * np.float32(ch.phase_scale)
+            f = np.empty(arg.shape, np.complex64)
+            f.real, f.imag = np.cos(arg), np.sin(arg)
+            out.append((ch.U @ (ch.Wh @ f), f))
+        return out
+
+    def images(self, C: np.ndarray, fields=None) -> np.ndarray:
+        """Model images (pixels, B), float64."""
+        fields = self.fields(C) if fields is None else fields
+        img = np.zeros(fields[0][0].shape, np.float64)
+        for ch, (e, _) in zip(self.channels, fields):
+            img += ch.weight * (e.real.astype(np.float64) ** 2 + e.imag.astype(np.float64) ** 2)
+        return img
+
+    def jacobian(self, fields, column: int) -> np.ndarray:
+        """dI/dc (pixels, modes) of one column of ``fields``, float32: 2 w Re(conj(E) U Wh (i s Z f))."""
+        J = None
+        for ch, (e, f) in zip(self.channels, fields):
+            zf = (1j * np.float32(ch.phase_scale) * f[:, column])[:, None] * self.Z
+            D = ch.U @ (ch.Wh @ zf.astype(np.complex64))
+            ec = e[:, column]
+            part = (2.0 * ch.weight) * (ec.real[:, None] * D.real + ec.imag[:, None] * D.imag)
+            J = part if J is None else J + part
+        return J
+
+
+def _low_rank(P: np.ndarray, rtol: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """P ~= U Wh, truncated at ``rtol`` of the largest singular value (randomised range finder)."""
+    rng = np.random.default_rng(seed)
+    k = min(512, *P.shape)
+    while True:
+        om = (rng.normal(size=(P.shape[1], k)) + 1j * rng.normal(size=(P.shape[1], k))).astype(np.complex64)
+        Y = P @ om
+        Y = P @ (P.conj().T @ Y)  # one power iteration: the spectrum falls off fast past the rank
+        Q, _ = np.linalg.qr(Y)
+        u, s, vh = np.linalg.svd((Q.conj().T @ P).astype(np.complex128), full_matrices=False)
+        r = int(np.sum(s > rtol * s[0]))
+        if r < 0.8 * k or k == min(P.shape):
+            break
+        k = min(2 * k, *P.shape)
+    U = (Q.astype(np.complex128) @ (u[:, :r] * s[:r])).astype(np.complex64)
+    return np.ascontiguousarray(U), np.ascontiguousarray(vh[:r].astype(np.complex64))
+
+
+def _channel_matrix(system, samples: np.ndarray, block: int = 256) -> np.ndarray:
+    """P (pixels, samples): the camera field of each pupil sample (with its pupil amplitude)."""
+    prop = BatchedPropagator(system)
+    n = system.num_pupil_px
+    a = system.pupil_field.ravel()
+    cols = []
+    for i in range(0, len(samples), block):
+        idx = samples[i:i + block]
+        blk = np.zeros((len(idx), n * n), np.complex64)
+        blk[np.arange(len(idx)), idx] = a[idx]
+        cols.append(prop.fields(blk).numpy().reshape(len(idx), -1))
+    return np.ascontiguousarray(np.concatenate(cols).T)
+
+
+def _bilinear(fine_grid, samples: np.ndarray, coarse_grid):
+    """Sparse (fine samples, coarse support) bilinear interpolation, and the coarse support's indices."""
+    from scipy import sparse
+
+    xc, yc = (np.asarray(v, np.float64) for v in coarse_grid.separated_coords)
+    h = float(xc[1] - xc[0])
+    x = np.asarray(fine_grid.x, np.float64)[samples]
+    y = np.asarray(fine_grid.y, np.float64)[samples]
+    fx, fy = (x - xc[0]) / h, (y - yc[0]) / h
+    ix = np.clip(np.floor(fx).astype(int), 0, len(xc) - 2)
+    iy = np.clip(np.floor(fy).astype(int), 0, len(yc) - 2)
+    tx, ty = fx - ix, fy - iy
+    rows = np.repeat(np.arange(len(samples)), 4)
+    cols = np.stack([iy * len(xc) + ix, iy * len(xc) + ix + 1, (iy + 1) * len(xc) + ix,
+                     (iy + 1) * len(xc) + ix + 1], axis=1).ravel()
+    vals = np.stack([(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty], axis=1).ravel()
+    support, cols = np.unique(cols, return_inverse=True)
+    return sparse.csr_matrix((vals, (rows, cols)), shape=(len(samples), len(support))), support
+
+
+def build_field_operator(config, *, pupil_px: int | None = 64, extra_noll: tuple[int, int] | None = None,
+                         polychromatic: bool = False, rtol: float = 1e-3, seed: int = 0) -> FieldOperator:
+    """The FieldOperator of an InstrumentConfig.
+
+    The pupil (amplitude, stop, masks) is modelled at the configuration's own sampling; the
+    pupil phasor exp(i Z c), smooth, is carried on a coarser grid of ``pupil_px`` samples across
+    D and interpolated bilinearly onto it (folded into P), which bounds the time per frame
+    (None: no coarser grid). Built once, in seconds: one propagation per pupil sample and a
+    low-rank factorisation.
+    """
+    from ..optics.grids import make_symmetric_pupil_grid
+    from ..optics.instrument import build_optical_system
+
+    if config.pupil.kind == "user":
+        raise ValueError("a user pupil array is not supported by the model-based estimator yet")
+    system = build_optical_system(config)
+    fine = np.flatnonzero(system.pupil.ravel() > 0)
+    first = config.dm.first_noll
+    n_corr = config.dm.num_modes
+    noll = list(range(first, first + n_corr))
+    if extra_noll is not None:
+        lo, hi = int(extra_noll[0]), int(extra_noll[1])
+        if lo > hi or lo < first + n_corr:
+            raise ValueError(f"extra_noll {extra_noll}: the extra modes must follow the corrected Noll "
+                             f"{first}-{first + n_corr - 1} and be an increasing range")
+        noll += list(range(lo, hi + 1))
+    pick = [j - first for j in noll]
+    if pupil_px is None or int(pupil_px) >= system.num_pupil_px:
+        interp, model_px = None, system.num_pupil_px
+        Z = make_zernike_modes(max(noll) - first + 1, system.pupil_grid, first)[pick][:, fine]
+    else:
+        model_px = int(pupil_px)
+        coarse = make_symmetric_pupil_grid(model_px)
+        interp, support = _bilinear(system.pupil_grid, fine, coarse)
+        Z = make_zernike_modes(max(noll) - first + 1, system.pupil_grid, first, evaluate_on=coarse)[pick][:, support]
+    Z = np.ascontiguousarray(Z.T.astype(np.float32))
+    if polychromatic:
+        bands = list(zip(np.asarray(system.wavelengths, float), np.asarray(system.weights, float)))
+    else:
+        bands = [(1.0, 1.0)]
+    kind = system.coronagraph
+    parts = []  # (weight, system) per incoherent part, before the wavelengths
+    if kind == "vector-vortex":
+        leak = system.vvc_leakage
+        parts += [(0.5 * (1 - leak), replace(system, coronagraph="vortex", charge=q)) for q in (system.charge, -system.charge)]
+        if leak > 0:
+            parts.append((leak, replace(system, coronagraph="none")))
+    else:
+        parts.append((1.0, system))
+    channels = []
+    for w_part, sys_part in parts:
+        for s, w_band in bands:
+            mono = replace(sys_part, wavelengths=np.array([s]), weights=np.ones(1))
+            P = _channel_matrix(mono, fine)
+            if interp is not None:
+                P = np.ascontiguousarray((interp.T @ P.T).T.astype(np.complex64))
+            U, Wh = _low_rank(P, rtol, seed)
+            channels.append(FieldChannel(float(w_part * w_band), float(1.0 / s), U, Wh))
+    mono = replace(system, wavelengths=np.ones(1), weights=np.ones(1))
+    flat = BatchedPropagator(mono).images(np.zeros((1, system.pupil_grid.size)), coronagraph=False)
+    return FieldOperator(shape=tuple(system.camera_shape), Z=Z, channels=tuple(channels), num_corrected=n_corr,
+                         noll=tuple(noll), peak=float(flat.max()), pupil_px=model_px)
+
+
+@dataclass
+class _Stream:
+    """What the estimator keeps of the last frame of one loop (keyed by that frame)."""
+
+    frame: np.ndarray
+    c: np.ndarray  # full estimate (corrected + extra) in that frame
+    jacobian: np.ndarray | None  # its weighted Jacobian rows (pixels, modes), or None
+    lin: np.ndarray | None  # the coefficients the Jacobian was evaluated at
+
+
+class ModelBased(Estimator):
+    """Fit of both frames through the full optical model (see the module's docstring).
+
+    Parameters
+    ----------
+    operator : FieldOperator
+    photons_per_frame, read_noise_e : float
+        The noise model of the weights (the camera's; frames are in pixel power).
+    model_error : float
+        Floor of the weights' standard deviation, in units of the unocculted peak.
+    jacobians, chord_steps : int
+        The iteration budget of one frame.
+    streams : int
+        Loops whose last frame is remembered (one in the service; one per trial in a campaign).
+    """
+
+    name = "model"
+
+    def __init__(self, operator: FieldOperator, *, photons_per_frame: float = 1e8, read_noise_e: float = 0.0,
+                 model_error: float = 1e-4, jacobians: int = 1, chord_steps: int = 3, streams: int = 16,
+                 probe_rms_rad: float = 0.1, probe_seed: int = 0, min_diversity_rad: float = 1e-6,
+                 max_step_rad: float = 0.5, max_jacobians: int = 6, poor_fit_chi2: float = 2.0):
+        super().__init__(operator.shape, operator.num_corrected, operator.noll[0])
+        if jacobians < 1 or chord_steps < 1:
+            raise ValueError(f"jacobians and chord_steps must be at least 1, got {jacobians} and {chord_steps}")
+        if photons_per_frame <= 0:
+            raise ValueError(f"photons_per_frame must be positive, got {photons_per_frame}")
+        self.op = operator
+        self.photons = float(photons_per_frame)
+        self.floor = (read_noise_e / self.photons) ** 2 + (model_error * operator.peak) ** 2
+        self.jacobians = int(jacobians)
+        self.chord_steps = int(chord_steps)
+        self.max_streams = int(streams)
+        self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
+        self.min_diversity_rad = float(min_diversity_rad)
+        self._even = operator.even
+        self.damping = 1e-3
+        self.damping_factors = np.array([1.0])  # dampings tried together (batched) on every step
+        self.max_step_rad = float(max_step_rad)
+        self.max_jacobians = max(int(max_jacobians), self.jacobians)
+        self.poor_fit_chi2 = float(poor_fit_chi2)
+        self._streams: OrderedDict[int, _Stream] = OrderedDict()
+
+    @classmethod
+    def from_instrument(cls, instrument, *, pupil_px: int | None = 64, extra_noll=None, polychromatic: bool = False,
+                        rtol: float = 1e-3, config=None, **options) -> "ModelBased":
+        """Built on the instrument's configuration (or ``config``: what the estimator believes)."""
+        cfg = instrument.config if config is None else config
+        op = build_field_operator(cfg, pupil_px=pupil_px, extra_noll=extra_noll, polychromatic=polychromatic, rtol=rtol)
+        det = cfg.detector
+        options.setdefault("photons_per_frame", det.photons_per_frame)
+        options.setdefault("read_noise_e", det.read_noise_e)
+        return cls(op, **options)
+
+    # -- streams -------------------------------------------------------------------------
+    @staticmethod
+    def _key(frame) -> int:
+        return hash(np.ascontiguousarray(frame, dtype=np.float64).tobytes())
+
+    def _take(self, previous) -> _Stream | None:
+        """The stream whose last frame is ``previous`` (by content: a loop may pass a copy)."""
+        if previous is None:
+            return None
+        s = self._streams.pop(self._key(previous), None)
+        if s is not None and np.array_equal(s.frame, previous):
+            return s
+        return None
+
+    def remember(self, frame, c_full: np.ndarray, jacobian=None, lin=None) -> None:
+        """Keep ``frame``'s estimate so the next frame of its loop starts from it (the hybrid's hook)."""
+        f = np.array(frame, dtype=np.float64)
+        self._streams[self._key(f)] = _Stream(f, np.asarray(c_full, np.float64), jacobian, lin)
+        while len(self._streams) > self.max_streams:
+            self._streams.popitem(last=False)
+
+    def full(self, c: np.ndarray) -> np.ndarray:
+        """Corrected coefficients padded with zeros for the extra modes."""
+        out = np.zeros(self.op.num_fitted)
+        out[:self.num_modes] = c
+        return out
+
+    # -- the fit -------------------------------------------------------------------------
+    def _sigma_inv(self, p: np.ndarray, keep: np.ndarray | None) -> np.ndarray:
+        w = 1.0 / np.sqrt(np.maximum(p, 0.0) / self.photons + self.floor)
+        if keep is not None:
+            w = np.where(keep, w, 0.0)
+        return w
+
+    def _trust(self, step: np.ndarray) -> np.ndarray:
+        """A step no longer than ``max_step_rad`` (rms): a step that lowers the misfit may still jump basins."""
+        n = float(np.linalg.norm(step))
+        return step if n <= self.max_step_rad else step * (self.max_step_rad / n)
+
+    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None, seeds=()) -> ModalEstimate:
+        p, prev, d = self.check_inputs(frame, previous, dm_change_rad)
+        stream = self._take(previous)
+        if prev is None or (stream is None and np.linalg.norm(d) < self.min_diversity_rad):
+            # Nothing to start from and no diversity: ask for a probe. (With a stream, a DM that did
+            # not move is no problem: the propagated estimate carries the signs.)
+            self.remember(frame, np.zeros(self.op.num_fitted))
+            return ModalEstimate(np.zeros(self.num_modes), 0.0, False, self.name, {"probe": True},
+                                 probe_rad=self.probe.copy())
+        keep = None if mask is None else ~np.asarray(mask, dtype=bool).ravel()
+        data = np.stack([p.ravel(), prev.ravel()], axis=1)  # (pixels, 2): current, previous
+        w = np.stack([self._sigma_inv(data[:, 0], keep), self._sigma_inv(data[:, 1], keep)], axis=1)
+        offsets = np.stack([np.zeros(self.op.num_fitted), -self.full(d)])  # phase of each frame from the current
+
+        def misfit(cands):
+            """Misfits (B,) of candidate coefficients (B, modes), both frames in one batched evaluation."""
+            cands = np.atleast_2d(cands)
+            C = (cands[:, None, :] + offsets[None]).reshape(-1, self.op.num_fitted)  # columns: (cand, frame)
+            fields = self.op.fields(C)
+            B = len(cands)
+            r = np.tile(w, (1, B)) * (np.tile(data, (1, B)) - self.op.images(C, fields))  # (pixels, 2B)
+            return np.sum(r * r, axis=0).reshape(B, 2).sum(axis=1), r, fields
+
+        # The start: the propagated previous estimate, the seeds and zero; without a propagated
+        # estimate (a loop's first frames), each seed's twin too (even modes' signs flipped).
+        cands = [self.full(np.asarray(s_, np.float64)) for s_ in seeds]
+        if stream is not None:
+            cands.insert(0, stream.c + self.full(d))
+        else:
+            cands += [np.where(self._even, -c_, c_) for c_ in cands]
+        cands = np.array(cands + [np.zeros(self.op.num_fitted)])
+        costs, r, fields = misfit(cands)
+        b = int(np.argmin(costs))
+        c, cost = cands[b], float(costs[b])
+        resid, flds = r[:, 2 * b:2 * b + 2], [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields]
+        start_cost = cost
+        J_prev = None if stream is None else stream.jacobian
+        lam, steps, J_cur, lin, k = self.damping, 0, None, None, 0
+        n_data = max(int(np.count_nonzero(w)), 1)
+        # The budget: ``jacobians`` Jacobians, and more (up to ``max_jacobians``) while the fit is
+        # poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's frames stay cheap.
+        while k < self.jacobians or (k < self.max_jacobians and cost / n_data > self.poor_fit_chi2):
+            lin = c.copy()
+            J_cur = w[:, :1] * self.op.jacobian(flds, 0)
+            if J_prev is None or k > 0:
+                J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
+            k += 1
+            J = np.concatenate([J_cur, J_prev]).astype(np.float64)
+            H = J.T @ J
+            dH = np.diag(H) + 1e-12 * np.trace(H) / len(H) + 1e-30
+            for _ in range(self.chord_steps):
+                # One damped step for each of several dampings, their misfits in one batched evaluation.
+                g = J.T @ np.concatenate([resid[:, 0], resid[:, 1]])
+                lams = lam * self.damping_factors
+                trial = np.array([c + self._trust(np.linalg.solve(H + lm * np.diag(dH), g)) for lm in lams])
+                tc, tr, tf = misfit(trial)
+                steps += 1
+                i = int(np.argmin(tc))
+                if tc[i] < cost:
+                    c, cost, lam = trial[i], float(tc[i]), max(lams[i] / 3, 1e-9)
+                    resid, flds = tr[:, 2 * i:2 * i + 2], [(e[:, 2 * i:2 * i + 2], f[:, 2 * i:2 * i + 2]) for e, f in tf]
+                else:
+                    lam = lams[-1] * 4
+        self.remember(frame, c, J_cur, lin)
+        signal = float(np.sum((w * data) ** 2))
+        info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "jacobians": k, "steps": steps}
+        if self.op.num_fitted > self.num_modes:
+            info["extra_rad"] = c[self.num_modes:].round(5).tolist()
+        return ModalEstimate(c[:self.num_modes].copy(), max(0.0, 1.0 - cost / max(signal, 1e-300)), True,
+                             self.name, info)

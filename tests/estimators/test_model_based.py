@@ -1,0 +1,172 @@
+"""The model-based sequential estimator and the TD + model hybrid, on a small vortex instrument."""
+
+import numpy as np
+import pytest
+import torch
+
+from service.estimators import FrameError, Hybrid, ModelBased, build_field_operator, make_estimator
+from service.evaluation.closed_loop import LoopSettings, run_trials
+from service.files import apply_overrides
+from service.optics.instrument import Instrument
+from service.optics.presets import get_preset
+from service.optics.zernike import make_zernike_modes
+from tests.learning.conftest import tiny_config
+
+
+@pytest.fixture(scope="module")
+def inst():
+    return Instrument(tiny_config(), seed=0)
+
+
+@pytest.fixture(scope="module")
+def model(inst):
+    return ModelBased.from_instrument(inst, pupil_px=32, streams=64)
+
+
+def test_the_operator_reproduces_the_propagator(inst):
+    """Exact sampling: the low-rank model is the propagator to its truncation; interpolated: close."""
+    rng = np.random.default_rng(1)
+    exact = build_field_operator(inst.config, pupil_px=None)
+    coarse = build_field_operator(inst.config, pupil_px=32)
+    for rms, tol_coarse in ((0.05, 2e-3), (0.5, 4e-2)):
+        c = inst.random_aberration(rms, rng)
+        ref = inst.images(c[None])[0].ravel().astype(np.float64)
+        for op, tol in ((exact, 1e-3), (coarse, tol_coarse)):
+            img = op.images(c[None])[:, 0]
+            assert np.linalg.norm(img - ref) / np.linalg.norm(ref) < tol, (rms, op.pupil_px)
+    assert exact.channels[0].rank < 0.5 * exact.Z.shape[0]  # low rank: far fewer than the pupil samples
+
+
+def test_it_closes_the_loop_on_a_vortex(inst, model):
+    rng = np.random.default_rng(2)
+    initial = np.array([inst.random_aberration(r, rng) for r in (0.2, 0.4, 0.6, 0.8) for _ in range(3)])
+    res = run_trials(inst, model, initial, LoopSettings(iterations=12, gain=0.6))
+    assert np.all(res.final_rms_rad < 0.02), res.final_rms_rad
+    assert res.rejected_frames == 0
+
+
+def test_first_frame_probes_and_a_still_dm_does_not(inst):
+    est = ModelBased.from_instrument(inst, pupil_px=32)
+    c = inst.random_aberration(0.3, np.random.default_rng(3))
+    f0 = inst.images(c[None])[0].astype(np.float64)
+    first = est.estimate(f0)
+    assert first.probe_rad is not None and np.isclose(np.linalg.norm(first.probe_rad), 0.1)
+    assert not first.sign_resolved and first.quality == 0.0
+    f1 = inst.images((c + first.probe_rad)[None])[0].astype(np.float64)
+    e1 = est.estimate(f1, f0, first.probe_rad)
+    assert e1.probe_rad is None and np.linalg.norm(e1.coefficients_rad - (c + first.probe_rad)) < 0.05
+    # The DM did not move: the stream's propagated estimate carries on, no probe.
+    e2 = est.estimate(f1.copy(), f1, np.zeros(inst.num_modes))
+    assert e2.probe_rad is None and np.linalg.norm(e2.coefficients_rad - (c + first.probe_rad)) < 0.05
+    # No stream and no move: a probe again.
+    assert est.estimate(f0 * 1.5, f0 * 2.0, np.zeros(inst.num_modes)).probe_rad is not None
+
+
+def test_a_bad_frame_is_refused_and_the_stream_survives(inst, model):
+    c = inst.random_aberration(0.3, np.random.default_rng(4))
+    d = np.full(inst.num_modes, 0.02)
+    cur = inst.images(c[None])[0].astype(np.float64)
+    prev = inst.images((c - d)[None])[0].astype(np.float64)
+    model.estimate(prev)
+    bad = cur.copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(FrameError, match="NaN"):
+        model.estimate(bad, prev, d)
+    with pytest.raises(FrameError, match="shape"):
+        model.estimate(cur[:-1], prev, d)
+    e = model.estimate(cur, prev, d)
+    assert e.probe_rad is None and np.linalg.norm(e.coefficients_rad - c) < 0.05
+
+
+def test_extra_modes_are_fitted_not_corrected(inst):
+    """Static Noll 22-30 outside the corrected modes: fitted as extra modes they do not bias the estimate."""
+    rng = np.random.default_rng(5)
+    first = inst.first_noll
+    modes = make_zernike_modes(30 - first + 1, inst.system.pupil_grid, first)[22 - first:]
+    h = rng.normal(size=len(modes))
+    h *= 0.15 / np.linalg.norm(h)
+    extra = torch.as_tensor((h @ modes)[None], dtype=torch.float32)
+    c = inst.random_aberration(0.2, rng)
+    d = inst.random_aberration(0.1, rng)
+
+    def frame(coef):
+        return inst.propagator.images(inst.phases(coef[None], include_extra=False) + extra).numpy()[0].astype(np.float64)
+
+    errors = {}
+    for name, extra_noll in (("plain", None), ("extra", (22, 30))):
+        est = ModelBased.from_instrument(inst, pupil_px=32, extra_noll=extra_noll, jacobians=6, chord_steps=4)
+        est.estimate(frame(c - 2 * d))
+        est.estimate(frame(c - d), frame(c - 2 * d), d)
+        e = est.estimate(frame(c), frame(c - d), d)
+        errors[name] = np.linalg.norm(e.coefficients_rad - c)
+        if extra_noll:
+            assert len(e.info["extra_rad"]) == len(h) and np.linalg.norm(np.array(e.info["extra_rad"]) - h) < 0.03
+            assert e.coefficients_rad.shape == (inst.num_modes,)  # only the corrected modes go to the DM
+    assert errors["extra"] < 0.02 < errors["plain"], errors
+
+
+def test_settings_are_checked(inst):
+    with pytest.raises(ValueError, match="extra_noll"):
+        build_field_operator(inst.config, extra_noll=(10, 12))
+    with pytest.raises(ValueError, match="jacobians"):
+        ModelBased.from_instrument(inst, pupil_px=32, jacobians=0)
+    with pytest.raises(ValueError, match="Tokyo Drift"):
+        make_estimator("hybrid", inst)
+
+
+def test_vector_vortex_and_lyot_are_modelled():
+    """A vector vortex is three channels (charges +4 and -4, the leak) that reproduce its images; a classical
+    Lyot closes the loop as the vortex does."""
+    cfg = apply_overrides(get_preset("subaru-vampires"), ["coronagraph.kind=vector-vortex", "coronagraph.charge=4",
+                                                          "coronagraph.vvc_leakage=0.01", "pupil_px=64",
+                                                          "detector.num_px=32"])
+    vvc = Instrument(cfg, seed=0)
+    op = build_field_operator(cfg, pupil_px=None)
+    assert [ch.weight for ch in op.channels] == pytest.approx([0.495, 0.495, 0.01])
+    c = vvc.random_aberration(0.3, np.random.default_rng(6))
+    ref = vvc.images(c[None])[0].ravel().astype(np.float64)
+    assert np.linalg.norm(op.images(c[None])[:, 0] - ref) / np.linalg.norm(ref) < 1e-3
+    lyot = Instrument(apply_overrides(get_preset("keck-nirc2-k"), ["pupil_px=64", "detector.num_px=32"]), seed=0)
+    est = ModelBased.from_instrument(lyot, pupil_px=32)
+    rng = np.random.default_rng(6)
+    initial = np.array([lyot.random_aberration(0.3, rng) for _ in range(3)])
+    res = run_trials(lyot, est, initial, LoopSettings(iterations=12, gain=0.6))
+    assert np.all(res.final_rms_rad < 0.02), res.final_rms_rad
+
+
+class _Fixed:
+    """A stand-in TD for the hybrid's switching logic (the real TD is tested in tests/learning)."""
+
+    name = "td"
+    frame_shape = (32, 32)
+    num_modes = 20
+    first_noll = 2
+    model_name = "fixed"
+
+    def __init__(self, coefficients):
+        self.c = np.asarray(coefficients, float)
+
+    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None):
+        from service.estimators import ModalEstimate
+
+        if previous is None:
+            return ModalEstimate(np.zeros(20), 0.0, False, "td", {}, probe_rad=np.full(20, 0.02))
+        return ModalEstimate(self.c.copy(), 0.9, True, "td", {})
+
+
+def test_the_hybrid_captures_with_td_and_refines_with_the_model(inst):
+    rng = np.random.default_rng(7)
+    c, d = inst.random_aberration(0.3, rng), inst.random_aberration(0.1, rng)
+    cur = inst.images(c[None])[0].astype(np.float64)
+    prev = inst.images((c - d)[None])[0].astype(np.float64)
+    far = _Fixed(np.full(20, 0.5))  # TD says 2.2 rad: capture, TD's estimate as it is
+    h = Hybrid(far, ModelBased.from_instrument(inst, pupil_px=32), switch_rms_rad=1.0)
+    e = h.estimate(cur, prev, d)
+    assert e.algorithm == "hybrid" and e.info["stage"] == "capture" and np.allclose(e.coefficients_rad, 0.5)
+    near = _Fixed(c + 0.05 * rng.normal(size=20))  # TD close to the truth: the model refines it
+    h = Hybrid(near, ModelBased.from_instrument(inst, pupil_px=32), switch_rms_rad=1.0)
+    e = h.estimate(cur, prev, d)
+    assert e.info["stage"] == "refine" and np.linalg.norm(e.coefficients_rad - c) < 0.02
+    with pytest.raises(ValueError, match="same loop"):
+        Hybrid(_Fixed(np.zeros(20)), ModelBased.from_instrument(Instrument(apply_overrides(
+            tiny_config(), ["detector.num_px=48"])), pupil_px=32))
