@@ -71,14 +71,16 @@ def render(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
 
 @app.command()
 def evaluate(
-    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, 2f2f-vs-rms, 2f2f-vs-mask, 2f2f-variants, "
-                                             "ff-vs-rms, first-step")],
+    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, model-based, 2f2f-vs-rms, 2f2f-vs-mask, "
+                                             "2f2f-variants, ff-vs-rms, first-step")],
     trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
     photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
     iterations: Annotated[Optional[int], typer.Option(help="closed-loop iterations per trial (default: the campaign's)")] = None,
-    model: Annotated[Optional[str], typer.Option(help="td, td-robust: model directory")] = None,
-    algorithm: Annotated[Optional[str], typer.Option(help="td, td-robust: algorithms, comma-separated (td,2f2f)")] = None,
+    model: Annotated[Optional[str], typer.Option(help="td, td-robust, model-based: TD model directory")] = None,
+    algorithm: Annotated[Optional[str], typer.Option(
+        help="algorithms, comma-separated: td, td-robust, model-based: td,2f2f,model,hybrid; 2f2f-vs-rms: 2f2f,model; "
+             "ff-vs-rms: ff,model")] = None,
     higher_order: Annotated[Optional[float], typer.Option(help="td, td-robust: static Noll 22-45 rms (rad)")] = None,
     bandwidth: Annotated[Optional[float], typer.Option(help="td, td-robust: fractional bandwidth")] = None,
     lyot_shift: Annotated[Optional[float], typer.Option(help="td, td-robust: Lyot-stop shift, fraction of D")] = None,
@@ -112,8 +114,8 @@ def evaluate(
             if k not in accepted:
                 flag = {"algorithms": "algorithm", "overrides": "set"}.get(k, k).replace("_", "-")
                 _fail(f"campaign {name} does not take --{flag}")
-    if record and name not in ("td", "td-robust"):
-        _fail("--record writes a Tokyo Drift model card: td and td-robust only")
+    if record and name not in ("td", "td-robust", "model-based"):
+        _fail("--record writes a Tokyo Drift model card: td, td-robust and model-based only")
     try:
         with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
             doc = run_campaign(name, out, trials=trials, seed=seed, photons=photons, **options)
@@ -250,7 +252,7 @@ def bench_propagate(
 def bench_estimators(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
     frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64,128",
-    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f,td")] = "ff,2f2f,td",
+    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f,td,model,hybrid")] = "ff,2f2f,td,model,hybrid",
     modes: Annotated[int, typer.Option(help="corrected modes")] = 20,
     repeats: Annotated[int, typer.Option(help="timed estimates per case")] = 200,
     model: Annotated[str, typer.Option(help="td: the model directory (its own instrument and frame size)")] =
@@ -448,7 +450,7 @@ def ctl_loop(state: Annotated[str, typer.Argument(help="closed, open, paused or 
 
 
 @ctl_app.command("estimator")
-def ctl_estimator(algorithm: Annotated[str, typer.Argument(help="ff, 2f2f or td")],
+def ctl_estimator(algorithm: Annotated[str, typer.Argument(help="ff, 2f2f, td, model or hybrid")],
                   model: Annotated[Optional[str], typer.Option(help="model name for td")] = None,
                   url: UrlOpt = "http://127.0.0.1:8000", token: TokenOpt = None):
     """Switch the algorithm (from the next frame)."""

@@ -72,13 +72,15 @@ def test_bench_estimators_writes_the_documented_json(tmp_path):
     res = lowfc("bench", "estimators", "--frames", "64", "--repeats", "5", "--json", str(out))
     assert res.returncode == 0, res.stderr
     rows = json.loads(out.read_text())["rows"]
-    assert {r["algorithm"] for r in rows} == {"ff", "2f2f", "td"}
+    assert {r["algorithm"] for r in rows} == {"ff", "2f2f", "td", "model", "hybrid"}
     for r in rows:
         assert {"algorithm", "frame_px", "modes", "median_ms", "p99_ms"} <= set(r)
         assert 0 < r["median_ms"] <= r["p99_ms"] and r["frame_px"] == 64 and r["modes"] == 20
     td = {r["runtime"]: r for r in rows if r["algorithm"] == "td"}
     assert set(td) == {"onnxruntime", "torch"} and td["onnxruntime"]["model"] == "nirc2-vortex-20"
     assert 0 < td["onnxruntime"]["weights_mb"] <= 10
+    fits = {(r["algorithm"], r["case"]) for r in rows if r["algorithm"] in ("model", "hybrid")}
+    assert fits == {(a, c) for a in ("model", "hybrid") for c in ("closed loop", "independent pairs")}
     res = lowfc("bench", "estimators", "--algorithms", "td", "--model", str(tmp_path / "none"))
     assert res.returncode == 2 and "not a model directory" in res.stderr
 

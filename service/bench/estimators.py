@@ -4,6 +4,12 @@ Frames are rendered by the Instrument (0.5 rad rms over the corrected modes, a p
 0.1 rad rms of DM change before, so that the sign equation runs as in a closed loop); each
 estimate is timed on its own and the median and 99th percentile reported.
 
+``model`` and ``hybrid`` rows run on the NIRC2 vortex (64 x 64, 20 modes) two ways: in a closed
+loop (the frames of converging loops from 0.5 rad, where the estimator carries its estimate and
+the previous frame's Jacobian from frame to frame, as in the service), and on independent pairs
+(0.5 rad, 0.1 rad of DM change: a cold start every frame, both Jacobians). The hybrid uses the
+TD model ``--model``.
+
 ``td`` rows time a trained model (``--model``, default ``models/nirc2-vortex-20``) on its own
 instrument at batch 1 (frames of 1.0 rad rms, 0.3 rad of DM change): the estimator the loop runs
 (ONNX Runtime, one thread) and the same
@@ -25,7 +31,7 @@ from .common import machine_info, write_json
 
 __all__ = ["run"]
 
-ALGORITHMS = ("ff", "2f2f", "td")
+ALGORITHMS = ("ff", "2f2f", "td", "model", "hybrid")
 DEFAULT_MODEL = "models/nirc2-vortex-20"
 
 
@@ -66,6 +72,42 @@ def time_algorithm(algorithm: str, frame_px: int, modes: int = 20, repeats: int 
             "p99_ms": float(np.percentile(t, 99))}
 
 
+def time_model_based(algorithm: str, model_dir: str, repeats: int = 200, seed: int = 0,
+                     shared: dict | None = None) -> list[dict]:
+    """The model-based fit (or the hybrid) in a closed loop and on independent pairs, on the NIRC2 vortex.
+
+    ``shared`` keeps the built 'model' estimator for the hybrid's rows (one build, seconds).
+    """
+    from ..estimators import Hybrid
+    from ..evaluation.campaigns import TD_PRESET
+    from ..evaluation.closed_loop import LoopSettings, run_trials
+    from ..learning.model_dir import load_td_estimator
+
+    shared = {} if shared is None else shared
+    inst = Instrument(get_preset(TD_PRESET), seed=seed)
+    iterations = 20
+    trials = max(1, int(np.ceil(repeats / iterations)))
+    if "model" not in shared:
+        t0 = time.perf_counter()
+        shared["model"] = make_estimator("model", inst, streams=max(trials, 16))
+        shared["build_s"] = time.perf_counter() - t0
+    est = shared["model"]
+    td = None
+    if algorithm == "hybrid":
+        td = load_td_estimator(model_dir, inst)
+        est = Hybrid(td, est)
+    rng = np.random.default_rng(seed)
+    initial = np.array([inst.random_aberration(0.5, rng) for _ in range(trials)])
+    t_loop = run_trials(inst, est, initial, LoopSettings(iterations=iterations, gain=0.6)).estimate_ms
+    t_cold = _timed(est.estimate, _pairs(inst, seed, 0.5, 0.1), repeats)
+    base = {"algorithm": algorithm, "frame_px": inst.frame_shape[0], "modes": inst.num_modes, "preset": TD_PRESET,
+            "model_build_s": round(shared["build_s"], 1)}
+    if td is not None:
+        base["model"] = td.model_name
+    return [{**base, "case": case, "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
+            for case, t in (("closed loop", t_loop), ("independent pairs", t_cold))]
+
+
 def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     """ONNX Runtime (the loop's path) and torch, batch 1, one thread each."""
     import torch
@@ -103,12 +145,16 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
     from threadpoolctl import threadpool_limits
 
     console = console or Console()
-    rows = []
+    rows, shared = [], {}
     with threadpool_limits(limits=1, user_api="blas"):
         for alg in algorithms:
             if alg == "td":
                 with console.status(f"estimators: td ({model})"):
                     rows += time_td(model, repeats)
+                continue
+            if alg in ("model", "hybrid"):
+                with console.status(f"estimators: {alg} (builds its optical model first)"):
+                    rows += time_model_based(alg, model, repeats, shared=shared)
                 continue
             for n in frames:
                 with console.status(f"estimators: {alg}, {n}x{n}"):
@@ -117,11 +163,11 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
                                                       "dm_change_rms_rad": 0.1},
               "machine": machine_info(), "rows": rows}
     table = Table(title="lowfc bench estimators (one BLAS thread, one frame at a time)")
-    for col in ("algorithm", "frame px", "modes", "median ms", "p99 ms", "runtime", "weights MB"):
+    for col in ("algorithm", "frame px", "modes", "median ms", "p99 ms", "runtime", "case", "weights MB"):
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}",
-                      r.get("runtime", "numpy"), f"{r['weights_mb']:.1f}" if "weights_mb" in r else "")
+                      r.get("runtime", "numpy"), r.get("case", ""), f"{r['weights_mb']:.1f}" if "weights_mb" in r else "")
     console.print(table)
     write_json(result, json_path, console)
     return result

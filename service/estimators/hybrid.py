@@ -50,6 +50,9 @@ class Hybrid(Estimator):
             # Capture: TD alone; the model remembers TD's estimate as its start for the next frame.
             self.model.remember(frame, self.model.full(t.coefficients_rad))
             return replace(t, algorithm=self.name, info={**t.info, "stage": "capture", "td_rms_rad": td_rms})
-        m = self.model.estimate(frame, previous, dm_change_rad, mask, seeds=(t.coefficients_rad,))
+        m = self.model.estimate(frame, previous, dm_change_rad, mask, seeds=(t.coefficients_rad,), hold=False)
+        if m.info["poor_fit"]:  # the fit does not explain the frames yet: TD's estimate, the model refines on
+            return replace(t, algorithm=self.name, info={**t.info, "stage": "capture", "td_rms_rad": td_rms,
+                                                          "model_chi2": m.info["chi2"]})
         return replace(m, algorithm=self.name, info={**m.info, "stage": "refine", "td_rms_rad": td_rms,
                                                       "model": self.model_name})

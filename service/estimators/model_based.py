@@ -31,6 +31,14 @@ cannot tell phi(r) from -phi(-r); the previous frame can). The first frame, or a
 not move, cannot be measured: the estimate asks for a small diversity probe, as Tokyo Drift
 does.
 
+A poor fit. Far from the solution the fit can end in a wrong basin; correcting with it walks
+the loop away (the error runs off to several radians). So when the fit does not explain the
+frames (reduced chi-square above ``hold_chi2`` after the budget) the estimator does not
+correct: it holds the DM at a fresh random diversity offset of ``hold_probe_rms_rad`` (a
+strong, known diversity constrains a two-frame fit most, and a new one changes the misfit's
+landscape) and goes on refining the estimate it carries to the next frame. The hybrid instead
+falls back on Tokyo Drift's estimate (``hold=False``).
+
 Extra modes (``extra_noll``, Noll 22-45 say) are fitted beside the corrected ones so that
 higher orders the DM does not correct do not bias them; they are reported in
 ``info['extra_rad']`` and not corrected (to correct them, give the DM those modes).
@@ -262,6 +270,7 @@ class _Stream:
     c: np.ndarray  # full estimate (corrected + extra) in that frame
     jacobian: np.ndarray | None  # its weighted Jacobian rows (pixels, modes), or None
     lin: np.ndarray | None  # the coefficients the Jacobian was evaluated at
+    hold_offset: np.ndarray | None = None  # the diversity offset the DM holds while the fit is poor
 
 
 class ModelBased(Estimator):
@@ -285,7 +294,8 @@ class ModelBased(Estimator):
     def __init__(self, operator: FieldOperator, *, photons_per_frame: float = 1e8, read_noise_e: float = 0.0,
                  model_error: float = 1e-4, jacobians: int = 1, chord_steps: int = 3, streams: int = 16,
                  probe_rms_rad: float = 0.1, probe_seed: int = 0, min_diversity_rad: float = 1e-6,
-                 max_step_rad: float = 0.5, max_jacobians: int = 6, poor_fit_chi2: float = 2.0):
+                 max_step_rad: float = 0.5, max_jacobians: int = 6, poor_fit_chi2: float = 2.0,
+                 misfit: str = "intensity", hold_chi2: float | None = 10.0, hold_probe_rms_rad: float = 0.8):
         super().__init__(operator.shape, operator.num_corrected, operator.noll[0])
         if jacobians < 1 or chord_steps < 1:
             raise ValueError(f"jacobians and chord_steps must be at least 1, got {jacobians} and {chord_steps}")
@@ -293,6 +303,13 @@ class ModelBased(Estimator):
             raise ValueError(f"photons_per_frame must be positive, got {photons_per_frame}")
         self.op = operator
         self.photons = float(photons_per_frame)
+        if misfit not in ("intensity", "amplitude"):
+            raise ValueError(f"misfit must be 'intensity' or 'amplitude', got {misfit!r}")
+        self.misfit = misfit
+        self.hold_chi2 = None if hold_chi2 is None else float(hold_chi2)
+        self.hold_probe_rms_rad = float(hold_probe_rms_rad)
+        self._rng = np.random.default_rng(probe_seed)
+        self.model_error = float(model_error)
         self.floor = (read_noise_e / self.photons) ** 2 + (model_error * operator.peak) ** 2
         self.jacobians = int(jacobians)
         self.chord_steps = int(chord_steps)
@@ -332,10 +349,10 @@ class ModelBased(Estimator):
             return s
         return None
 
-    def remember(self, frame, c_full: np.ndarray, jacobian=None, lin=None) -> None:
+    def remember(self, frame, c_full: np.ndarray, jacobian=None, lin=None, hold_offset=None) -> None:
         """Keep ``frame``'s estimate so the next frame of its loop starts from it (the hybrid's hook)."""
         f = np.array(frame, dtype=np.float64)
-        self._streams[self._key(f)] = _Stream(f, np.asarray(c_full, np.float64), jacobian, lin)
+        self._streams[self._key(f)] = _Stream(f, np.asarray(c_full, np.float64), jacobian, lin, hold_offset)
         while len(self._streams) > self.max_streams:
             self._streams.popitem(last=False)
 
@@ -357,7 +374,9 @@ class ModelBased(Estimator):
         n = float(np.linalg.norm(step))
         return step if n <= self.max_step_rad else step * (self.max_step_rad / n)
 
-    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None, seeds=()) -> ModalEstimate:
+    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None, seeds=(), hold: bool = True) -> ModalEstimate:
+        """The estimate of the module's docstring; ``seeds`` are extra starts, ``hold=False`` (the hybrid) returns
+        a poor fit as it is, flagged ``info['poor_fit']``, instead of holding the DM."""
         p, prev, d = self.check_inputs(frame, previous, dm_change_rad)
         stream = self._take(previous)
         if prev is None or (stream is None and np.linalg.norm(d) < self.min_diversity_rad):
@@ -368,7 +387,15 @@ class ModelBased(Estimator):
                                  probe_rad=self.probe.copy())
         keep = None if mask is None else ~np.asarray(mask, dtype=bool).ravel()
         data = np.stack([p.ravel(), prev.ravel()], axis=1)  # (pixels, 2): current, previous
-        w = np.stack([self._sigma_inv(data[:, 0], keep), self._sigma_inv(data[:, 1], keep)], axis=1)
+        amplitude = self.misfit == "amplitude"
+        if amplitude:
+            w = np.full(data.shape, 1.0 / np.sqrt(0.25 / self.photons + self.model_error**2 * self.op.peak))
+            if keep is not None:
+                w[~keep] = 0.0
+            target = np.sqrt(np.maximum(data, 0.0))
+        else:
+            w = np.stack([self._sigma_inv(data[:, 0], keep), self._sigma_inv(data[:, 1], keep)], axis=1)
+            target = data
         offsets = np.stack([np.zeros(self.op.num_fitted), -self.full(d)])  # phase of each frame from the current
 
         def misfit(cands):
@@ -377,7 +404,9 @@ class ModelBased(Estimator):
             C = (cands[:, None, :] + offsets[None]).reshape(-1, self.op.num_fitted)  # columns: (cand, frame)
             fields = self.op.fields(C)
             B = len(cands)
-            r = np.tile(w, (1, B)) * (np.tile(data, (1, B)) - self.op.images(C, fields))  # (pixels, 2B)
+            img = self.op.images(C, fields)
+            model = np.sqrt(img + self.floor) if amplitude else img
+            r = np.tile(w, (1, B)) * (np.tile(target, (1, B)) - model)  # (pixels, 2B)
             return np.sum(r * r, axis=0).reshape(B, 2).sum(axis=1), r, fields
 
         # The start: the propagated previous estimate, the seeds and zero; without a propagated
@@ -400,9 +429,11 @@ class ModelBased(Estimator):
         # poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's frames stay cheap.
         while k < self.jacobians or (k < self.max_jacobians and cost / n_data > self.poor_fit_chi2):
             lin = c.copy()
-            J_cur = w[:, :1] * self.op.jacobian(flds, 0)
+            # Weighted Jacobian rows; of the amplitude sqrt(I + floor): dI / (2 sqrt(I + floor)).
+            scale = w / (2.0 * np.sqrt(self.op.images(None, flds) + self.floor)) if amplitude else w
+            J_cur = scale[:, :1] * self.op.jacobian(flds, 0)
             if J_prev is None or k > 0:
-                J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
+                J_prev = scale[:, 1:] * self.op.jacobian(flds, 1)
             k += 1
             J = np.concatenate([J_cur, J_prev]).astype(np.float64)
             H = J.T @ J
@@ -420,9 +451,22 @@ class ModelBased(Estimator):
                     resid, flds = tr[:, 2 * i:2 * i + 2], [(e[:, 2 * i:2 * i + 2], f[:, 2 * i:2 * i + 2]) for e, f in tf]
                 else:
                     lam = lams[-1] * 4
+        signal = float(np.sum((w * target) ** 2))
+        poor = self.hold_chi2 is not None and cost / n_data > self.hold_chi2
+        info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "jacobians": k, "steps": steps,
+                "poor_fit": poor}
+        if poor and hold:
+            # The fit does not explain the frames: a wrong basin, or one not reached yet. Correcting with it
+            # would walk the loop away. Hold the DM instead, at a fresh random diversity offset of
+            # ``hold_probe_rms_rad`` (strong, known diversity constrains the fit most; a new one each
+            # frame changes the misfit's landscape), and go on refining the estimate, carried over.
+            old = np.zeros(self.num_modes) if stream is None or stream.hold_offset is None else stream.hold_offset
+            new = self._rng.normal(size=self.num_modes)
+            new *= self.hold_probe_rms_rad / np.linalg.norm(new)
+            self.remember(frame, c, J_cur, lin, hold_offset=new)
+            return ModalEstimate(np.zeros(self.num_modes), 0.0, True, self.name, {**info, "hold": True},
+                                 probe_rad=new - old)
         self.remember(frame, c, J_cur, lin)
-        signal = float(np.sum((w * data) ** 2))
-        info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "jacobians": k, "steps": steps}
         if self.op.num_fitted > self.num_modes:
             info["extra_rad"] = c[self.num_modes:].round(5).tolist()
         return ModalEstimate(c[:self.num_modes].copy(), max(0.0, 1.0 - cost / max(signal, 1e-300)), True,

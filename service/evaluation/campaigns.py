@@ -17,7 +17,13 @@
 * ``td-robust``: the same loop (0.1-3.0 rad) with what an instrument adds: ``higher_order``
   (static Noll 22-45, rad rms), ``photons``, ``bandwidth`` (fraction, 5 wavelengths),
   ``lyot_shift`` (fraction of D along x); converged still means the corrected modes <= 0.1 rad.
+* ``model-based``: the ``td`` campaign with the model-based fit (``model``) and the TD + model
+  hybrid beside TD. In ``td`` and ``td-robust`` these run on the vortex too; their optical model is
+  the nominal instrument (it is not told the bandwidth or the stop shift of the frames), and
+  with ``higher_order`` it fits Noll 22-45 as extra modes. ``2f2f-vs-rms`` and ``ff-vs-rms``
+  take ``algorithms`` with ``model`` beside 2F2F or F&F.
 
+Where a campaign runs several algorithms each row has an ``algorithm`` field.
 Every campaign is seeded; a row is ``{"x", "trials", "converged_fraction", "final_rms_mean",
 "final_rms_sem", "final_rms_median"}`` (x the initial rms in rad or the spot radius in
 lambda/D); converged means a final residual <= 0.1 rad rms over the corrected modes.
@@ -36,6 +42,8 @@ from ..files import apply_overrides
 from ..optics.instrument import Instrument
 from ..optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS, InstrumentConfig, get_preset
 from .closed_loop import CONVERGED_RMS_RAD, LoopSettings, run_trials, summarise
+
+MODEL_BASED = ("model", "hybrid")
 
 __all__ = ["CAMPAIGNS", "run_campaign"]
 
@@ -90,12 +98,27 @@ def _rms_sweep(config, algorithm, levels, trials, seed, settings, est_options, p
     return rows, np.concatenate(times)
 
 
-def campaign_2f2f_vs_rms(trials=100, seed=0, photons=None, variant="exact", iterations=20, progress=None):
+def _estimator_options(algorithm: str, trials: int, **base) -> dict:
+    """Campaign options of an estimator: the model-based ones remember one stream per trial."""
+    return {**base, "streams": trials} if algorithm in MODEL_BASED else base
+
+
+def campaign_2f2f_vs_rms(trials=100, seed=0, photons=None, variant="exact", iterations=20, progress=None,
+                         algorithms=("2f2f",)):
     config = apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons))
     settings = LoopSettings(iterations=iterations, noise=photons is not None)
-    rows, t = _rms_sweep(config, "2f2f", _rms_levels(), trials, seed, settings, {"variant": variant}, progress)
-    return _header(config, settings, f"2f2f ({variant})", {"mask": "corona100", "x": "initial rms (rad)",
-                                                           "estimate_ms_median": float(np.median(t))}), rows
+    rows, times = [], {}
+    for alg in algorithms:
+        if alg not in ("2f2f", *MODEL_BASED[:1]):
+            raise ValueError(f"2f2f-vs-rms runs 2f2f and model, not {alg!r}")
+        opts = {"variant": variant} if alg == "2f2f" else _estimator_options(alg, trials)
+        arows, t = _rms_sweep(config, alg, _rms_levels(), trials, seed, settings, opts, progress)
+        label = f"2f2f ({variant})" if alg == "2f2f" else alg
+        rows += [{"algorithm": label, **r} if len(algorithms) > 1 else r for r in arows]
+        times[label] = float(np.median(t))
+    name = f"2f2f ({variant})" if tuple(algorithms) == ("2f2f",) else "+".join(algorithms)
+    return _header(config, settings, name, {"mask": "corona100", "x": "initial rms (rad)",
+                                            "estimate_ms_median": times if len(times) > 1 else next(iter(times.values()))}), rows
 
 
 def campaign_2f2f_variants(trials=50, seed=0, photons=None, iterations=20, progress=None):
@@ -142,27 +165,34 @@ def ff_config(photons=None) -> InstrumentConfig:
                            + _noise_overrides(photons))
 
 
-def campaign_ff_vs_rms(trials=100, seed=0, photons=None, iterations=20, progress=None, peer=True):
+def campaign_ff_vs_rms(trials=100, seed=0, photons=None, iterations=20, progress=None, peer=True, algorithms=("ff",)):
     from .pripy_peer import run_pripy_trials
 
     config = ff_config(photons)
     settings = LoopSettings(iterations=iterations, noise=photons is not None)
     inst = Instrument(config, seed=seed)
-    est = make_estimator("ff", inst)
     levels = _rms_levels()
     initials = [_initial_states(inst, rms, trials, seed + k) for k, rms in enumerate(levels)]
-    rows = [summarise(rms, run_trials(inst, est, initial, settings, progress)) for rms, initial in zip(levels, initials)]
+    if "ff" not in algorithms or any(a not in ("ff", "model") for a in algorithms):
+        raise ValueError(f"ff-vs-rms runs ff (always) and model, got {', '.join(algorithms)}")
+    rows = []
+    for alg in algorithms:
+        inst.detector.rng = np.random.default_rng([seed, 1])  # the same noise draws for every algorithm
+        est = make_estimator(alg, inst, **_estimator_options(alg, trials))
+        arows = [summarise(rms, run_trials(inst, est, initial, settings, progress)) for rms, initial in zip(levels, initials)]
+        rows += [{"algorithm": alg, **r} if len(algorithms) > 1 else r for r in arows]
     extra = {"x": "initial rms (rad)", "peer": None}
     if peer:
         try:
-            for row, res in zip(rows, run_pripy_trials(config, initials, settings, seed=seed)):
+            ff_rows = [r for r in rows if r.get("algorithm", "ff") == "ff"]
+            for row, res in zip(ff_rows, run_pripy_trials(config, initials, settings, seed=seed)):
                 p = summarise(row["x"], res)
                 row.update(pripy_converged_fraction=p["converged_fraction"], pripy_final_rms_median=p["final_rms_median"],
                            pripy_final_rms_mean=p["final_rms_mean"])
             extra["peer"] = "pripy 0.1.8 FastAndFurious, same initial states and instrument, its own process"
         except RuntimeError as e:  # pripy not installed: say so in the header, keep our rows
             extra["peer_error"] = str(e)
-    return _header(config, settings, "ff", extra), rows
+    return _header(config, settings, "+".join(algorithms), extra), rows
 
 
 def campaign_first_step(trials=60, seed=0, photons=None, iterations=20, progress=None):
@@ -245,13 +275,23 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     rows, times = [], {}
     for alg in algorithms:
         run_inst, label = inst, alg
-        if alg != "td":
+        if alg not in ("td", *MODEL_BASED):
             # F&F and 2F2F are not defined on the vortex (a phase mask): they run on the same pupil,
             # modes, initial states, noise, bandwidth, stop shift and higher orders behind NIRC2's
             # smallest classical Lyot mask in K instead.
             sibling = apply_overrides(get_preset(LINEAR_SIBLING), _effects(photons, bandwidth, lyot_shift, overrides))
             run_inst, label = Instrument(sibling, seed=seed), f"{alg} (K, corona100)"
-        est = load_td_estimator(model, run_inst) if alg == "td" else make_estimator(alg, run_inst)
+        if alg == "td":
+            est = load_td_estimator(model, run_inst)
+        elif alg in MODEL_BASED:
+            # The estimator's model is the nominal instrument (what it is told, not the bandwidth or the
+            # stop shift the frames have); with higher orders present it fits Noll 22-45 as extra modes.
+            opts = _estimator_options(alg, trials, config=td_config(photons, overrides=overrides),
+                                      extra_noll=(22, 45) if higher_order else None)
+            td = load_td_estimator(model, run_inst) if alg == "hybrid" else None
+            est = make_estimator(alg, run_inst, td=td, **opts)
+        else:
+            est = make_estimator(alg, run_inst)
         run_inst.detector.rng = np.random.default_rng([seed, 1])  # the same noise draws for every algorithm
         res = run_trials(run_inst, est, initial, settings, progress, extra_phase_rad=extra)
         rows += _binned_rows(res, bins, label)
@@ -271,8 +311,17 @@ def campaign_td_robust(trials=500, seed=0, photons=None, iterations=16, progress
                        lyot_shift, rms_range=(0.1, 3.0), overrides=overrides)
 
 
+def campaign_model_based(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
+                         algorithms=("td", "model", "hybrid"), higher_order=None, bandwidth=None, lyot_shift=None,
+                         overrides=()):
+    """The TD campaign on the NIRC2 vortex with the model-based fit and the hybrid beside TD."""
+    return campaign_td(trials, seed, photons, iterations, progress, model, algorithms, higher_order, bandwidth,
+                       lyot_shift, overrides=overrides)
+
+
 CAMPAIGNS = {
     "td": campaign_td,
+    "model-based": campaign_model_based,
     "td-robust": campaign_td_robust,
     "2f2f-vs-rms": campaign_2f2f_vs_rms,
     "2f2f-vs-mask": campaign_2f2f_vs_mask,

@@ -170,3 +170,29 @@ def test_the_hybrid_captures_with_td_and_refines_with_the_model(inst):
     with pytest.raises(ValueError, match="same loop"):
         Hybrid(_Fixed(np.zeros(20)), ModelBased.from_instrument(Instrument(apply_overrides(
             tiny_config(), ["detector.num_px=48"])), pupil_px=32))
+
+
+def test_a_poor_fit_holds_the_dm_at_a_diversity_offset_and_the_hybrid_falls_back_on_td(inst):
+    """chi-square above hold_chi2: no correction, the DM held at a fresh random offset of hold_probe_rms_rad
+    from where the hold began (offsets never add up)."""
+    est = ModelBased.from_instrument(inst, pupil_px=32, hold_chi2=1e-30, hold_probe_rms_rad=0.8)  # every fit poor
+    c = inst.random_aberration(0.3, np.random.default_rng(8))
+    f = inst.images(c[None])[0].astype(np.float64)
+    cmd = est.estimate(f).probe_rad.copy()  # the first frame's 0.1 rad probe
+    base, prev_cmd, offsets = cmd.copy(), np.zeros(inst.num_modes), []
+    for _ in range(3):
+        f, prev = inst.images((c + cmd)[None])[0].astype(np.float64), f
+        e = est.estimate(f, prev, cmd - prev_cmd)
+        assert e.info["hold"] and e.info["poor_fit"] and np.all(e.coefficients_rad == 0)
+        prev_cmd, cmd = cmd.copy(), cmd + e.probe_rad
+        offsets.append(cmd - base)
+        assert np.linalg.norm(cmd - base) == pytest.approx(0.8, rel=1e-6)
+    assert np.linalg.norm(offsets[1] - offsets[0]) > 0.1  # a fresh offset each frame
+    # The hybrid never holds: a poor fit gives TD's estimate.
+    near = _Fixed(c + 0.01)
+    h = Hybrid(near, ModelBased.from_instrument(inst, pupil_px=32, hold_chi2=1e-30), switch_rms_rad=1.0)
+    d = np.full(inst.num_modes, 0.02)
+    f0, f1 = (inst.images(x[None])[0].astype(np.float64) for x in (c, c + d))
+    h.estimate(f0)
+    e = h.estimate(f1, f0, d)
+    assert e.probe_rad is None and e.info["stage"] == "capture" and np.allclose(e.coefficients_rad, c + 0.01)
