@@ -208,6 +208,34 @@ def sim(
 
 
 @app.command()
+def router(
+    config: Annotated[str, typer.Option(help="router json5 configuration")] = "deploy/zenoh/router.json5",
+    listen: Annotated[Optional[str], typer.Option(help="listen endpoint(s) in place of the file's, comma-separated")] = None,
+):
+    """Run a Zenoh router (a router session of the zenoh package) until SIGTERM or Ctrl-C."""
+    import signal
+    import threading
+
+    import zenoh
+
+    from .daemon.zenoh_config import router_config
+
+    try:
+        conf = router_config(config, None if listen is None else [e for e in listen.split(",") if e])
+        session = zenoh.open(conf)
+    except (ValueError, zenoh.ZError) as e:
+        _fail(f"router {config}: {e}")
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    typer.echo(f"lowfc router {session.zid()} listening on {conf.get_json('listen/endpoints')}", err=False)
+    try:
+        done.wait()
+    finally:
+        session.close()
+
+
+@app.command()
 def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSON files")] = "out/evaluation",
            update: Annotated[Optional[str], typer.Option(help="refresh the table blocks of this markdown file")] = None):
     """Print the campaign results of a folder as markdown tables (or refresh a document's tables)."""

@@ -19,13 +19,11 @@ from pathlib import Path
 
 from .config import Settings
 from .control.pipeline import LoopState, PipelineEvent
-from .daemon.build import build_daemon
+from .daemon.build import MODEL_BASED, build_daemon
 from .daemon.zenoh_config import make_config
 from .files import instrument_from_spec
 
 __all__ = ["CorrectionService", "ModelNotFound", "MODEL_BASED"]
-
-MODEL_BASED = ("model", "hybrid")
 
 
 class ModelNotFound(LookupError):

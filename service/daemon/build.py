@@ -8,7 +8,9 @@ from ..estimators import FrameCalibration, make_estimator
 from ..optics.instrument import Instrument
 from .daemon import Daemon
 
-__all__ = ["available_algorithms", "build_pipeline", "build_daemon"]
+__all__ = ["available_algorithms", "build_pipeline", "build_daemon", "selectable_algorithms"]
+
+MODEL_BASED = ("model", "hybrid")
 
 
 def available_algorithms(instrument: Instrument) -> list[str]:
@@ -19,6 +21,15 @@ def available_algorithms(instrument: Instrument) -> list[str]:
     if kind == "lyot":
         return ["2f2f"]
     return []  # phase masks need Tokyo Drift
+
+
+def selectable_algorithms(pipeline: Pipeline) -> list[str]:
+    """What PUT /estimator accepts now: the installed estimators, 'model' (built when first selected, any
+    coronagraph) and 'hybrid' once a Tokyo Drift model is loaded."""
+    algs = set(pipeline.estimators) | {"model"}
+    if "td" in pipeline.estimators:
+        algs.add("hybrid")
+    return sorted(algs)
 
 
 def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: float = 0.5, leak: float = 1.0,
@@ -46,7 +57,7 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, **p
         return {"instrument": instrument_name, "preset": cfg.name, "frame_shape": list(instrument.frame_shape),
                 "dtypes": list(pipeline.accepted_dtypes),
                 "modes": {"basis": "zernike-noll", "first_noll": instrument.first_noll, "count": instrument.num_modes},
-                "algorithms": sorted(pipeline.estimators)}
+                "algorithms": selectable_algorithms(pipeline)}
 
     return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, first_noll=instrument.first_noll,
                   frame_peak=instrument.unocculted_peak)

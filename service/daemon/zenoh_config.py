@@ -1,4 +1,5 @@
-"""Zenoh session configuration: peer mode on loopback by default, multicast scouting off.
+"""Zenoh session configuration: a listening peer or a connecting client on loopback by default,
+multicast scouting off.
 
 ``LOWFC_ZENOH_LISTEN`` / ``LOWFC_ZENOH_CONNECT`` (comma-separated endpoints) or a json5 config
 file point a session elsewhere (routers in production); explicit endpoints always win over
@@ -11,20 +12,37 @@ import json
 
 import zenoh
 
-__all__ = ["DEFAULT_ENDPOINT", "make_config", "key", "close_session", "declare_loop_publisher"]
+__all__ = ["DEFAULT_ENDPOINT", "make_config", "router_config", "key", "close_session", "declare_loop_publisher"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-def make_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
+def make_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str | None = None,
                 config_file: str | None = None) -> "zenoh.Config":
+    """A session's configuration. ``mode`` None: the config file's mode if a file is given; otherwise
+    ``client`` for a session that only connects (a router or a listening peer routes for it: two
+    connect-only peers behind a router would not reach each other) and ``peer`` for one that listens."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is None and not config_file:
+        mode = "client" if not listen and connect else "peer"
+    if mode is not None:
+        conf.insert_json5("mode", json.dumps(mode))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect is not None:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def router_config(config_file: str, listen: list[str] | None = None) -> "zenoh.Config":
+    """A router's configuration from its json5 file (``deploy/zenoh/router.json5``), its listen endpoints
+    optionally replaced; the file must say ``mode: "router"``."""
+    conf = zenoh.Config.from_file(config_file)
+    if json.loads(conf.get_json("mode")) != "router":
+        raise ValueError(f"{config_file} is not a router configuration (mode {conf.get_json('mode')})")
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return conf
 
 

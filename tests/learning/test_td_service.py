@@ -42,7 +42,7 @@ def test_a_vortex_service_starts_on_the_model_that_fits_and_refuses_bad_ones(ser
     settings, _ = service_settings
     with TestClient(create_app(settings)) as c:
         st = c.get("/status").json()
-        assert st["algorithm"] == "td" and st["model"] == "tiny-vortex" and st["algorithms"] == ["td"]
+        assert st["algorithm"] == "td" and st["model"] == "tiny-vortex" and st["algorithms"] == ["hybrid", "model", "td"]
         names = {m["name"]: m for m in c.get("/models").json()["models"]}
         assert set(names) == {"tiny-vortex", "broken", "other-preset"} and names["tiny-vortex"]["frame_shape"] == [32, 32]
         r = c.post("/models/load", json={"name": "broken"}, headers=AUTH)
@@ -106,7 +106,8 @@ def test_the_hybrid_needs_a_td_model(tmp_path):
     with TestClient(create_app(settings)) as c:
         r = c.put("/estimator", json={"algorithm": "hybrid"}, headers=AUTH)
         assert r.status_code == 409 and "Tokyo Drift model" in r.json()["detail"]
-        assert c.get("/status").json()["algorithm"] == "2f2f"
+        st = c.get("/status").json()
+        assert st["algorithm"] == "2f2f" and st["algorithms"] == ["2f2f", "model"]  # no hybrid without a model
         assert c.put("/estimator", json={"algorithm": "model"}, headers=AUTH).json()["algorithm"] == "model"
 
 
