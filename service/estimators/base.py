@@ -132,16 +132,21 @@ class Estimator(ABC):
         """Validate the three inputs; returns them as float64 arrays (previous/change may be None)."""
         p = validate_frame(frame, self.frame_shape, "frame")
         prev = None if previous is None else validate_frame(previous, self.frame_shape, "previous frame")
-        d = None
-        if dm_change_rad is not None:
-            d = np.asarray(dm_change_rad, dtype=np.float64)
-            if d.shape != (self.num_modes,):
-                raise FrameError("dm-change", f"the DM change has shape {d.shape}, expected ({self.num_modes},)")
-            if not np.all(np.isfinite(d)):
-                raise FrameError("dm-change", "the DM change contains NaN or infinite coefficients")
+        d = None if dm_change_rad is None else self.check_change(dm_change_rad)
         if (prev is None) != (d is None):
             raise FrameError("pairing", "a previous frame and the DM change since it come together, or neither")
         return p, prev, d
+
+    def check_change(self, dm_change_rad) -> np.ndarray:
+        """The DM change as float64 (num_modes,), or a FrameError."""
+        if dm_change_rad is None:
+            raise FrameError("pairing", "a previous frame and the DM change since it come together, or neither")
+        d = np.asarray(dm_change_rad, dtype=np.float64)
+        if d.shape != (self.num_modes,):
+            raise FrameError("dm-change", f"the DM change has shape {d.shape}, expected ({self.num_modes},)")
+        if not np.all(np.isfinite(d)):
+            raise FrameError("dm-change", "the DM change contains NaN or infinite coefficients")
+        return d
 
     @abstractmethod
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:

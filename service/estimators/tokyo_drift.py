@@ -53,6 +53,20 @@ class TokyoDrift(Estimator):
         self._last = None  # (the last current frame as given, the buffer holding its input)
         self._inputs = [np.empty((1, 2, ny, nx), np.float32) for _ in range(2)]
         self._slot = 0
+        # The loop's path binds ONNX Runtime to preallocated buffers (no per-frame dict, conversion or
+        # output allocation): one binding per input buffer, shared actuation and output buffers.
+        self._act = np.empty((1, self.num_modes), np.float32)
+        self._mag = np.empty((1, self.num_modes), np.float32)
+        self._logit = np.empty((1, self.num_modes), np.float32)
+        self._bindings = []
+        for buf in self._inputs:
+            b = self.session.io_binding()
+            b.bind_cpu_input("frames", buf)
+            b.bind_cpu_input("actuation", self._act)
+            out_names = [o.name for o in self.session.get_outputs()]
+            for name, arr in zip(out_names, (self._mag, self._logit)):
+                b.bind_output(name, "cpu", 0, np.float32, arr.shape, arr.ctypes.data)
+            self._bindings.append(b)
 
     def _check_graph(self, ny: int, nx: int) -> None:
         """The graph must take what the card says (refused here, not on the first frame of a loop)."""
@@ -85,19 +99,27 @@ class TokyoDrift(Estimator):
                              probe_rad=self.probe.copy())
 
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
-        p, prev, d = self.check_inputs(frame, previous, dm_change_rad)
+        last = self._last
+        reused = last is not None and previous is not None and last[0] is previous
+        # The previous frame was checked when it was the current one: only a new one is checked again.
+        p, prev, d = self.check_inputs(frame, None if reused else previous, dm_change_rad if not reused else None)
+        if reused:
+            d = self.check_change(dm_change_rad)
         # Two input buffers, used in turn: the current frame goes into one; in a loop the previous
         # frame is the array given as the current one last time, whose input is the other buffer.
         slot = self._slot = 1 - self._slot
         self.norm.frames(p, out=self._inputs[slot][0, 0])
-        last, self._last = self._last, (frame, slot)
-        if prev is None or np.linalg.norm(d) < self.min_diversity_rad:
+        self._last = (frame, slot)
+        if (prev is None and not reused) or np.linalg.norm(d) < self.min_diversity_rad:
             return self.first_step()
         x = self._inputs[slot]
-        if last is not None and last[0] is previous:
+        if reused:
             x[0, 1] = self._inputs[last[1]][0, 0]
         else:
             self.norm.frames(prev, out=x[0, 1])
-        c, prob = self._run(x, d[None])
-        confidence = float(np.mean(np.abs(2 * prob[0] - 1)))  # how sure the sign head is, in [0, 1]
-        return ModalEstimate(c[0], confidence, True, self.name, {"model": self.model_name})
+        np.divide(d, self.norm.actuation_scale_rad, out=self._act[0], casting="same_kind")
+        self.session.run_with_iobinding(self._bindings[slot])
+        logit = self._logit[0].astype(np.float64)
+        c = self._mag[0].astype(np.float64) * np.where(logit >= 0, 1.0, -1.0)
+        confidence = float(np.mean(np.tanh(0.5 * np.abs(logit))))  # mean |2 P(positive) - 1|, in [0, 1]
+        return ModalEstimate(c, confidence, True, self.name, {"model": self.model_name})

@@ -9,6 +9,13 @@ the tensors, and the rest as JSON in its metadata; no pickle) and ``resume`` car
 refusing a checkpoint of another run (settings, network, data size); training stops
 early when the validation loss has not improved for ``patience`` epochs or the time budget
 runs out, and the best epoch's weights are kept.
+
+Several ranks (``torchrun --nproc_per_node N lowfc train ...``): DistributedDataParallel on an
+existing engine, gloo on CPU, nccl on GPU. Every rank draws the same shuffled order and
+computes on its share of every batch (rank r takes samples r, r + N, ...); DDP averages the
+gradients, so N ranks follow the 1-rank run of the same global batch (up to batch-norm
+statistics, which are each rank's). Every rank validates on the whole validation split (the
+same weights give the same decisions); rank 0 alone writes checkpoints and reports progress.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ import torch
 
 from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss
 
-__all__ = ["TrainSettings", "TrainResult", "train", "evaluate_loss"]
+__all__ = ["Ranks", "TrainSettings", "TrainResult", "train", "evaluate_loss"]
 
 CHECKPOINT = "checkpoint.safetensors"
 
@@ -58,6 +65,44 @@ class TrainSettings:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class Ranks:
+    """This process's place among the training ranks (one rank without ``torchrun``)."""
+
+    rank: int = 0
+    world: int = 1
+
+    @classmethod
+    def from_env(cls) -> "Ranks":
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        if world <= 1:
+            return cls()
+        import torch.distributed as dist
+
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        return cls(dist.get_rank(), dist.get_world_size())
+
+    @property
+    def root(self) -> bool:
+        return self.rank == 0
+
+    def mean(self, values) -> np.ndarray:
+        """The mean over the ranks of a small float vector."""
+        v = np.asarray(values, dtype=np.float64)
+        if self.world == 1:
+            return v
+        import torch.distributed as dist
+
+        t = torch.as_tensor(v)
+        dist.all_reduce(t)
+        return t.numpy() / self.world
+
+    def any(self, flag: bool) -> bool:
+        """True on every rank if it is true on one (a stop decision all ranks must share)."""
+        return bool(self.mean([float(flag)])[0] > 0)
+
+
 @dataclass
 class TrainResult:
     network: TokyoDriftNet
@@ -66,6 +111,7 @@ class TrainResult:
     seconds: float = 0.0
     samples_per_s: float = 0.0
     stopped: str = ""
+    ranks: int = 1
 
 
 class _Data:
@@ -174,10 +220,16 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     """
     if settings.threads:
         torch.set_num_threads(settings.threads)
+    ranks = Ranks.from_env()
     torch.manual_seed(settings.seed)
     data = _Data(arrays, norm)
     tr, va = _split(shard_sizes, settings.validation_fraction)
     net = TokyoDriftNet(net_config)
+    model = net
+    if ranks.world > 1:  # the same initial weights everywhere (seeded), gradients averaged by DDP
+        model = torch.nn.parallel.DistributedDataParallel(net)
+    if not ranks.root:
+        progress = None
     opt = torch.optim.AdamW(net.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
     steps_per_epoch = max(1, math.ceil(len(tr) / settings.batch_size))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=settings.learning_rate,
@@ -205,9 +257,9 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         order = torch.as_tensor(tr)[torch.randperm(len(tr), generator=gen)]
         sums = np.zeros(3)
         for s in range(steps_per_epoch):
-            idx = order[s * settings.batch_size:(s + 1) * settings.batch_size]
+            idx = order[s * settings.batch_size:(s + 1) * settings.batch_size][ranks.rank::ranks.world]
             f, a, t = data.batch(idx)
-            mag, logit = net(f, a)
+            mag, logit = model(f, a)
             loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -217,6 +269,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             seen += len(idx)
             if progress is not None and s % 20 == 0:
                 progress(epoch + s / steps_per_epoch)
+        sums = ranks.mean(sums)
         row = {"epoch": epoch, "train_loss": sums[0] / steps_per_epoch, "train_mae_rad": sums[1] / steps_per_epoch,
                "train_bce": sums[2] / steps_per_epoch, **evaluate_loss(net, data, va, settings),
                "lr": float(opt.param_groups[0]["lr"]), "seconds": time.perf_counter() - t_start}
@@ -227,9 +280,9 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         end = None
         if epoch - best_epoch >= settings.patience:
             end = f"early stop: no validation improvement for {settings.patience} epochs"
-        elif settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes:
+        elif ranks.any(settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes):
             end = f"time budget of {settings.max_minutes:g} min"
-        if ckdir is not None:
+        if ckdir is not None and ranks.root:
             _save_checkpoint(ckdir, net, opt, sched, best_state,
                              {**run_id, "epoch": epoch, "history": history, "best_loss": best_loss,
                               "best_epoch": best_epoch, "seconds": row["seconds"],
@@ -243,4 +296,5 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     net.load_state_dict(best_state)
     net.eval()
     seconds = time.perf_counter() - t_start
-    return TrainResult(net, history, best_epoch, seconds, seen / max(seconds - spent, 1e-9), stopped)
+    seen = ranks.mean([seen])[0] * ranks.world
+    return TrainResult(net, history, best_epoch, seconds, seen / max(seconds - spent, 1e-9), stopped, ranks.world)

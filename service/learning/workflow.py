@@ -111,11 +111,17 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     from ..optics.instrument import Instrument
     from .dataset import generation_record, load_arrays
     from .model_dir import save_model
-    from .train import train
+    from .train import Ranks, train
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
+    ranks = Ranks.from_env()
+    if ranks.world > 1 and spec is not None:
+        raise ValueError("training on several ranks reads an existing dataset: make it first (lowfc data generate, "
+                         "one job per shard range), then run lowfc train --data under torchrun")
+    if not ranks.root:
+        console = None
     t0 = time.perf_counter()
-    with Progress(console=console, transient=True) as bar:
+    with Progress(console=console, transient=True, disable=not ranks.root) as bar:
         if spec is not None:
             task = bar.add_task("training data", total=spec.num_shards)
             gen = make_dataset(data_dir, spec, workers, lambda d, n: bar.update(task, completed=spec.num_shards - n + d))
@@ -151,10 +157,13 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
                      "total_minutes_data_and_training": (generation_record(data_dir)["seconds"] + result.seconds) / 60,
-                     "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine()},
+                     "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine(),
+                     "ranks": result.ranks},
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
         "metrics": {},
     }
+    if not ranks.root:
+        return card  # rank 0 writes the model directory
     card = save_model(out_dir, result.network, card)
     return card
 

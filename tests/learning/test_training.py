@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from service.control import IntegratorController
+from service.estimators import FrameError
 from service.estimators.tokyo_drift import TokyoDrift
 from service.learning.dataset import load_arrays, read_spec
 from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
@@ -198,6 +199,12 @@ def test_the_previous_frame_input_is_reused_exactly(tiny_model, tiny_instrument)
     a = cached.estimate(f2, f1, d)  # f1 comes back as the previous frame: its input is reused
     b = fresh.estimate(f2, f1.copy(), d)
     np.testing.assert_allclose(a.coefficients_rad, b.coefficients_rad, atol=1e-6)
+    # The loop's bound ONNX Runtime path gives what the batched one does.
+    np.testing.assert_allclose(a.coefficients_rad, fresh.predict(f2[None], f1[None], d[None])[0][0], atol=1e-6)
+    with pytest.raises(FrameError, match="DM change"):  # a reused previous frame still needs a good DM change
+        cached.estimate(f1, f2, np.full(20, np.nan))
+    with pytest.raises(FrameError, match="together"):
+        cached.estimate(f1, f2, None)
 
 
 def test_bad_training_settings_are_refused_naming_the_field():
