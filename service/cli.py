@@ -236,6 +236,60 @@ def router(
 
 
 @app.command()
+def record(
+    out: Annotated[str, typer.Argument(help="output path stem: writes STEM.fits and STEM.aot.fits")],
+    instrument: Annotated[str, typer.Option(help="<inst> of the Zenoh keys")] = "sim",
+    connect: Annotated[str, typer.Option(help="Zenoh endpoint(s) of the daemon or router, comma-separated")] =
+        "tcp/127.0.0.1:7447",
+    seconds: Annotated[float, typer.Option(help="how long to record")] = 10.0,
+    max_frames: Annotated[int, typer.Option(help="keep at most this many frames")] = 100_000,
+    preset: Annotated[Optional[str], typer.Option(help="instrument preset or file for the AOT file's optics "
+                                                       "(default: the daemon's status says)")] = None,
+):
+    """Record a loop session from Zenoh (frames, DM commands, telemetry) as FITS and AOT files."""
+    import time
+    from pathlib import Path
+
+    from clients.recorder import Recorder
+
+    from .daemon.zenoh_config import make_config
+    from .files import instrument_from_spec
+    from .files.telemetry_files import write_aot, write_fits
+
+    if seconds <= 0:
+        _fail(f"--seconds must be positive, got {seconds}")
+    try:
+        rec = Recorder(instrument, make_config(listen=[], connect=connect.split(",")), max_frames=max_frames)
+    except ValueError as e:
+        _fail(str(e))
+    import zenoh
+
+    try:
+        rec.open()
+    except zenoh.ZError as e:
+        _fail(f"cannot reach {connect}: {e}")
+    try:
+        time.sleep(seconds)
+    finally:
+        rec.close()
+    record_ = rec.record()
+    name = preset or record_.status.get("preset")
+    config = None
+    if name:
+        try:
+            config = instrument_from_spec(name).config
+        except ValueError:
+            config = None
+    stem = Path(out)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    fits_path = write_fits(record_, stem.with_suffix(".fits"))
+    aot_path = write_aot(record_, stem.with_suffix(".aot.fits"), config)
+    typer.echo(f"{len(record_.frames)} frames, {len(record_.commands)} commands, {len(record_.telemetry)} telemetry "
+               f"documents ({rec.bad_messages} undecodable{', truncated' if rec.truncated else ''}) -> {fits_path}, "
+               f"{aot_path}")
+
+
+@app.command()
 def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSON files")] = "out/evaluation",
            update: Annotated[Optional[str], typer.Option(help="refresh the table blocks of this markdown file")] = None):
     """Print the campaign results of a folder as markdown tables (or refresh a document's tables)."""
