@@ -47,8 +47,8 @@ The pupil (amplitude with its segment gaps, the stop, the masks) is modelled at 
 own sampling; the phasor exp(i Z c), smooth, is carried on a coarser grid (``pupil_px``, 64
 across D by default: a quarter of the samples of a 128-px pupil) and interpolated bilinearly,
 the interpolation folded into P. That bounds the time per frame at a model error that
-vanishes with the aberration. (Resampling the pupil itself to 64 px instead left a bias of
-0.02-0.03 rad, and of 0.15 rad with higher orders present.)
+vanishes with the aberration (resampling the pupil itself to 64 px instead, gaps and all, left
+a bias well above this one, worst with higher orders present).
 """
 
 from __future__ import annotations
