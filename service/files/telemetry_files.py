@@ -19,7 +19,7 @@ the DM commands, the daemon's per-frame telemetry and its status document.
 ``write_aot``: the Adaptive Optics Telemetry standard (aotpy). AOT 1.x describes a loop as a
 Shack-Hartmann or pyramid wavefront sensor driving a corrector; it has no focal-plane
 wavefront sensor, and aotpy refuses any other sensor type, so the file holds what the standard
-can say of this system: the telescope, the science camera (a scoring camera, its detector's
+can say of this system: the telescope, the target, the science camera (a scoring camera, its detector's
 pixel intensities the frames, with their time stamps and frame numbers) and the DM (modal,
 one "actuator" per corrected mode). The commands and estimates are in the FITS file.
 """
@@ -161,6 +161,7 @@ def write_aot(record: LoopRecord, path, config=None) -> Path:
                                 n_valid_actuators=record.num_modes)
     system = aotpy.AOSystem(ao_mode="SCAO", name=f"lowfc {record.instrument}",
                             date_beginning=_dt.datetime.fromisoformat(start), date_end=_dt.datetime.fromisoformat(end),
-                            main_telescope=tel, scoring_cameras=[camera], wavefront_correctors=[dm])
+                            main_telescope=tel, sources=[aotpy.ScienceStar(uid="science target")],
+                            scoring_cameras=[camera], wavefront_correctors=[dm])
     system.write_to_file(str(path), overwrite=True)
     return path
