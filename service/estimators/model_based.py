@@ -295,7 +295,7 @@ class ModelBased(Estimator):
                  model_error: float = 1e-4, jacobians: int = 1, chord_steps: int = 3, streams: int = 16,
                  probe_rms_rad: float = 0.1, probe_seed: int = 0, min_diversity_rad: float = 1e-6,
                  max_step_rad: float = 0.5, max_jacobians: int = 6, poor_fit_chi2: float = 2.0,
-                 misfit: str = "intensity", hold_chi2: float | None = 10.0, hold_probe_rms_rad: float = 0.8):
+                 hold_chi2: float | None = 10.0, hold_probe_rms_rad: float = 0.8):
         super().__init__(operator.shape, operator.num_corrected, operator.noll[0])
         if jacobians < 1 or chord_steps < 1:
             raise ValueError(f"jacobians and chord_steps must be at least 1, got {jacobians} and {chord_steps}")
@@ -303,13 +303,9 @@ class ModelBased(Estimator):
             raise ValueError(f"photons_per_frame must be positive, got {photons_per_frame}")
         self.op = operator
         self.photons = float(photons_per_frame)
-        if misfit not in ("intensity", "amplitude"):
-            raise ValueError(f"misfit must be 'intensity' or 'amplitude', got {misfit!r}")
-        self.misfit = misfit
         self.hold_chi2 = None if hold_chi2 is None else float(hold_chi2)
         self.hold_probe_rms_rad = float(hold_probe_rms_rad)
         self._rng = np.random.default_rng(probe_seed)
-        self.model_error = float(model_error)
         self.floor = (read_noise_e / self.photons) ** 2 + (model_error * operator.peak) ** 2
         self.jacobians = int(jacobians)
         self.chord_steps = int(chord_steps)
@@ -318,7 +314,6 @@ class ModelBased(Estimator):
         self.min_diversity_rad = float(min_diversity_rad)
         self._even = operator.even
         self.damping = 1e-3
-        self.damping_factors = np.array([1.0])  # dampings tried together (batched) on every step
         self.max_step_rad = float(max_step_rad)
         self.max_jacobians = max(int(max_jacobians), self.jacobians)
         self.poor_fit_chi2 = float(poor_fit_chi2)
@@ -387,15 +382,7 @@ class ModelBased(Estimator):
                                  probe_rad=self.probe.copy())
         keep = None if mask is None else ~np.asarray(mask, dtype=bool).ravel()
         data = np.stack([p.ravel(), prev.ravel()], axis=1)  # (pixels, 2): current, previous
-        amplitude = self.misfit == "amplitude"
-        if amplitude:
-            w = np.full(data.shape, 1.0 / np.sqrt(0.25 / self.photons + self.model_error**2 * self.op.peak))
-            if keep is not None:
-                w[~keep] = 0.0
-            target = np.sqrt(np.maximum(data, 0.0))
-        else:
-            w = np.stack([self._sigma_inv(data[:, 0], keep), self._sigma_inv(data[:, 1], keep)], axis=1)
-            target = data
+        w = np.stack([self._sigma_inv(data[:, 0], keep), self._sigma_inv(data[:, 1], keep)], axis=1)
         offsets = np.stack([np.zeros(self.op.num_fitted), -self.full(d)])  # phase of each frame from the current
 
         def misfit(cands):
@@ -404,9 +391,7 @@ class ModelBased(Estimator):
             C = (cands[:, None, :] + offsets[None]).reshape(-1, self.op.num_fitted)  # columns: (cand, frame)
             fields = self.op.fields(C)
             B = len(cands)
-            img = self.op.images(C, fields)
-            model = np.sqrt(img + self.floor) if amplitude else img
-            r = np.tile(w, (1, B)) * (np.tile(target, (1, B)) - model)  # (pixels, 2B)
+            r = np.tile(w, (1, B)) * (np.tile(data, (1, B)) - self.op.images(C, fields))  # (pixels, 2B)
             return np.sum(r * r, axis=0).reshape(B, 2).sum(axis=1), r, fields
 
         # The start: the propagated previous estimate, the seeds and zero; without a propagated
@@ -429,29 +414,23 @@ class ModelBased(Estimator):
         # poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's frames stay cheap.
         while k < self.jacobians or (k < self.max_jacobians and cost / n_data > self.poor_fit_chi2):
             lin = c.copy()
-            # Weighted Jacobian rows; of the amplitude sqrt(I + floor): dI / (2 sqrt(I + floor)).
-            scale = w / (2.0 * np.sqrt(self.op.images(None, flds) + self.floor)) if amplitude else w
-            J_cur = scale[:, :1] * self.op.jacobian(flds, 0)
+            J_cur = w[:, :1] * self.op.jacobian(flds, 0)  # weighted Jacobian rows
             if J_prev is None or k > 0:
-                J_prev = scale[:, 1:] * self.op.jacobian(flds, 1)
+                J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
             k += 1
             J = np.concatenate([J_cur, J_prev]).astype(np.float64)
             H = J.T @ J
             dH = np.diag(H) + 1e-12 * np.trace(H) / len(H) + 1e-30
             for _ in range(self.chord_steps):
-                # One damped step for each of several dampings, their misfits in one batched evaluation.
                 g = J.T @ np.concatenate([resid[:, 0], resid[:, 1]])
-                lams = lam * self.damping_factors
-                trial = np.array([c + self._trust(np.linalg.solve(H + lm * np.diag(dH), g)) for lm in lams])
+                trial = c + self._trust(np.linalg.solve(H + lam * np.diag(dH), g))
                 tc, tr, tf = misfit(trial)
                 steps += 1
-                i = int(np.argmin(tc))
-                if tc[i] < cost:
-                    c, cost, lam = trial[i], float(tc[i]), max(lams[i] / 3, 1e-9)
-                    resid, flds = tr[:, 2 * i:2 * i + 2], [(e[:, 2 * i:2 * i + 2], f[:, 2 * i:2 * i + 2]) for e, f in tf]
+                if tc[0] < cost:
+                    c, cost, lam, resid, flds = trial, float(tc[0]), max(lam / 3, 1e-9), tr, tf
                 else:
-                    lam = lams[-1] * 4
-        signal = float(np.sum((w * target) ** 2))
+                    lam *= 4
+        signal = float(np.sum((w * data) ** 2))
         poor = self.hold_chi2 is not None and cost / n_data > self.hold_chi2
         info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "jacobians": k, "steps": steps,
                 "poor_fit": poor}
