@@ -269,7 +269,6 @@ class _Stream:
     frame: np.ndarray
     c: np.ndarray  # full estimate (corrected + extra) in that frame
     jacobian: np.ndarray | None  # its weighted Jacobian rows (pixels, modes), or None
-    lin: np.ndarray | None  # the coefficients the Jacobian was evaluated at
     hold_offset: np.ndarray | None = None  # the diversity offset the DM holds while the fit is poor
 
 
@@ -344,10 +343,10 @@ class ModelBased(Estimator):
             return s
         return None
 
-    def remember(self, frame, c_full: np.ndarray, jacobian=None, lin=None, hold_offset=None) -> None:
+    def remember(self, frame, c_full: np.ndarray, jacobian=None, hold_offset=None) -> None:
         """Keep ``frame``'s estimate so the next frame of its loop starts from it (the hybrid's hook)."""
         f = np.array(frame, dtype=np.float64)
-        self._streams[self._key(f)] = _Stream(f, np.asarray(c_full, np.float64), jacobian, lin, hold_offset)
+        self._streams[self._key(f)] = _Stream(f, np.asarray(c_full, np.float64), jacobian, hold_offset)
         while len(self._streams) > self.max_streams:
             self._streams.popitem(last=False)
 
@@ -408,12 +407,11 @@ class ModelBased(Estimator):
         resid, flds = r[:, 2 * b:2 * b + 2], [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields]
         start_cost = cost
         J_prev = None if stream is None else stream.jacobian
-        lam, steps, J_cur, lin, k = self.damping, 0, None, None, 0
+        lam, steps, J_cur, k = self.damping, 0, None, 0
         n_data = max(int(np.count_nonzero(w)), 1)
         # The budget: ``jacobians`` Jacobians, and more (up to ``max_jacobians``) while the fit is
         # poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's frames stay cheap.
         while k < self.jacobians or (k < self.max_jacobians and cost / n_data > self.poor_fit_chi2):
-            lin = c.copy()
             J_cur = w[:, :1] * self.op.jacobian(flds, 0)  # weighted Jacobian rows
             if J_prev is None or k > 0:
                 J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
@@ -442,10 +440,10 @@ class ModelBased(Estimator):
             old = np.zeros(self.num_modes) if stream is None or stream.hold_offset is None else stream.hold_offset
             new = self._rng.normal(size=self.num_modes)
             new *= self.hold_probe_rms_rad / np.linalg.norm(new)
-            self.remember(frame, c, J_cur, lin, hold_offset=new)
+            self.remember(frame, c, J_cur, hold_offset=new)
             return ModalEstimate(np.zeros(self.num_modes), 0.0, True, self.name, {**info, "hold": True},
                                  probe_rad=new - old)
-        self.remember(frame, c, J_cur, lin)
+        self.remember(frame, c, J_cur)
         if self.op.num_fitted > self.num_modes:
             info["extra_rad"] = c[self.num_modes:].round(5).tolist()
         return ModalEstimate(c[:self.num_modes].copy(), max(0.0, 1.0 - cost / max(signal, 1e-300)), True,

@@ -109,7 +109,7 @@ def campaign_2f2f_vs_rms(trials=100, seed=0, photons=None, variant="exact", iter
     settings = LoopSettings(iterations=iterations, noise=photons is not None)
     rows, times = [], {}
     for alg in algorithms:
-        if alg not in ("2f2f", *MODEL_BASED[:1]):
+        if alg not in ("2f2f", "model"):
             raise ValueError(f"2f2f-vs-rms runs 2f2f and model, not {alg!r}")
         opts = {"variant": variant} if alg == "2f2f" else _estimator_options(alg, trials)
         arows, t = _rms_sweep(config, alg, _rms_levels(), trials, seed, settings, opts, progress)
