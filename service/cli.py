@@ -440,9 +440,13 @@ def train(
     relative_floor: Annotated[Optional[float], typer.Option(
         help="weigh each sample's magnitude error by 1 / (its rms + this, rad): precision relative to the error")] = None,
     max_minutes: Annotated[Optional[float], typer.Option(help="stop after this much training time")] = None,
+    augment: Annotated[bool, typer.Option(
+        help="map each training pair by a random symmetry of the instrument (frame flips, mode signs)")] = False,
     channels: Annotated[str, typer.Option(help="conv channels, comma-separated")] = "16,32,64,128",
     dense: Annotated[str, typer.Option(help="dense layers, comma-separated")] = "512,512",
     resume: Annotated[bool, typer.Option(help="carry on from the checkpoint in DATA/checkpoints/NAME")] = False,
+    rank_data: Annotated[str, typer.Option(
+        help="under torchrun: 'shards' splits the training shards across the ranks, 'all' gives each rank all")] = "shards",
     search: Annotated[Optional[int], typer.Option(help="run an Optuna TPE + Hyperband search of this many trials")] = None,
     study: Annotated[str, typer.Option(help="SQLite file of the search (resumes)")] = "out/td-search.sqlite",
 ):
@@ -459,7 +463,8 @@ def train(
         _fail(str(e))
     try:
         settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
-                                 max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor)
+                                 max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor,
+                                 augment=augment)
     except ValueError as e:
         _fail(str(e))
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}
@@ -470,7 +475,7 @@ def train(
             best = run_search(data, spec, settings, search, study, workers=workers, console=console)
             console.print(f"best trial {best['number']}: validation loss {best['value']:.4f}, {best['params']}")
             return
-        card = train_model(data, out, spec, settings, net, workers, resume, console)
+        card = train_model(data, out, spec, settings, net, workers, resume, console, rank_data=rank_data)
     except (ValueError, RuntimeError, FileNotFoundError) as e:
         _fail(str(e))
     t = card["training"]

@@ -39,6 +39,15 @@ strong, known diversity constrains a two-frame fit most, and a new one changes t
 landscape) and goes on refining the estimate it carries to the next frame. The hybrid instead
 falls back on Tokyo Drift's estimate (``hold=False``).
 
+A saddle. A point-symmetric system (a classical Lyot) with no even diversity left (a converging
+loop's DM change) sees its even modes only quadratically around a point with no odd part: the
+Jacobian has no even column there and the fit cannot leave it, even when it explains nothing
+(a loop that stalled at 0.15 rad of focus and astigmatism with a zero estimate). When no step
+of the budget lowered the misfit and the reduced chi-square is above ``stuck_chi2``, the fit
+tries the points ``saddle_step_rad`` away along each even mode, both signs, and refines from the
+best if it fits better (``info['saddle_escape']``); the twin it may pick is told apart by the
+next DM change.
+
 Extra modes (``extra_noll``, Noll 22-45 say) are fitted beside the corrected ones so that
 higher orders the DM does not correct do not bias them; they are reported in
 ``info['extra_rad']`` and not corrected (to correct them, give the DM those modes).
@@ -294,7 +303,8 @@ class ModelBased(Estimator):
                  model_error: float = 1e-4, jacobians: int = 1, chord_steps: int = 3, streams: int = 16,
                  probe_rms_rad: float = 0.1, probe_seed: int = 0, min_diversity_rad: float = 1e-6,
                  max_step_rad: float = 0.5, max_jacobians: int = 6, poor_fit_chi2: float = 2.0,
-                 hold_chi2: float | None = 10.0, hold_probe_rms_rad: float = 0.8):
+                 hold_chi2: float | None = 10.0, hold_probe_rms_rad: float = 0.8, stuck_chi2: float = 1.2,
+                 saddle_step_rad: float = 0.1):
         super().__init__(operator.shape, operator.num_corrected, operator.noll[0])
         if jacobians < 1 or chord_steps < 1:
             raise ValueError(f"jacobians and chord_steps must be at least 1, got {jacobians} and {chord_steps}")
@@ -316,6 +326,7 @@ class ModelBased(Estimator):
         self.max_step_rad = float(max_step_rad)
         self.max_jacobians = max(int(max_jacobians), self.jacobians)
         self.poor_fit_chi2 = float(poor_fit_chi2)
+        self.stuck_chi2, self.saddle_step_rad = float(stuck_chi2), float(saddle_step_rad)
         self._streams: OrderedDict[int, _Stream] = OrderedDict()
 
     @classmethod
@@ -406,32 +417,56 @@ class ModelBased(Estimator):
         c, cost = cands[b], float(costs[b])
         resid, flds = r[:, 2 * b:2 * b + 2], [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields]
         start_cost = cost
-        J_prev = None if stream is None else stream.jacobian
-        lam, steps, J_cur, k = self.damping, 0, None, 0
         n_data = max(int(np.count_nonzero(w)), 1)
-        # The budget: ``jacobians`` Jacobians, and more (up to ``max_jacobians``) while the fit is
-        # poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's frames stay cheap.
-        while k < self.jacobians or (k < self.max_jacobians and cost / n_data > self.poor_fit_chi2):
-            J_cur = w[:, :1] * self.op.jacobian(flds, 0)  # weighted Jacobian rows
-            if J_prev is None or k > 0:
-                J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
-            k += 1
-            J = np.concatenate([J_cur, J_prev]).astype(np.float64)
-            H = J.T @ J
-            dH = np.diag(H) + 1e-12 * np.trace(H) / len(H) + 1e-30
-            for _ in range(self.chord_steps):
-                g = J.T @ np.concatenate([resid[:, 0], resid[:, 1]])
-                trial = c + self._trust(np.linalg.solve(H + lam * np.diag(dH), g))
-                tc, tr, tf = misfit(trial)
-                steps += 1
-                if tc[0] < cost:
-                    c, cost, lam, resid, flds = trial, float(tc[0]), max(lam / 3, 1e-9), tr, tf
-                else:
-                    lam *= 4
+
+        def refine(c, cost, resid, flds, J_prev, k, lam):
+            """Levenberg-Marquardt from c: ``jacobians`` Jacobians, and more (up to ``max_jacobians``)
+            while the fit is poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's
+            frames stay cheap. Returns the fit, the budget used and the steps taken and accepted."""
+            J_cur, steps, accepted = None, 0, 0
+            while k < self.jacobians or (k < self.max_jacobians and cost / n_data > self.poor_fit_chi2):
+                J_cur = w[:, :1] * self.op.jacobian(flds, 0)  # weighted Jacobian rows
+                if J_prev is None or k > 0:
+                    J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
+                k += 1
+                J = np.concatenate([J_cur, J_prev]).astype(np.float64)
+                H = J.T @ J
+                dH = np.diag(H) + 1e-12 * np.trace(H) / len(H) + 1e-30
+                for _ in range(self.chord_steps):
+                    g = J.T @ np.concatenate([resid[:, 0], resid[:, 1]])
+                    trial = c + self._trust(np.linalg.solve(H + lam * np.diag(dH), g))
+                    tc, tr, tf = misfit(trial)
+                    steps += 1
+                    if tc[0] < cost:
+                        c, cost, lam, resid, flds = trial, float(tc[0]), max(lam / 3, 1e-9), tr, tf
+                        accepted += 1
+                    else:
+                        lam *= 4
+            return c, cost, resid, flds, J_cur, k, steps, accepted
+
+        c, cost, resid, flds, J_cur, k, steps, accepted = refine(
+            c, cost, resid, flds, None if stream is None else stream.jacobian, 0, self.damping)
+        escaped = False
+        if accepted == 0 and cost / n_data > self.stuck_chi2 and self._even.any():
+            # Stuck: no step lowered the misfit, which does not explain the frames. With no even
+            # diversity left (a converging loop's DM change), a point-symmetric system's frames
+            # depend on the even modes only quadratically around a point with no odd part: the
+            # Jacobian has no even column there, and Gauss-Newton cannot leave that saddle. Try
+            # the points a step away along each even mode (both signs: the twins) and refine
+            # from the best one if it fits better.
+            E = np.eye(self.op.num_fitted)[self._even] * self.saddle_step_rad
+            costs, r, fields = misfit(np.concatenate([c + E, c - E]))
+            b = int(np.argmin(costs))
+            if costs[b] < cost:
+                c0 = np.concatenate([c + E, c - E])[b]
+                r0 = r[:, 2 * b:2 * b + 2]
+                f0 = [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields]
+                c, cost, resid, flds, J_cur, k2, steps2, _ = refine(c0, float(costs[b]), r0, f0, None, 0, self.damping)
+                k, steps, escaped = k + k2, steps + steps2, True
         signal = float(np.sum((w * data) ** 2))
         poor = self.hold_chi2 is not None and cost / n_data > self.hold_chi2
         info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "jacobians": k, "steps": steps,
-                "poor_fit": poor}
+                "poor_fit": poor, "saddle_escape": escaped}
         if poor and hold:
             # The fit does not explain the frames: a wrong basin, or one not reached yet. Correcting with it
             # would walk the loop away. Hold the DM instead, at a fresh random diversity offset of

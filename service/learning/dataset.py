@@ -69,8 +69,10 @@ def write_spec(directory, spec: DatasetSpec) -> None:
     doc = spec.to_dict()
     if p.exists():
         old = json.loads(p.read_text())
+        # Read back through the models: a field added since, at its default, is the same data.
+        known = DatasetSpec.from_dict(old).to_dict()
         for k in ("instrument", "recipe", "seed", "shard_size"):
-            if old.get(k) != doc[k]:
+            if known[k] != doc[k]:
                 raise ValueError(f"{directory} already holds a dataset with a different {k}; choose another directory")
         if int(old.get("num_shards", 0)) >= spec.num_shards:
             return  # the same data, as large or larger: nothing to write

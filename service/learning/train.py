@@ -11,11 +11,20 @@ early when the validation loss has not improved for ``patience`` epochs or the t
 runs out, and the best epoch's weights are kept.
 
 Several ranks (``torchrun --nproc_per_node N lowfc train ...``): DistributedDataParallel on an
-existing engine, gloo on CPU, nccl on GPU. Every rank draws the same shuffled order and
-computes on its share of every batch (rank r takes samples r, r + N, ...); DDP averages the
-gradients, so N ranks follow the 1-rank run of the same global batch (up to batch-norm
-statistics, which are each rank's). Every rank validates on the whole validation split (the
-same weights give the same decisions); rank 0 alone writes checkpoints and reports progress.
+existing engine, gloo on CPU, nccl on GPU; DDP averages the gradients. Two placements of the data
+(``workflow.train_model``'s ``rank_data``):
+
+- ``shards`` (the default): the training shards are split across the ranks (rank r holds
+  shards r, r + N, ... of them, 1/N of the data in memory) and each rank draws its share of
+  every global batch from its own shards (``RankShards``). The steps per epoch are those of the
+  whole data; a rank with fewer samples wraps round its own. The loss curve is that of one rank
+  up to the draw of the batches.
+- ``all``: every rank holds all the data, draws the same shuffled order and takes its share of
+  every batch (rank r takes samples r, r + N, ...), so N ranks follow the 1-rank run of the
+  same global batch (up to batch-norm statistics, which are each rank's).
+
+Every rank validates on the whole validation split (the same weights give the same
+decisions); rank 0 alone writes checkpoints and reports progress.
 """
 
 from __future__ import annotations
@@ -32,8 +41,9 @@ import numpy as np
 import torch
 
 from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss
+from .symmetry import apply_symmetries
 
-__all__ = ["Ranks", "TrainSettings", "TrainResult", "train", "evaluate_loss"]
+__all__ = ["Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "evaluate_loss", "validation_shards"]
 
 CHECKPOINT = "checkpoint.safetensors"
 
@@ -46,6 +56,7 @@ class TrainSettings:
     weight_decay: float = 1e-4
     sign_weight: float = 1.0
     relative_floor_rad: float | None = None  # see network.magnitude_sign_loss
+    augment: bool = False  # each training sample mapped by a random symmetry of the instrument (symmetry.py)
     patience: int = 4
     max_minutes: float | None = None
     validation_fraction: float = 0.05
@@ -131,10 +142,26 @@ class _Data:
         return f, self.norm.actuation(self.act[idx]), self.target[idx]
 
 
+def validation_shards(n_shards: int, fraction: float) -> int:
+    """How many of the last shards validate (at least one when there are two)."""
+    return max(1 if n_shards > 1 else 0, int(round(fraction * n_shards)))
+
+
+@dataclass(frozen=True)
+class RankShards:
+    """This rank's part of a dataset split across ranks: the arrays given to ``train`` hold its
+    ``local_train`` training samples first, then the validation samples; ``global_train`` is the
+    training samples of all ranks (what sets the steps per epoch)."""
+
+    local_train: int
+    validation: int
+    global_train: int
+
+
 def _split(num_samples_per_shard: list[int], fraction: float) -> tuple[np.ndarray, np.ndarray]:
     """Train / validation indices by shard: the last shards (at least one when there are two) validate."""
     n_shards = len(num_samples_per_shard)
-    n_val = max(1 if n_shards > 1 else 0, int(round(fraction * n_shards)))
+    n_val = validation_shards(n_shards, fraction)
     bounds = np.cumsum([0] + list(num_samples_per_shard))
     if n_val == 0:  # one shard: hold out its tail
         n = bounds[-1]
@@ -212,18 +239,35 @@ def _load_checkpoint(directory: Path, net, opt, sched, expect: dict):
 
 def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm: InputNormalisation,
           settings: TrainSettings, checkpoint_dir=None, resume: bool = False, progress=None,
-          epoch_callback=None) -> TrainResult:
+          epoch_callback=None, symmetries=(), rank_shards: RankShards | None = None) -> TrainResult:
     """Train a network on in-memory arrays (``dataset.load_arrays``); see the module docstring.
+
+    ``symmetries`` (``symmetry.find_symmetries`` of the data's instrument): with
+    ``settings.augment``, each training sample of each batch is mapped by a random one of them
+    or left as it is (validation samples never are). ``rank_shards``: the arrays are this rank's
+    shards (see the module docstring); ``shard_sizes`` is then unused.
 
     ``progress(fraction_of_epoch)`` is called during an epoch, ``epoch_callback(epoch, row)``
     after each one (an Optuna pruner hooks in there and may raise to stop the run).
     """
     if settings.threads:
         torch.set_num_threads(settings.threads)
+    if settings.augment and not symmetries:
+        raise ValueError("augment is set but no symmetry of the instrument was given (symmetry.find_symmetries)")
+    symmetries = list(symmetries) if settings.augment else []
     ranks = Ranks.from_env()
     torch.manual_seed(settings.seed)
     data = _Data(arrays, norm)
-    tr, va = _split(shard_sizes, settings.validation_fraction)
+    if rank_shards is None:
+        tr, va = _split(shard_sizes, settings.validation_fraction)
+        global_train = len(tr)
+    else:
+        if len(data) != rank_shards.local_train + rank_shards.validation or rank_shards.local_train < 1:
+            raise ValueError(f"this rank's arrays hold {len(data)} samples, not {rank_shards.local_train} training "
+                             f"(at least one) + {rank_shards.validation} validation")
+        tr = np.arange(rank_shards.local_train)
+        va = np.arange(rank_shards.local_train, len(data))
+        global_train = rank_shards.global_train
     net = TokyoDriftNet(net_config)
     model = net
     if ranks.world > 1:  # the same initial weights everywhere (seeded), gradients averaged by DDP
@@ -231,7 +275,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     if not ranks.root:
         progress = None
     opt = torch.optim.AdamW(net.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
-    steps_per_epoch = max(1, math.ceil(len(tr) / settings.batch_size))
+    steps_per_epoch = max(1, math.ceil(global_train / settings.batch_size))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=settings.learning_rate,
                                                 total_steps=settings.epochs * steps_per_epoch, pct_start=0.15)
     history, start_epoch, best_loss, best_epoch, spent = [], 0, float("inf"), -1, 0.0
@@ -239,6 +283,10 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
     run_id = {"settings": {k: v for k, v in settings.to_dict().items() if k not in ("max_minutes", "threads")},
               "network": net_config.to_dict(), "normalisation": norm.to_dict(), "samples": len(data)}
+    if rank_shards is not None:
+        run_id["rank_shards"] = [rank_shards.local_train, rank_shards.validation, rank_shards.global_train]
+    if symmetries:
+        run_id["symmetries"] = [sym.to_dict() for sym in symmetries]
     stopped = "epochs"
     if resume and ckdir is not None and (ckdir / CHECKPOINT).exists():
         meta, best_state = _load_checkpoint(ckdir, net, opt, sched, run_id)
@@ -247,7 +295,12 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         stopped = meta.get("stopped") or stopped
         if meta.get("stopped"):  # that run had ended: nothing more to train
             start_epoch = settings.epochs
-    gen = torch.Generator().manual_seed(settings.seed)
+    # Rank-local shards: each rank shuffles its own samples (its own seed) and draws its share of
+    # every global batch from them, ``share`` samples a step, wrapping round.
+    local = rank_shards is not None
+    gen = torch.Generator().manual_seed(settings.seed + (1000003 * ranks.rank if local else 0))
+    share = settings.batch_size // ranks.world + (ranks.rank < settings.batch_size % ranks.world)
+    aug_gen = torch.Generator()
     for _ in range(start_epoch):  # the same shuffles as an uninterrupted run
         torch.randperm(len(tr), generator=gen)
     seen = 0
@@ -255,10 +308,16 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     for epoch in range(start_epoch, settings.epochs):
         net.train()
         order = torch.as_tensor(tr)[torch.randperm(len(tr), generator=gen)]
+        aug_gen.manual_seed(settings.seed + 7919 * (epoch + 1) + 104729 * ranks.rank)  # resumes exactly
         sums = np.zeros(3)
         for s in range(steps_per_epoch):
-            idx = order[s * settings.batch_size:(s + 1) * settings.batch_size][ranks.rank::ranks.world]
+            if local:
+                idx = order[torch.arange(s * share, (s + 1) * share) % len(order)]
+            else:
+                idx = order[s * settings.batch_size:(s + 1) * settings.batch_size][ranks.rank::ranks.world]
             f, a, t = data.batch(idx)
+            if symmetries:
+                f, a, t = apply_symmetries(f, a, t, symmetries, aug_gen)
             mag, logit = model(f, a)
             loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
             opt.zero_grad(set_to_none=True)

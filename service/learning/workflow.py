@@ -103,16 +103,43 @@ def checkpoint_dir(data_dir, out_dir) -> Path:
     return Path(data_dir) / "checkpoints" / Path(out_dir).name
 
 
+RANK_DATA = ("shards", "all")
+
+
+def _rank_part(data_dir, spec: DatasetSpec, shards: list[int], settings, ranks, rank_data: str):
+    """(arrays, RankShards or None, shards loaded): what this rank trains on (train.py's docstring)."""
+    from .dataset import load_arrays
+    from .train import RankShards, validation_shards
+
+    if ranks.world == 1 or rank_data == "all":
+        return load_arrays(data_dir, shards), None, shards
+    n_val = validation_shards(len(shards), settings.validation_fraction)
+    train_sh, val_sh = shards[:len(shards) - n_val], shards[len(shards) - n_val:]
+    if len(train_sh) < ranks.world:
+        raise ValueError(f"{ranks.world} ranks need at least {ranks.world} training shards, {data_dir} has "
+                         f"{len(train_sh)} (+ {len(val_sh)} validating): make more shards or use --rank-data all")
+    mine = train_sh[ranks.rank::ranks.world]
+    part = RankShards(len(mine) * spec.shard_size, len(val_sh) * spec.shard_size, len(train_sh) * spec.shard_size)
+    return load_arrays(data_dir, mine + val_sh), part, mine
+
+
 def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwargs: dict | None = None,
-                workers: int = 2, resume: bool = False, console=None, command: list[str] | None = None) -> dict:
-    """Generate what is missing, train, and write the model directory; returns its card."""
+                workers: int = 2, resume: bool = False, console=None, command: list[str] | None = None,
+                rank_data: str = "shards") -> dict:
+    """Generate what is missing, train, and write the model directory; returns its card.
+
+    ``rank_data`` (under torchrun): ``shards`` splits the training shards across the ranks,
+    ``all`` gives every rank all of them (see ``train``'s module docstring).
+    """
     from rich.progress import Progress
 
     from ..optics.instrument import Instrument
-    from .dataset import generation_record, load_arrays
+    from .dataset import generation_record
     from .model_dir import save_model
     from .train import Ranks, train
 
+    if rank_data not in RANK_DATA:
+        raise ValueError(f"rank_data must be one of {', '.join(RANK_DATA)}, got {rank_data!r}")
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     ranks = Ranks.from_env()
     if ranks.world > 1 and spec is not None:
@@ -129,10 +156,17 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
             gen = {"shards_made": 0, "seconds": 0.0, "pairs_per_s": 0.0}
         spec = read_spec(data_dir)
         shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
-        arrays = load_arrays(data_dir, shards)
+        arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
         inst = Instrument(spec.instrument_config, seed=0)
         norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor)
         net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, **(net_kwargs or {}))
+        symmetries = []
+        if settings.augment:
+            from .symmetry import find_symmetries
+
+            symmetries = find_symmetries(inst)
+            if not symmetries:
+                raise ValueError(f"--augment: the instrument {spec.instrument_config.name} has no frame symmetry to use")
         task = bar.add_task("training", total=settings.epochs)
         result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
                        resume, progress=lambda e: bar.update(task, completed=e),
@@ -140,7 +174,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                            f"epoch {e}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f} "
                            f"(MAE {row['val_mae_rad']:.4f} rad, BCE {row['val_bce']:.4f}), "
                            f"sign accuracy {row['val_sign_accuracy']:.3f}, {row['seconds'] / 60:.1f} min")
-                       if console is not None else None)
+                       if console is not None else None, symmetries=symmetries, rank_shards=rank_shards)
     cfg = spec.instrument_config
     card = {
         "name": out_dir.name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
@@ -158,10 +192,13 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
                      "total_minutes_data_and_training": (generation_record(data_dir)["seconds"] + result.seconds) / 60,
                      "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine(),
-                     "ranks": result.ranks},
+                     "ranks": result.ranks, "augmentation": [sym.to_dict() for sym in symmetries]},
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
         "metrics": {},
     }
+    if ranks.world > 1:
+        card["training"]["rank_data"] = rank_data
+        card["training"]["rank0_shards"] = loaded if rank_shards is not None else "all"
     if not ranks.root:
         return card  # rank 0 writes the model directory
     card = save_model(out_dir, result.network, card)

@@ -196,3 +196,28 @@ def test_a_poor_fit_holds_the_dm_at_a_diversity_offset_and_the_hybrid_falls_back
     h.estimate(f0)
     e = h.estimate(f1, f0, d)
     assert e.probe_rad is None and e.info["stage"] == "capture" and np.allclose(e.coefficients_rad, c + 0.01)
+
+
+def test_a_point_symmetric_fit_stuck_at_the_even_saddle_steps_off_it():
+    """A classical Lyot (real, even), a pure even error and no even diversity: the frames depend on
+    the even modes only quadratically around zero, so a fit that starts there cannot move (its
+    Jacobian has no even column) and explains nothing. The estimator then tries a step along each
+    even mode and refines from the best: it finds the error's size (either twin; the next DM
+    change tells the signs). Without the escape it stays at zero, as the loop did."""
+    lyot = Instrument(apply_overrides(get_preset("keck-nirc2-k"), ["pupil_px=64", "detector.num_px=32"]), seed=0)
+    truth = np.zeros(lyot.num_modes)
+    truth[2], truth[3] = -0.096, 0.064  # focus and astigmatism (Noll 4, 5): 0.115 rad
+    frame = lyot.images(truth[None])[0].astype(np.float64)
+    found = {}
+    for stuck_chi2 in (1.2, np.inf):
+        est = ModelBased.from_instrument(lyot, pupil_px=32, stuck_chi2=stuck_chi2)
+        est.remember(frame, np.zeros(est.op.num_fitted))  # a stream that believes the error is gone
+        e = est.estimate(frame.copy(), frame, np.zeros(lyot.num_modes))
+        found[stuck_chi2] = e
+    escaped, stuck = found[1.2], found[np.inf]
+    assert not stuck.info["saddle_escape"] and np.linalg.norm(stuck.coefficients_rad) < 1e-3
+    assert stuck.info["chi2"] > 1.2  # it does not explain the frames
+    assert escaped.info["saddle_escape"] and escaped.info["chi2"] < 0.1
+    np.testing.assert_allclose(np.abs(escaped.coefficients_rad[2:4]), [0.096, 0.064], atol=0.01)
+    odd = np.array([j not in (2, 3) for j in range(lyot.num_modes)])
+    assert np.linalg.norm(escaped.coefficients_rad[odd]) < 0.02

@@ -1,0 +1,121 @@
+"""Symmetries of an instrument that map one training pair onto another, found numerically.
+
+A pupil symmetric under a flip or a half turn (Keck's hexagons, a circular Lyot stop, a charge-2
+vortex...) makes some transforms of the pupil phase show up as a plain flip of the camera frame:
+
+- a half turn of the phase, phi(-x), gives the frame turned by half a turn;
+- the conjugate field of a flipped phase, -phi(-x, y), gives the frame flipped along the other
+  axis (conjugation inverts the focal plane), and the same for y.
+
+Each such transform maps the corrected modes onto themselves with a sign per mode (Zernike
+parity), and it maps the DM change in the same way. A training pair (frames, actuation, target)
+then has up to three twins that are exactly as valid: the frames flipped, the actuation and the
+target multiplied by the mode signs. ``find_symmetries`` keeps the transforms that hold for the
+given instrument: its frames must agree to ``rtol`` of the peak for random aberrations, and the
+mode map must be a signed identity. What breaks a symmetry for one sample (a shifted Lyot stop,
+a pupil shift) is randomised symmetrically by the recipe, so the twins stay in the distribution.
+Training uses them as augmentation (``train.TrainSettings.augment``); the card lists them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries"]
+
+# Pupil transforms on the (y, x) pupil array, and the camera flips they may show up as.
+_PUPIL = {
+    "half turn": lambda p: p[::-1, ::-1],
+    "conjugate, x flip": lambda p: -p[:, ::-1],
+    "conjugate, y flip": lambda p: -p[::-1, :],
+    "x flip": lambda p: p[:, ::-1],
+    "y flip": lambda p: p[::-1, :],
+    "conjugate": lambda p: -p,
+}
+_FRAME_FLIPS = ((0,), (1,), (0, 1))  # axes of a (ny, nx) frame: y, x, both (the half turn)
+
+
+@dataclass(frozen=True)
+class FrameSymmetry:
+    """One symmetry: flip the frames along ``frame_axes`` ((0,) y, (1,) x) and multiply the
+    coefficients (actuation and target) by ``mode_signs``."""
+
+    name: str
+    frame_axes: tuple[int, ...]
+    mode_signs: tuple[float, ...]
+
+    def apply(self, frames: torch.Tensor, actuation: torch.Tensor, target: torch.Tensor):
+        """The mapped batch: frames (B, C, ny, nx) flipped, coefficients (B, M) signed."""
+        signs = torch.as_tensor(self.mode_signs, dtype=actuation.dtype)
+        return torch.flip(frames, [a + 2 for a in self.frame_axes]), actuation * signs, target * signs
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "frame_axes": list(self.frame_axes), "mode_signs": list(self.mode_signs)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FrameSymmetry":
+        return cls(str(d["name"]), tuple(int(a) for a in d["frame_axes"]), tuple(float(s) for s in d["mode_signs"]))
+
+
+def _mode_signs(instrument, transform, n: int, atol: float) -> np.ndarray | None:
+    """The signs s with transform(Z_j) = s_j Z_j for every corrected mode, or None."""
+    modes = instrument.phases(np.eye(instrument.num_modes), include_extra=False).numpy()
+    images = np.array([np.ascontiguousarray(transform(m.reshape(n, n))).ravel() for m in modes])
+    coeff = np.linalg.lstsq(modes.T, images.T, rcond=None)[0]  # column j: the image of mode j
+    signs = np.round(np.diag(coeff))
+    if not np.all(np.abs(signs) == 1) or np.abs(coeff - np.diag(signs)).max() > atol:
+        return None
+    return signs
+
+
+def find_symmetries(instrument, rms_rad=(0.3, 1.5), rtol: float = 1e-3, seed: int = 0) -> list[FrameSymmetry]:
+    """The transforms above that hold for ``instrument`` (its nominal optics, monochromatic or not).
+
+    A transform holds when, for a random aberration at each rms of ``rms_rad`` with a random
+    higher-order part, the frame of the transformed phase equals a flip of the original frame to
+    ``rtol`` of its peak, and the corrected modes map onto themselves with signs.
+    """
+    n = int(round(np.sqrt(instrument.system.pupil_grid.size)))
+    rng = np.random.default_rng(seed)
+    phases = []
+    for r in rms_rad:
+        ph = instrument.phases(instrument.random_aberration(r, rng)[None], include_extra=False).numpy()[0]
+        ph = ph + 0.1 * r * rng.normal(size=ph.size) * (np.abs(ph) > 0)  # outside the modes too
+        phases.append(ph.reshape(n, n))
+
+    def frames(ph_list):
+        x = torch.as_tensor(np.array([np.ascontiguousarray(p).ravel() for p in ph_list]), dtype=torch.float32)
+        return instrument.propagator.images(x).numpy()
+
+    base = frames(phases)
+    out = []
+    for name, tr in _PUPIL.items():
+        signs = _mode_signs(instrument, tr, n, atol=1e-4)
+        if signs is None:
+            continue
+        moved = frames([tr(p) for p in phases])
+        for axes in _FRAME_FLIPS:
+            err = max(np.abs(m - np.flip(b, axes)).max() / b.max() for m, b in zip(moved, base))
+            if err <= rtol:
+                out.append(FrameSymmetry(name, axes, tuple(float(s) for s in signs)))
+                break
+    return out
+
+
+def apply_symmetries(frames: torch.Tensor, actuation: torch.Tensor, target: torch.Tensor,
+                     symmetries: list[FrameSymmetry], generator: torch.Generator):
+    """Each sample of a batch (frames (B, C, ny, nx)) mapped by a random element of
+    {identity} + ``symmetries`` (new tensors; the inputs are not changed)."""
+    if not symmetries:
+        return frames, actuation, target
+    pick = torch.randint(0, len(symmetries) + 1, (frames.shape[0],), generator=generator)
+    frames, actuation, target = frames.clone(), actuation.clone(), target.clone()
+    for k, s in enumerate(symmetries, start=1):
+        sel = pick == k
+        if not bool(sel.any()):
+            continue
+        frames[sel], actuation[sel], target[sel] = s.apply(frames[sel], actuation[sel], target[sel])
+    return frames, actuation, target
