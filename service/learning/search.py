@@ -44,6 +44,7 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
     from ..optics.instrument import Instrument
     from .dataset import load_arrays, read_spec, shard_path
     from .network import InputNormalisation, NetworkConfig
+    from .symmetry import training_symmetries
     from .train import train
     from .workflow import make_dataset
 
@@ -56,6 +57,7 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
     arrays = load_arrays(data_dir, shards)
     inst = Instrument(spec.instrument_config, seed=0)
     norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor)
+    symmetries = training_symmetries(inst, settings)
     Path(storage_file).parent.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = f"sqlite:///{Path(storage_file).resolve()}"
@@ -76,7 +78,7 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
                 raise optuna.TrialPruned()
 
         res = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, replace(settings, **train_fields),
-                    epoch_callback=report)
+                    epoch_callback=report, symmetries=symmetries)
         best = min(objective_value(h) for h in res.history)
         trial.set_user_attr("parameters", res.network.num_parameters())
         trial.set_user_attr("val_sign_accuracy", max(h["val_sign_accuracy"] for h in res.history))

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries"]
+__all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries"]
 
 # Pupil transforms on the (y, x) pupil array, and the camera flips they may show up as.
 _PUPIL = {
@@ -119,3 +119,14 @@ def apply_symmetries(frames: torch.Tensor, actuation: torch.Tensor, target: torc
             continue
         frames[sel], actuation[sel], target[sel] = s.apply(frames[sel], actuation[sel], target[sel])
     return frames, actuation, target
+
+
+def training_symmetries(instrument, settings) -> list[FrameSymmetry]:
+    """What ``train`` augments with under ``settings`` (``TrainSettings``): the instrument's
+    symmetries with ``augment``, none without; an instrument with none cannot be augmented."""
+    if not settings.augment:
+        return []
+    found = find_symmetries(instrument)
+    if not found:
+        raise ValueError(f"--augment: the instrument {instrument.config.name} has no frame symmetry to use")
+    return found

@@ -115,6 +115,8 @@ def _rank_part(data_dir, spec: DatasetSpec, shards: list[int], settings, ranks, 
         return load_arrays(data_dir, shards), None, shards
     n_val = validation_shards(len(shards), settings.validation_fraction)
     train_sh, val_sh = shards[:len(shards) - n_val], shards[len(shards) - n_val:]
+    if settings.batch_size < ranks.world:
+        raise ValueError(f"a batch of {settings.batch_size} cannot be shared by {ranks.world} ranks")
     if len(train_sh) < ranks.world:
         raise ValueError(f"{ranks.world} ranks need at least {ranks.world} training shards, {data_dir} has "
                          f"{len(train_sh)} (+ {len(val_sh)} validating): make more shards or use --rank-data all")
@@ -136,6 +138,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     from ..optics.instrument import Instrument
     from .dataset import generation_record
     from .model_dir import save_model
+    from .symmetry import training_symmetries
     from .train import Ranks, train
 
     if rank_data not in RANK_DATA:
@@ -160,13 +163,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         inst = Instrument(spec.instrument_config, seed=0)
         norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor)
         net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, **(net_kwargs or {}))
-        symmetries = []
-        if settings.augment:
-            from .symmetry import find_symmetries
-
-            symmetries = find_symmetries(inst)
-            if not symmetries:
-                raise ValueError(f"--augment: the instrument {spec.instrument_config.name} has no frame symmetry to use")
+        symmetries = training_symmetries(inst, settings)
         task = bar.add_task("training", total=settings.epochs)
         result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
                        resume, progress=lambda e: bar.update(task, completed=e),

@@ -101,3 +101,14 @@ def test_a_dataset_file_without_a_later_default_field_is_the_same_data(tmp_path)
                         seed=3, shard_size=8, num_shards=1)
     with pytest.raises(ValueError, match="different instrument"):
         generate(tmp_path, moved)
+
+
+def test_training_symmetries_follow_the_setting_and_refuse_an_asymmetric_instrument(tiny_instrument):
+    from service.learning.symmetry import training_symmetries
+
+    assert training_symmetries(tiny_instrument, TrainSettings()) == []
+    assert len(training_symmetries(tiny_instrument, TrainSettings(augment=True))) == 3
+    skew = Instrument(apply_overrides(tiny_config(), ["coronagraph.lyot_stop.shift_x_fraction=0.05",
+                                                      "coronagraph.lyot_stop.shift_y_fraction=0.03"]), seed=0)
+    with pytest.raises(ValueError, match="no frame symmetry"):
+        training_symmetries(skew, TrainSettings(augment=True))
