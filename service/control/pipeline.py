@@ -106,6 +106,11 @@ class Pipeline:
         self._last_frame_id: int | None = None
         self._last_t_acq_ns: int | None = None
         self._previous: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # power, command, mask
+        # A camera that names the command in effect (dm_command_id) and restarts names none until it
+        # has one again: its DM may have restarted too, so the command is unknown until then. (A
+        # camera that never names one is assumed to see the last published command.)
+        self._names_commands = False
+        self._restarted = False
 
     # -- configuration -------------------------------------------------------------------
     @property
@@ -173,7 +178,12 @@ class Pipeline:
                                                                                   {"reason": reason}),) + tuple(events))
 
     def _command_in_effect(self, dm_command_id: int | None) -> np.ndarray | None:
-        if dm_command_id is None:
+        """The command during the exposure, or None where it is not known (no pairing then)."""
+        if dm_command_id is not None:
+            self._names_commands, self._restarted = True, False
+        elif self._restarted and self._names_commands:
+            return None  # a restarted camera (and maybe DM) that names no command yet: unknown
+        else:
             dm_command_id = self._last_command_id
         if dm_command_id is None:
             return np.zeros(self.num_modes)  # nothing published yet: the DM is at its zero offset
@@ -196,6 +206,7 @@ class Pipeline:
         if self._last_frame_id is not None and frame_id <= self._last_frame_id:
             if t_acq_ns is not None and self._last_t_acq_ns is not None and t_acq_ns > self._last_t_acq_ns:
                 self._previous = None
+                self._restarted = True
                 restart = (PipelineEvent("camera-restart", f"frame_id went back from {self._last_frame_id} to "
                                                            f"{frame_id} with a later acquisition time: camera "
                                                            "restarted, pairing history forgotten"),)
@@ -217,9 +228,9 @@ class Pipeline:
         mask = saturated if saturated.any() else None
         if self.state is LoopState.PAUSED:
             return StepResult(frame_id, True, events=restart)
-        if in_effect is None:  # a command we no longer (or never) knew: no pairing for this frame
+        known = in_effect is not None
+        if not known:  # a command we no longer (or never) knew: no pairing for this frame, nor with it
             prev = None
-            in_effect = self.controller.command_rad.copy()
         else:
             prev = self._previous
         previous, change, prev_mask = (None, None, None) if prev is None else (prev[0], in_effect - prev[1], prev[2])
@@ -235,7 +246,7 @@ class Pipeline:
                                                        "loop opened", {"algorithm": self._algorithm}))
             self._previous = None
             return StepResult(frame_id, True, events=events)
-        self._previous = (power, in_effect, mask)
+        self._previous = (power, in_effect, mask) if known else None
         self.last_estimate = est
         if self.state is not LoopState.CLOSED:
             return StepResult(frame_id, True, estimate=est, events=restart)

@@ -90,22 +90,57 @@ def test_a_camera_restart_is_followed(pipeline, instrument):
     assert pipeline.step(f, 2, t_acq_ns=3_000).accepted
 
 
-def test_a_frame_is_paired_with_the_command_in_effect_during_it(pipeline, instrument):
-    class Spy:
-        frame_shape, num_modes = pipeline.frame_shape, pipeline.num_modes
+class Spy:
+    """An estimator that records the DM change it is given with each frame, and says 0.1 rad."""
 
-        def __init__(self):
-            self.changes = []
+    def __init__(self, pipeline):
+        self.frame_shape, self.num_modes = pipeline.frame_shape, pipeline.num_modes
+        self.changes = []
 
-        def estimate(self, frame, previous=None, dm_change_rad=None, mask=None):
-            from service.estimators import ModalEstimate
+    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None):
+        from service.estimators import ModalEstimate
 
-            self.changes.append(None if dm_change_rad is None else dm_change_rad.copy())
-            return ModalEstimate(np.full(self.num_modes, 0.1), 1.0, True, "spy")
+        self.changes.append(None if dm_change_rad is None else dm_change_rad.copy())
+        return ModalEstimate(np.full(self.num_modes, 0.1), 1.0, True, "spy")
 
-    spy = Spy()
+
+def _spied(pipeline, instrument):
+    spy = Spy(pipeline)
     pipe = Pipeline({"spy": spy}, "spy", IntegratorController(instrument.dm, gain=0.5), pipeline.calibration)
     pipe.set_state("closed")
+    return spy, pipe
+
+
+def test_a_restarted_camera_that_names_commands_is_not_paired_until_it_names_one(pipeline, instrument):
+    """A simulator restarted with a fresh DM names no command until it has applied one: those
+    frames are not paired with the last command published before the restart (their DM is not
+    there), nor used to pair the next one."""
+    spy, pipe = _spied(pipeline, instrument)
+    f = instrument.frame()
+    r1 = pipe.step(f, 1, None, t_acq_ns=1)
+    pipe.step(f, 2, r1.command_id, t_acq_ns=2)
+    restart = pipe.step(f, 1, None, t_acq_ns=3)  # the camera counts from 1 again
+    assert [e.kind for e in restart.events] == ["camera-restart"] and restart.command_id is not None
+    pipe.step(f, 2, None, t_acq_ns=4)  # still no command applied over there
+    pipe.step(f, 3, restart.command_id, t_acq_ns=5)  # now one: known, but nothing to pair with
+    pipe.step(f, 4, restart.command_id, t_acq_ns=6)
+    assert [c is None for c in spy.changes] == [True, False, True, True, True, False]
+    np.testing.assert_allclose(spy.changes[-1], 0.0)  # both under the same command
+
+
+def test_a_restarted_camera_that_never_names_commands_sees_the_last_one(pipeline, instrument):
+    spy, pipe = _spied(pipeline, instrument)
+    f = instrument.frame()
+    for k in range(1, 4):
+        pipe.step(f, k, None, t_acq_ns=k)
+    pipe.step(f, 1, None, t_acq_ns=10)  # a restart
+    pipe.step(f, 2, None, t_acq_ns=11)
+    assert [c is None for c in spy.changes] == [True, False, False, True, False]
+    np.testing.assert_allclose(spy.changes[-1], -0.05)  # the last command published, as before the restart
+
+
+def test_a_frame_is_paired_with_the_command_in_effect_during_it(pipeline, instrument):
+    spy, pipe = _spied(pipeline, instrument)
     f = instrument.frame()
     r1 = pipe.step(f, 1)  # command 1 = -0.05 in every mode
     r2 = pipe.step(f, 2, dm_command_id=r1.command_id)  # taken under command 1
