@@ -404,6 +404,13 @@ class ModelBased(Estimator):
             r = np.tile(w, (1, B)) * (np.tile(data, (1, B)) - self.op.images(C, fields))  # (pixels, 2B)
             return np.sum(r * r, axis=0).reshape(B, 2).sum(axis=1), r, fields
 
+        def best(cands):
+            """The candidate of least misfit: (coefficients, misfit, residuals, fields) of it."""
+            costs, r, fields = misfit(cands)
+            b = int(np.argmin(costs))
+            return (cands[b], float(costs[b]), r[:, 2 * b:2 * b + 2],
+                    [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields])
+
         # The start: the propagated previous estimate, the seeds and zero; without a propagated
         # estimate (a loop's first frames), each seed's twin too (even modes' signs flipped).
         cands = [self.full(np.asarray(s_, np.float64)) for s_ in seeds]
@@ -412,10 +419,7 @@ class ModelBased(Estimator):
         else:
             cands += [np.where(self._even, -c_, c_) for c_ in cands]
         cands = np.array(cands + [np.zeros(self.op.num_fitted)])
-        costs, r, fields = misfit(cands)
-        b = int(np.argmin(costs))
-        c, cost = cands[b], float(costs[b])
-        resid, flds = r[:, 2 * b:2 * b + 2], [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields]
+        c, cost, resid, flds = best(cands)
         start_cost = cost
         n_data = max(int(np.count_nonzero(w)), 1)
 
@@ -455,13 +459,9 @@ class ModelBased(Estimator):
             # the points a step away along each even mode (both signs: the twins) and refine
             # from the best one if it fits better.
             E = np.eye(self.op.num_fitted)[self._even] * self.saddle_step_rad
-            costs, r, fields = misfit(np.concatenate([c + E, c - E]))
-            b = int(np.argmin(costs))
-            if costs[b] < cost:
-                c0 = np.concatenate([c + E, c - E])[b]
-                r0 = r[:, 2 * b:2 * b + 2]
-                f0 = [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields]
-                c, cost, resid, flds, J_cur, k2, steps2, _ = refine(c0, float(costs[b]), r0, f0, None, 0, self.damping)
+            c0, cost0, resid0, flds0 = best(np.concatenate([c + E, c - E]))
+            if cost0 < cost:
+                c, cost, resid, flds, J_cur, k2, steps2, _ = refine(c0, cost0, resid0, flds0, None, 0, self.damping)
                 k, steps, escaped = k + k2, steps + steps2, True
         signal = float(np.sum((w * data) ** 2))
         poor = self.hold_chi2 is not None and cost / n_data > self.hold_chi2
