@@ -26,8 +26,12 @@ that frame was the current one (kept per stream), so a frame costs one Jacobian 
 
 The start. The best, by the two-frame misfit, of: the previous estimate propagated through the
 last DM change (c_prev + change), zero, any seeds given (Tokyo Drift's estimate in the hybrid),
-and the twin of the best (even modes' signs flipped: the image of a point-symmetric system
-cannot tell phi(r) from -phi(-r); the previous frame can). The first frame, or a DM that did
+the ``seeder``'s estimate of the same two frames, and, with no propagated estimate, the twins
+of the seeds (even modes' signs flipped: the image of a point-symmetric system cannot tell
+phi(r) from -phi(-r); the previous frame can). On an amplitude coronagraph (a classical Lyot, or
+none) the seeder is 2F2F by default (``seed_with='auto'``): its sign equation is the F&F-style
+sign choice of the even modes, which the frames alone leave ambiguous; a phase mask (the
+vortex) has none. ``info['start']`` names the start that won. The first frame, or a DM that did
 not move, cannot be measured: the estimate asks for a small diversity probe, as Tokyo Drift
 does.
 
@@ -71,7 +75,21 @@ from ..optics.propagator import BatchedPropagator
 from ..optics.zernike import make_zernike_modes, noll_parity
 from .base import Estimator, ModalEstimate, diversity_probe
 
-__all__ = ["FieldChannel", "FieldOperator", "ModelBased", "build_field_operator"]
+__all__ = ["FieldChannel", "FieldOperator", "ModelBased", "SEED_WITH", "build_field_operator"]
+
+SEED_WITH = ("auto", "2f2f", None)
+
+
+def _symmetric_seeder(instrument, config, seed_with: str):
+    """2F2F on the configuration (None for 'auto' on a phase mask, where it is not defined)."""
+    from ..optics.instrument import Instrument
+    from .model import build_linear_model
+    from .two_fast import TwoFastTwoFurious
+
+    inst = instrument if instrument is not None else Instrument(config, seed=0)
+    if seed_with == "auto" and inst.system.coronagraph in ("vortex", "vector-vortex"):
+        return None
+    return TwoFastTwoFurious(build_linear_model(inst, "exact"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,6 +313,9 @@ class ModelBased(Estimator):
         The iteration budget of one frame.
     streams : int
         Loops whose last frame is remembered (one in the service; one per trial in a campaign).
+    seeder : Estimator or None
+        An estimator of the same loop whose estimate of each frame pair is one more start
+        (``from_instrument``'s ``seed_with``).
     """
 
     name = "model"
@@ -304,8 +325,13 @@ class ModelBased(Estimator):
                  probe_rms_rad: float = 0.1, probe_seed: int = 0, min_diversity_rad: float = 1e-6,
                  max_step_rad: float = 0.5, max_jacobians: int = 6, poor_fit_chi2: float = 2.0,
                  hold_chi2: float | None = 10.0, hold_probe_rms_rad: float = 0.8, stuck_chi2: float = 1.2,
-                 saddle_step_rad: float = 0.1):
+                 saddle_step_rad: float = 0.1, seeder: Estimator | None = None):
         super().__init__(operator.shape, operator.num_corrected, operator.noll[0])
+        if seeder is not None and (tuple(seeder.frame_shape) != tuple(operator.shape)
+                                   or seeder.num_modes != operator.num_corrected):
+            raise ValueError(f"the seeder ({seeder.frame_shape}, {seeder.num_modes} modes) and the model "
+                             f"({operator.shape}, {operator.num_corrected} modes) do not describe the same loop")
+        self.seeder = seeder
         if jacobians < 1 or chord_steps < 1:
             raise ValueError(f"jacobians and chord_steps must be at least 1, got {jacobians} and {chord_steps}")
         if photons_per_frame <= 0:
@@ -331,13 +357,21 @@ class ModelBased(Estimator):
 
     @classmethod
     def from_instrument(cls, instrument, *, pupil_px: int | None = 64, extra_noll=None, polychromatic: bool = False,
-                        rtol: float = 1e-3, config=None, **options) -> "ModelBased":
-        """Built on the instrument's configuration (or ``config``: what the estimator believes)."""
+                        rtol: float = 1e-3, config=None, seed_with: str | None = "auto", **options) -> "ModelBased":
+        """Built on the instrument's configuration (or ``config``: what the estimator believes).
+
+        ``seed_with``: 'auto' seeds every fit with 2F2F's estimate where 2F2F is defined (an amplitude
+        coronagraph or none; not a phase mask), '2f2f' insists on it, None seeds with nothing.
+        """
+        if seed_with not in SEED_WITH:
+            raise ValueError(f"seed_with must be one of {SEED_WITH}, got {seed_with!r}")
         cfg = instrument.config if config is None else config
         op = build_field_operator(cfg, pupil_px=pupil_px, extra_noll=extra_noll, polychromatic=polychromatic, rtol=rtol)
         det = cfg.detector
         options.setdefault("photons_per_frame", det.photons_per_frame)
         options.setdefault("read_noise_e", det.read_noise_e)
+        if seed_with is not None:
+            options.setdefault("seeder", _symmetric_seeder(instrument if config is None else None, cfg, seed_with))
         return cls(op, **options)
 
     # -- streams -------------------------------------------------------------------------
@@ -404,22 +438,31 @@ class ModelBased(Estimator):
             r = np.tile(w, (1, B)) * (np.tile(data, (1, B)) - self.op.images(C, fields))  # (pixels, 2B)
             return np.sum(r * r, axis=0).reshape(B, 2).sum(axis=1), r, fields
 
-        def best(cands):
-            """The candidate of least misfit: (coefficients, misfit, residuals, fields) of it."""
+        def ranked(cands):
+            """The candidates by misfit, least first: (index, coefficients, misfit, residuals, fields) each."""
             costs, r, fields = misfit(cands)
-            b = int(np.argmin(costs))
-            return (cands[b], float(costs[b]), r[:, 2 * b:2 * b + 2],
-                    [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields])
+            return [(b, cands[b], float(costs[b]), r[:, 2 * b:2 * b + 2],
+                     [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields])
+                    for b in np.argsort(costs, kind="stable")]
 
         # The start: the propagated previous estimate, the seeds and zero; without a propagated
         # estimate (a loop's first frames), each seed's twin too (even modes' signs flipped).
+        seeds = list(seeds)
+        if self.seeder is not None:
+            seeds.append(self.seeder.estimate(p, prev, d, mask).coefficients_rad)
         cands = [self.full(np.asarray(s_, np.float64)) for s_ in seeds]
+        labels = ["seed"] * len(cands)
         if stream is not None:
             cands.insert(0, stream.c + self.full(d))
+            labels.insert(0, "propagated")
         else:
             cands += [np.where(self._even, -c_, c_) for c_ in cands]
+            labels += ["twin"] * len(seeds)
         cands = np.array(cands + [np.zeros(self.op.num_fitted)])
-        c, cost, resid, flds = best(cands)
+        labels.append("zero")
+        starts = ranked(cands)
+        b, c, cost, resid, flds = starts[0]
+        start = labels[b]
         start_cost = cost
         n_data = max(int(np.count_nonzero(w)), 1)
 
@@ -448,8 +491,17 @@ class ModelBased(Estimator):
                         lam *= 4
             return c, cost, resid, flds, J_cur, k, steps, accepted
 
-        c, cost, resid, flds, J_cur, k, steps, accepted = refine(
-            c, cost, resid, flds, None if stream is None else stream.jacobian, 0, self.damping)
+        J_stream = None if stream is None else stream.jacobian
+        c, cost, resid, flds, J_cur, k, steps, accepted = refine(c, cost, resid, flds, J_stream, 0, self.damping)
+        if self.hold_chi2 is not None and cost / n_data > self.hold_chi2 and len(starts) > 1:
+            # The best start led to a basin that explains nothing; the least misfit at the start is
+            # not the least at the end (a 2F2F seed close in misfit but across a ridge): refine from
+            # the runner-up too, on the same budget, and keep the better fit.
+            b2, *second = starts[1]
+            alt = refine(*second, J_stream, 0, self.damping)
+            k, steps = k + alt[5], steps + alt[6]
+            if alt[1] < cost:
+                (c, cost, resid, flds, J_cur), accepted, start = alt[:5], alt[7], labels[b2]
         escaped = False
         if accepted == 0 and cost / n_data > self.stuck_chi2 and self._even.any():
             # Stuck: no step lowered the misfit, which does not explain the frames. With no even
@@ -459,14 +511,14 @@ class ModelBased(Estimator):
             # the points a step away along each even mode (both signs: the twins) and refine
             # from the best one if it fits better.
             E = np.eye(self.op.num_fitted)[self._even] * self.saddle_step_rad
-            c0, cost0, resid0, flds0 = best(np.concatenate([c + E, c - E]))
+            _, c0, cost0, resid0, flds0 = ranked(np.concatenate([c + E, c - E]))[0]
             if cost0 < cost:
                 c, cost, resid, flds, J_cur, k2, steps2, _ = refine(c0, cost0, resid0, flds0, None, 0, self.damping)
                 k, steps, escaped = k + k2, steps + steps2, True
         signal = float(np.sum((w * data) ** 2))
         poor = self.hold_chi2 is not None and cost / n_data > self.hold_chi2
-        info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "jacobians": k, "steps": steps,
-                "poor_fit": poor, "saddle_escape": escaped}
+        info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "start": start, "jacobians": k,
+                "steps": steps, "poor_fit": poor, "saddle_escape": escaped}
         if poor and hold:
             # The fit does not explain the frames: a wrong basin, or one not reached yet. Correcting with it
             # would walk the loop away. Hold the DM instead, at a fresh random diversity offset of

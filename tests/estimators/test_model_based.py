@@ -210,7 +210,7 @@ def test_a_point_symmetric_fit_stuck_at_the_even_saddle_steps_off_it():
     frame = lyot.images(truth[None])[0].astype(np.float64)
     found = {}
     for stuck_chi2 in (1.2, np.inf):
-        est = ModelBased.from_instrument(lyot, pupil_px=32, stuck_chi2=stuck_chi2)
+        est = ModelBased.from_instrument(lyot, pupil_px=32, stuck_chi2=stuck_chi2, seed_with=None)
         est.remember(frame, np.zeros(est.op.num_fitted))  # a stream that believes the error is gone
         e = est.estimate(frame.copy(), frame, np.zeros(lyot.num_modes))
         found[stuck_chi2] = e
@@ -221,3 +221,31 @@ def test_a_point_symmetric_fit_stuck_at_the_even_saddle_steps_off_it():
     np.testing.assert_allclose(np.abs(escaped.coefficients_rad[2:4]), [0.096, 0.064], atol=0.01)
     odd = np.array([j not in (2, 3) for j in range(lyot.num_modes)])
     assert np.linalg.norm(escaped.coefficients_rad[odd]) < 0.02
+
+
+def test_on_a_lyot_2f2f_seeds_the_fit_and_a_start_that_explains_nothing_has_a_runner_up():
+    """First frame pairs at 1 rad behind a classical Lyot: from zero alone the fit ends in a basin that
+    explains nothing (and holds) for many; seeded with 2F2F's estimate of the same pair (the default on
+    an amplitude coronagraph), with the runner-up start refined when the best one fails, every fit
+    explains its frames and is within 0.1 rad of the truth. A vortex has no such seed."""
+    lyot = Instrument(apply_overrides(get_preset("keck-nirc2-k"), ["pupil_px=64", "detector.num_px=32"]), seed=0)
+    bare = ModelBased.from_instrument(lyot, pupil_px=32, seed_with=None)
+    seeded = ModelBased.from_instrument(lyot, pupil_px=32)
+    assert bare.seeder is None and seeded.seeder.name == "2f2f"
+    rng = np.random.default_rng(11)
+    held, starts = 0, set()
+    for _ in range(12):
+        c, d = lyot.random_aberration(1.0, rng), lyot.random_aberration(0.2, rng)
+        cur, prev = (lyot.images(x[None])[0].astype(np.float64) for x in (c, c - d))
+        e0, e1 = bare.estimate(cur, prev, d), seeded.estimate(cur, prev, d)
+        held += bool(e0.info.get("hold"))
+        assert not e1.info["poor_fit"] and e1.info["chi2"] < 2.0, e1.info
+        assert np.linalg.norm(e1.coefficients_rad - c) < 0.1
+        starts.add(e1.info["start"])
+    assert held >= 3  # the bare fit fails where the seeded one does not
+    assert "seed" in starts
+    assert ModelBased.from_instrument(Instrument(tiny_config(), seed=0), pupil_px=32).seeder is None  # a vortex
+    with pytest.raises(ValueError, match="phase mask"):
+        ModelBased.from_instrument(Instrument(tiny_config(), seed=0), pupil_px=32, seed_with="2f2f")
+    with pytest.raises(ValueError, match="seed_with"):
+        ModelBased.from_instrument(lyot, pupil_px=32, seed_with="td")
