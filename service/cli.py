@@ -388,7 +388,7 @@ def _dataset_spec(preset, set_, recipe, pairs, shard_size, seed):
     return DatasetSpec(cfg, load_recipe(recipe), seed, shard_size, pairs_to_shards(pairs, shard_size))
 
 
-RecipeOpt = Annotated[str, typer.Option(help="'ideal', 'randomised' or a JSON file of recipe fields")]
+RecipeOpt = Annotated[str, typer.Option(help="'ideal', 'randomised', 'mixed' (randomised, a quarter ideal) or a JSON file of recipe fields")]
 
 
 @data_app.command("generate")

@@ -17,7 +17,10 @@ outside the corrected modes (Noll ``higher_order_noll``) present in both frames 
 part in the current frame only; pointing jitter (tip/tilt change not in the actuation);
 photon, read and background noise over a range of flux, with a flux calibration error and
 saturation at a full well;
-bandwidth; Lyot-stop shifts and rotations and pupil shifts.
+bandwidth; Lyot-stop shifts and rotations and pupil shifts. A fraction ``ideal_fraction`` of the
+samples gets none of it (the nominal instrument: noise-free, monochromatic, aligned, no higher
+orders, no jitter), so that a randomised network still sees the unperturbed instrument often;
+the ``mixed`` recipe of ``service.learning.workflow`` is the randomised one with a quarter ideal.
 
 Frames are stored as log10 of the pixel power over the unocculted, unaberrated peak (floored at
 ``log_floor``): the network's normalisation (``network.InputNormalisation``) maps them linearly.
@@ -78,6 +81,7 @@ class DataRecipe(BaseModel):
     pupil_shift_fraction: float = Field(0.0, ge=0, lt=0.2, description="max pupil shift per axis (fraction of D)")
     misaligned_fraction: float = Field(0.0, ge=0, le=1, description="samples with a misaligned stop and pupil")
     misalignment_bank: int = Field(64, ge=1, description="misaligned stops/pupils drawn per shard")
+    ideal_fraction: float = Field(0.0, ge=0, le=1, description="samples with none of the randomisation")
     log_floor: float = Field(1e-7, gt=0, lt=1e-2, description="floor of the stored contrast")
 
     @model_validator(mode="after")
@@ -102,7 +106,14 @@ class DataRecipe(BaseModel):
             p = self.bandwidth_probabilities
             if len(p) != len(self.bandwidths) or any(x < 0 for x in p) or abs(sum(p) - 1) > 1e-6:
                 raise ValueError("bandwidth_probabilities: one non-negative probability per bandwidth, summing to 1")
+        if self.ideal_fraction > 0 and 0.0 not in self.bandwidths:
+            raise ValueError("ideal_fraction needs 0.0 (monochromatic) among the bandwidths")
         return self
+
+    @classmethod
+    def mixed(cls, **overrides) -> "DataRecipe":
+        """The randomised recipe with a quarter of the samples ideal (the unperturbed instrument)."""
+        return cls.randomised(**{"ideal_fraction": 0.25, **overrides})
 
     @classmethod
     def randomised(cls, **overrides) -> "DataRecipe":
@@ -211,8 +222,10 @@ class Generator:
         return (as_t(stops) if stops else None), as_t(pupils)
 
     def draw_errors(self, n: int, rng: np.random.Generator) -> dict:
-        """The modal part of n samples (no rendering): initial error, actuation, current error."""
+        """The modal part of n samples (no rendering): initial error, actuation, current error, and
+        which samples are ideal (a recipe with no ideal fraction draws nothing for it)."""
         r, m = self.recipe, self.num_modes
+        ideal = rng.random(n) < r.ideal_fraction if r.ideal_fraction > 0 else np.zeros(n, bool)
         small = rng.random(n) < r.small_error_fraction
         rms = np.where(small, _log_uniform(rng, r.small_rms_rad, n), rng.uniform(*r.initial_rms_rad, n))
         e1 = _random_directions(rng, n, m, rms)
@@ -228,10 +241,12 @@ class Generator:
         if r.jitter_rms_rad > 0:
             k = min(2, m)  # Noll 2 and 3 when the modes start at tip
             jitter[:, :k] = _random_directions(rng, n, k, rng.uniform(0, r.jitter_rms_rad, n))
+            jitter[ideal] = 0.0
         e2 = e1 + act + jitter
         scale = np.minimum(1.0, r.max_current_rms_rad / np.maximum(np.linalg.norm(e2, axis=1), 1e-300))
         e1, act, e2 = e1 * scale[:, None], act * scale[:, None], e2 * scale[:, None]
-        return {"initial_rad": e1, "actuation_rad": act, "target_rad": e2, "gain": gain, "probe": probe}
+        return {"initial_rad": e1, "actuation_rad": act, "target_rad": e2, "gain": gain, "probe": probe,
+                "ideal": ideal}
 
     def _noisy(self, power: torch.Tensor, photons: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
         r = self.recipe
@@ -252,18 +267,21 @@ class Generator:
         r, inst = self.recipe, self.instrument
         d = self.draw_errors(n, rng)
         phases = [inst.phases(d["target_rad"], include_extra=False), inst.phases(d["initial_rad"], include_extra=False)]
+        ideal = d["ideal"]
         ho_rms = np.zeros(n)
         if self.higher is not None:
             k = self.higher.shape[0]
-            ho_rms = rng.uniform(*r.higher_order_rms_rad, n)
+            ho_rms = np.where(ideal, 0.0, rng.uniform(*r.higher_order_rms_rad, n))
+            vary_rms = np.where(ideal, 0.0, rng.uniform(0, r.higher_order_varying_rms_rad, n))
             static = torch.as_tensor(_random_directions(rng, n, k, ho_rms), dtype=torch.float32) @ self.higher
-            vary = torch.as_tensor(_random_directions(rng, n, k, rng.uniform(0, r.higher_order_varying_rms_rad, n)),
-                                   dtype=torch.float32) @ self.higher
+            vary = torch.as_tensor(_random_directions(rng, n, k, vary_rms), dtype=torch.float32) @ self.higher
             phases = [phases[0] + static + vary, phases[1] + static]
         probs = r.bandwidth_probabilities
         bw_idx = rng.choice(len(r.bandwidths), size=n, p=probs)
+        if ideal.any():
+            bw_idx = np.where(ideal, r.bandwidths.index(0.0), bw_idx)
         bandwidth = np.asarray(r.bandwidths)[bw_idx]
-        misaligned = rng.random(n) < r.misaligned_fraction
+        misaligned = (rng.random(n) < r.misaligned_fraction) & ~ideal
         stops = pupils = None
         if misaligned.any():
             bank_stops, bank_pupils = self._misalignment_bank(rng)
@@ -283,7 +301,7 @@ class Generator:
             for ch in range(2):
                 power[idx, ch] = prop.images(phases[ch][idx], True, None if pupils is None else pupils[idx],
                                              None if stops is None else stops[idx])
-        noisy = rng.random(n) >= r.noise_free_fraction
+        noisy = (rng.random(n) >= r.noise_free_fraction) & ~ideal
         photons = np.where(noisy, _log_uniform(rng, r.photons_per_frame, n), 0.0)
         if noisy.any():
             idx = torch.as_tensor(np.flatnonzero(noisy))

@@ -25,11 +25,11 @@ from .recipe import DataRecipe
 
 __all__ = ["RECIPES", "load_recipe", "make_dataset", "train_model"]
 
-RECIPES = {"ideal": DataRecipe, "randomised": DataRecipe.randomised}
+RECIPES = {"ideal": DataRecipe, "randomised": DataRecipe.randomised, "mixed": DataRecipe.mixed}
 
 
 def load_recipe(name_or_file: str) -> DataRecipe:
-    """A named recipe ('ideal', 'randomised') or a JSON file of DataRecipe fields."""
+    """A named recipe ('ideal', 'randomised', 'mixed') or a JSON file of DataRecipe fields."""
     if name_or_file in RECIPES:
         return RECIPES[name_or_file]()
     p = Path(name_or_file)

@@ -51,6 +51,30 @@ def test_randomisation_ranges_are_drawn(tiny_instrument):
     assert np.abs(jit[:, 2:]).max() < 1e-5 and np.abs(jit[:, :2]).max() > 1e-3
 
 
+def test_the_mixed_recipe_keeps_a_share_of_ideal_samples(tiny_instrument):
+    """A quarter of the mixed recipe's samples are the nominal instrument: noise-free, monochromatic,
+    aligned, no higher orders and no jitter, their frames exactly the instrument's images."""
+    from service.learning.workflow import load_recipe
+
+    r = load_recipe("mixed")
+    assert r.ideal_fraction == 0.25 and r.model_dump(exclude={"ideal_fraction"}) == DataRecipe.randomised().model_dump(
+        exclude={"ideal_fraction"})
+    b = Generator(tiny_instrument, r.model_copy(update={"bandwidth_wavelengths": 2})).sample(600, np.random.default_rng(4))
+    jit = np.abs(b.target_rad - b.initial_rad - b.actuation_rad).max(axis=1)
+    ideal = (b.photons == 0) & (b.higher_order_rms_rad == 0) & (b.bandwidth == 0) & ~b.misaligned & (jit < 1e-6)
+    assert 0.18 < ideal.mean() < 0.36  # 0.25 ideal, plus the few the randomisation leaves unperturbed by chance
+    plain = Generator(tiny_instrument, DataRecipe.randomised(bandwidth_wavelengths=2)).sample(600, np.random.default_rng(4))
+    jit0 = np.abs(plain.target_rad - plain.initial_rad - plain.actuation_rad).max(axis=1)
+    assert np.mean((plain.photons == 0) & (plain.higher_order_rms_rad == 0) & (plain.bandwidth == 0)
+                   & ~plain.misaligned & (jit0 < 1e-6)) < 0.02
+    k = int(np.flatnonzero(ideal)[0])
+    img = tiny_instrument.images(b.target_rad[k][None].astype(np.float64), include_extra=False)[0]
+    want = np.log10(np.maximum(img / tiny_instrument.unocculted_peak, r.log_floor))
+    np.testing.assert_allclose(b.log_contrast[k, 0].astype(np.float64), want, atol=4e-3)
+    with pytest.raises(ValueError, match="ideal_fraction needs 0.0"):
+        DataRecipe.mixed(bandwidths=(0.1,), bandwidth_probabilities=None)
+
+
 def test_frames_carry_the_error_and_the_noise(tiny_instrument):
     """Channel 0 is the current frame (target), channel 1 the previous (initial); noise-free is exact."""
     r = DataRecipe()  # ideal: noise-free, aligned, monochromatic
