@@ -31,7 +31,10 @@ of the seeds (even modes' signs flipped: the image of a point-symmetric system c
 phi(r) from -phi(-r); the previous frame can). On an amplitude coronagraph (a classical Lyot, or
 none) the seeder is 2F2F by default (``seed_with='auto'``): its sign equation is the F&F-style
 sign choice of the even modes, which the frames alone leave ambiguous; a phase mask (the
-vortex) has none. ``info['start']`` names the start that won. The first frame, or a DM that did
+vortex) has none. The least misfit at the start is not always the least at the end: when the
+best start ends in a fit that explains nothing (reduced chi-square above ``hold_chi2``), the
+runner-up is refined too, on a budget of its own, and the better fit kept. ``info['start']``
+names the start that won. The first frame, or a DM that did
 not move, cannot be measured: the estimate asks for a small diversity probe, as Tokyo Drift
 does.
 
@@ -498,10 +501,10 @@ class ModelBased(Estimator):
             # not the least at the end (a 2F2F seed close in misfit but across a ridge): refine from
             # the runner-up too, on the same budget, and keep the better fit.
             b2, *second = starts[1]
-            alt = refine(*second, J_stream, 0, self.damping)
-            k, steps = k + alt[5], steps + alt[6]
-            if alt[1] < cost:
-                (c, cost, resid, flds, J_cur), accepted, start = alt[:5], alt[7], labels[b2]
+            c2, cost2, resid2, flds2, J2, k2, steps2, accepted2 = refine(*second, J_stream, 0, self.damping)
+            k, steps = k + k2, steps + steps2
+            if cost2 < cost:
+                c, cost, resid, flds, J_cur, accepted, start = c2, cost2, resid2, flds2, J2, accepted2, labels[b2]
         escaped = False
         if accepted == 0 and cost / n_data > self.stuck_chi2 and self._even.any():
             # Stuck: no step lowered the misfit, which does not explain the frames. With no even
