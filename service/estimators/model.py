@@ -22,6 +22,7 @@ import numpy as np
 
 from ..optics.grids import flip_index
 from ..optics.propagator import BatchedPropagator
+from ..optics.system import PHASE_MASKS
 from ..optics.zernike import noll_parity
 
 __all__ = ["LinearFieldModel", "build_linear_model", "MODEL_VARIANTS"]
@@ -72,7 +73,7 @@ def build_linear_model(instrument, variant: str = "exact") -> LinearFieldModel:
     if variant not in MODEL_VARIANTS:
         raise ValueError(f"unknown model variant {variant!r}; expected one of {MODEL_VARIANTS}")
     system = instrument.system
-    if system.coronagraph in ("vortex", "vector-vortex"):
+    if system.coronagraph in PHASE_MASKS:
         raise ValueError(f"F&F and 2F2F need a real-even (amplitude) coronagraph; {system.coronagraph!r} is a phase "
                          "mask: use Tokyo Drift")
     mono = replace(system, wavelengths=np.ones(1), weights=np.ones(1))

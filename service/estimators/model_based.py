@@ -86,11 +86,12 @@ SEED_WITH = ("auto", "2f2f", None)
 def _symmetric_seeder(instrument, config, seed_with: str):
     """2F2F on the configuration (None for 'auto' on a phase mask, where it is not defined)."""
     from ..optics.instrument import Instrument
+    from ..optics.system import PHASE_MASKS
     from .model import build_linear_model
     from .two_fast import TwoFastTwoFurious
 
     inst = instrument if instrument is not None else Instrument(config, seed=0)
-    if seed_with == "auto" and inst.system.coronagraph in ("vortex", "vector-vortex"):
+    if seed_with == "auto" and inst.system.coronagraph in PHASE_MASKS:
         return None
     return TwoFastTwoFurious(build_linear_model(inst, "exact"))
 

@@ -12,9 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["OpticalSystem", "CORONAGRAPH_KINDS", "band_wavelengths", "default_vortex_q"]
+__all__ = ["OpticalSystem", "CORONAGRAPH_KINDS", "PHASE_MASKS", "band_wavelengths", "default_vortex_q"]
 
 CORONAGRAPH_KINDS = ("none", "lyot", "vortex", "vector-vortex")
+PHASE_MASKS = ("vortex", "vector-vortex")  # not real-even: no F&F or 2F2F behind them
 
 
 def band_wavelengths(bandwidth_fraction: float, num_wavelengths: int) -> tuple[np.ndarray, np.ndarray]:
