@@ -6,8 +6,8 @@ per-mode magnitude (rad, non-negative, trained with MAE) and per-mode sign (logi
 The paper found that one regression head does not learn; the split is kept.
 
 ``InputNormalisation`` is the one definition of what the network sees, saved in the model
-card: frames as log10 of the pixel power over the unocculted peak, floored and mapped
-linearly to about [-1, 1]; the actuation divided by a scale in rad.
+card: frames as log10 of the pixel power over the unocculted peak, floored, plus a soft floor
+when one is set, mapped linearly to about [-1, 1]; the actuation divided by a scale in rad.
 """
 
 from __future__ import annotations
@@ -27,19 +27,46 @@ class InputNormalisation:
 
     ``peak``: the unocculted, unaberrated peak pixel power of the instrument (the frames'
     calibrated power units); ``log_floor``: contrast floor; ``actuation_scale_rad``.
+    ``soft_floor``: a contrast added to the floored contrast before the log (0: none). Where a
+    detector's noise puts dark pixels at a few times ``log_floor`` or at the floor itself, the
+    log alone spreads that noise over decades; log10(contrast + soft_floor) squeezes it below
+    about the soft floor and keeps the log above it. The data shards store the floored log
+    contrast, so the soft floor is a choice of training, applied to stored data as to frames.
     """
 
     peak: float
     log_floor: float = 1e-7
     actuation_scale_rad: float = 1.0
+    soft_floor: float = 0.0
+
+    def __post_init__(self):
+        if not self.peak > 0 or not self.log_floor > 0 or not self.soft_floor >= 0 or not self.actuation_scale_rad > 0:
+            raise ValueError(f"normalisation: peak, log_floor and actuation_scale_rad must be > 0 and soft_floor "
+                             f">= 0, got {self.peak}, {self.log_floor}, {self.actuation_scale_rad}, {self.soft_floor}")
+
+    @property
+    def _half(self) -> float:
+        """Half the span of the input's log10: the lowest input maps to -1, contrast 1 to +1."""
+        return -0.5 * float(np.log10(self.log_floor + self.soft_floor))
 
     def log_contrast(self, power: np.ndarray) -> np.ndarray:
         """What the data shards store: log10(power / peak), floored."""
         return np.log10(np.maximum(np.asarray(power, dtype=np.float64) / self.peak, self.log_floor))
 
     def frames_from_log(self, log_c):
-        """log10 contrast (numpy or torch) -> network input in [-1, 1]."""
-        half = -0.5 * np.log10(self.log_floor)
+        """Stored log10 contrast (numpy or torch) -> network input in [-1, 1]."""
+        return self.scale_log(self.soft_log(log_c))
+
+    def soft_log(self, log_c):
+        """Stored log10 contrast -> log10 of the contrast plus the soft floor (unchanged without one)."""
+        if self.soft_floor <= 0:
+            return log_c
+        log10 = torch.log10 if isinstance(log_c, torch.Tensor) else np.log10
+        return log10(10.0 ** log_c + self.soft_floor)
+
+    def scale_log(self, log_c):
+        """``soft_log``'s output -> network input in [-1, 1] (the linear part of the map)."""
+        half = self._half
         return (log_c + half) / half
 
     def frames(self, power: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -47,8 +74,10 @@ class InputNormalisation:
         into ``out`` when given (a preallocated float32 buffer of the frame's shape)."""
         a = np.multiply(power, np.float32(1.0 / self.peak), out=out, dtype=np.float32, casting="same_kind")
         np.maximum(a, np.float32(self.log_floor), out=a)
+        if self.soft_floor > 0:
+            a += np.float32(self.soft_floor)
         np.log10(a, out=a)
-        half = np.float32(-0.5 * np.log10(self.log_floor))
+        half = np.float32(self._half)
         a += half
         a *= np.float32(1.0) / half
         return a

@@ -57,6 +57,7 @@ class TrainSettings:
     sign_weight: float = 1.0
     relative_floor_rad: float | None = None  # see network.magnitude_sign_loss
     augment: bool = False  # each training sample mapped by a random symmetry of the instrument (symmetry.py)
+    soft_floor: float = 0.0  # contrast added before the log of the frames (network.InputNormalisation)
     patience: int = 4
     max_minutes: float | None = None
     validation_fraction: float = 0.05
@@ -68,6 +69,8 @@ class TrainSettings:
         for name in ("epochs", "batch_size", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.soft_floor >= 0:
+            raise ValueError(f"soft_floor is a contrast, >= 0, got {self.soft_floor}")
         if not self.learning_rate > 0 or not 0 < self.validation_fraction < 1:
             raise ValueError(f"learning_rate must be > 0 and validation_fraction in (0, 1), got "
                              f"{self.learning_rate} and {self.validation_fraction}")
@@ -126,10 +129,15 @@ class TrainResult:
 
 
 class _Data:
-    """In-memory frames (float16), actuations and targets, normalised per batch."""
+    """In-memory frames (float16), actuations and targets, normalised per batch (the soft floor,
+    the non-linear part of the map, once at load, into a copy)."""
 
     def __init__(self, arrays: dict, norm: InputNormalisation):
-        self.frames = torch.from_numpy(np.ascontiguousarray(arrays["log_contrast"]))
+        stored = torch.from_numpy(np.ascontiguousarray(arrays["log_contrast"]))
+        self.frames = stored if norm.soft_floor <= 0 else torch.empty_like(stored)
+        if norm.soft_floor > 0:
+            for i in range(0, stored.shape[0], 4096):
+                self.frames[i:i + 4096] = norm.soft_log(stored[i:i + 4096].float())
         self.act = torch.from_numpy(np.ascontiguousarray(arrays["actuation_rad"], dtype=np.float32))
         self.target = torch.from_numpy(np.ascontiguousarray(arrays["target_rad"], dtype=np.float32))
         self.norm = norm
@@ -138,7 +146,7 @@ class _Data:
         return self.target.shape[0]
 
     def batch(self, idx: torch.Tensor):
-        f = self.norm.frames_from_log(self.frames[idx].float())
+        f = self.norm.scale_log(self.frames[idx].float())
         return f, self.norm.actuation(self.act[idx]), self.target[idx]
 
 

@@ -161,7 +161,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
         arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
         inst = Instrument(spec.instrument_config, seed=0)
-        norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor)
+        norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor, soft_floor=settings.soft_floor)
         net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, **(net_kwargs or {}))
         symmetries = training_symmetries(inst, settings)
         task = bar.add_task("training", total=settings.epochs)

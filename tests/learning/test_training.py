@@ -211,3 +211,42 @@ def test_bad_training_settings_are_refused_naming_the_field():
     for fields, word in (({"epochs": 0}, "epochs"), ({"batch_size": 0}, "batch_size"), ({"learning_rate": 0}, "learning_rate")):
         with pytest.raises(ValueError, match=word):
             TrainSettings(**fields)
+
+
+def test_the_soft_floor_squeezes_dark_pixel_noise_and_maps_stored_data_as_frames():
+    from service.learning.network import InputNormalisation
+
+    peak = 0.02
+    hard, soft = InputNormalisation(peak=peak), InputNormalisation(peak=peak, soft_floor=1e-4)
+    rng = np.random.default_rng(3)
+    # a dark pixel at 1e-6 of the peak, read noise of 2e-4 of the peak: half the draws negative
+    contrast = np.concatenate([1e-6 + 2e-4 * rng.normal(size=4000), np.geomspace(1e-3, 1, 50)])
+    power = (contrast * peak).reshape(1, -1).astype(np.float32)
+    for norm in (hard, soft):  # the loop's path (frames) and the training path (stored log) agree
+        stored = norm.log_contrast(power).astype(np.float16)
+        np.testing.assert_allclose(norm.frames_from_log(torch.as_tensor(stored).float()).numpy(), norm.frames(power),
+                                   atol=2e-3)
+        np.testing.assert_allclose(norm.frames_from_log(stored.astype(np.float64)), norm.frames(power), atol=2e-3)
+    noise_hard, noise_soft = hard.frames(power)[0, :4000].std(), soft.frames(power)[0, :4000].std()
+    assert noise_soft < 0.3 * noise_hard
+    bright_hard, bright_soft = hard.frames(power)[0, 4000:], soft.frames(power)[0, 4000:]
+    assert np.all(np.diff(bright_soft) > 0) and bright_soft[-1] == pytest.approx(1.0, abs=1e-3)  # contrast 1 still maps to 1
+    assert hard.frames(power).min() == pytest.approx(-1.0, abs=1e-5) == soft.frames(power).min()  # the floor still -1
+    assert np.all(np.diff(bright_hard) > 0)
+    assert InputNormalisation(peak=peak, soft_floor=0.0) == InputNormalisation(peak=peak)  # the old models' map
+    with pytest.raises(ValueError, match="soft_floor"):
+        InputNormalisation(peak=peak, soft_floor=-1e-5)
+    with pytest.raises(ValueError, match="soft_floor"):
+        TrainSettings(soft_floor=-1.0)
+
+
+def test_training_batches_carry_the_soft_floor_and_leave_the_arrays_alone(tiny_dataset, tiny_instrument):
+    arrays, _, spec = _data(tiny_dataset)
+    stored = arrays["log_contrast"].copy()
+    norm = tiny_norm(tiny_instrument, spec.recipe)
+    soft = type(norm)(peak=norm.peak, log_floor=norm.log_floor, soft_floor=1e-4)
+    frames, _, _ = _Data(arrays, soft).batch(torch.arange(10))
+    want = soft.frames_from_log(torch.as_tensor(stored[:10]).float())
+    torch.testing.assert_close(frames, want, atol=2e-3, rtol=0)
+    np.testing.assert_array_equal(arrays["log_contrast"], stored)
+    assert not torch.allclose(frames, _Data(arrays, norm).batch(torch.arange(10))[0], atol=1e-2)
