@@ -444,6 +444,8 @@ def train(
         help="map each training pair by a random symmetry of the instrument (frame flips, mode signs)")] = False,
     soft_floor: Annotated[float, typer.Option(
         help="contrast added to the frames before the log: squeezes the dark pixels' detector noise")] = 0.0,
+    difference_scale: Annotated[float, typer.Option(
+        help="> 0: the frame difference as a third input, asinh(difference / this contrast)")] = 0.0,
     channels: Annotated[str, typer.Option(help="conv channels, comma-separated")] = "16,32,64,128",
     dense: Annotated[str, typer.Option(help="dense layers, comma-separated")] = "512,512",
     resume: Annotated[bool, typer.Option(help="carry on from the checkpoint in DATA/checkpoints/NAME")] = False,
@@ -466,7 +468,8 @@ def train(
     try:
         settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
                                  max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor,
-                                 augment=augment, soft_floor=soft_floor)
+                                 augment=augment, soft_floor=soft_floor,
+                                 difference_scale=difference_scale)
     except ValueError as e:
         _fail(str(e))
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}

@@ -126,7 +126,7 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     torch.set_num_threads(1)
     try:
         def torch_estimate(p, prev, change):
-            x = torch.as_tensor(np.stack([est.norm.frames(p), est.norm.frames(prev)])[None])
+            x = torch.as_tensor(est.norm.inputs(p[None], prev[None]))
             with torch.no_grad():
                 mag, logit = net(x, torch.as_tensor(est.norm.actuation(change)[None], dtype=torch.float32))
             return (mag * torch.where(logit >= 0, 1.0, -1.0)).numpy()[0]

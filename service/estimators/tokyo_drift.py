@@ -51,7 +51,10 @@ class TokyoDrift(Estimator):
         self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
         self.min_diversity_rad = float(min_diversity_rad)
         self._last = None  # (the last current frame as given, the buffer holding its input)
-        self._inputs = [np.empty((1, 2, ny, nx), np.float32) for _ in range(2)]
+        c = self.norm.channels
+        self._inputs = [np.empty((1, c, ny, nx), np.float32) for _ in range(2)]
+        # The floored contrast of the frame in each input buffer (the difference channel's operand).
+        self._contrast = [np.empty((ny, nx), np.float32) for _ in range(2)]
         self._slot = 0
         # The loop's path binds ONNX Runtime to preallocated buffers (no per-frame dict, conversion or
         # output allocation): one binding per input buffer, shared actuation and output buffers.
@@ -71,13 +74,13 @@ class TokyoDrift(Estimator):
     def _check_graph(self, ny: int, nx: int) -> None:
         """The graph must take what the card says (refused here, not on the first frame of a loop)."""
         shapes = {i.name: list(i.shape) for i in self.session.get_inputs()}
-        want = {"frames": [2, ny, nx], "actuation": [self.num_modes]}
+        want = {"frames": [self.norm.channels, ny, nx], "actuation": [self.num_modes]}
         for name, tail in want.items():
             if name not in shapes or shapes[name][1:] != tail:
                 raise ValueError(f"the ONNX graph's input {name!r} is {shapes.get(name)}, the card says (batch, "
                                  f"{', '.join(map(str, tail))})")
         try:
-            mag, logit = self.session.run(None, {"frames": np.zeros((1, 2, ny, nx), np.float32),
+            mag, logit = self.session.run(None, {"frames": np.zeros((1, self.norm.channels, ny, nx), np.float32),
                                                  "actuation": np.zeros((1, self.num_modes), np.float32)})
         except Exception as e:
             raise ValueError(f"the ONNX graph does not run: {e}") from None
@@ -86,7 +89,7 @@ class TokyoDrift(Estimator):
 
     def predict(self, frames: np.ndarray, previous: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Batched inference: (B, ny, nx) power frames -> (coefficients (B, M), P(positive) (B, M))."""
-        return self._run(np.stack([self.norm.frames(frames), self.norm.frames(previous)], axis=1), dm_change_rad)
+        return self._run(self.norm.inputs(frames, previous), dm_change_rad)
 
     def _run(self, x: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a = np.asarray(self.norm.actuation(np.asarray(dm_change_rad, dtype=np.float64)), dtype=np.float32)
@@ -108,15 +111,20 @@ class TokyoDrift(Estimator):
         # Two input buffers, used in turn: the current frame goes into one; in a loop the previous
         # frame is the array given as the current one last time, whose input is the other buffer.
         slot = self._slot = 1 - self._slot
-        self.norm.frames(p, out=self._inputs[slot][0, 0])
+        c = self.norm.contrast(p, out=self._contrast[slot])
+        self.norm.frames_of_contrast(c, out=self._inputs[slot][0, 0])
         self._last = (frame, slot)
         if (prev is None and not reused) or np.linalg.norm(d) < self.min_diversity_rad:
             return self.first_step()
         x = self._inputs[slot]
         if reused:
             x[0, 1] = self._inputs[last[1]][0, 0]
-        else:
-            self.norm.frames(prev, out=x[0, 1])
+            cp = self._contrast[last[1]]
+        else:  # the other buffer's contrast is free: only this slot is ever reused
+            cp = self.norm.contrast(prev, out=self._contrast[1 - slot])
+            self.norm.frames_of_contrast(cp, out=x[0, 1])
+        if x.shape[1] == 3:
+            self.norm.difference(c, cp, out=x[0, 2])
         np.divide(d, self.norm.actuation_scale_rad, out=self._act[0], casting="same_kind")
         self.session.run_with_iobinding(self._bindings[slot])
         logit = self._logit[0].astype(np.float64)

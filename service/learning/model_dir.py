@@ -45,7 +45,7 @@ def export_onnx(net: TokyoDriftNet) -> bytes:
 
     net = net.eval()
     ny, nx = net.config.frame_shape
-    f, a = torch.zeros(1, 2, ny, nx), torch.zeros(1, net.config.num_modes)
+    f, a = torch.zeros(1, net.config.in_channels, ny, nx), torch.zeros(1, net.config.num_modes)
     buf = io.BytesIO()
     axes = {k: {0: "batch"} for k in ("frames", "actuation", "magnitude", "sign_logits")}
     with warnings.catch_warnings():

@@ -1,13 +1,15 @@
 """The Tokyo Drift network (the paper's section 3), configurable and small.
 
-Two frames as two channels -> a stack of stride-2 convolutions (batch norm, ReLU) -> flattened,
+Two frames as two channels (and, when the normalisation asks for it, their difference as a
+third) -> a stack of stride-2 convolutions (batch norm, ReLU) -> flattened,
 concatenated with the DM actuation between the frames -> dense layers (ReLU) -> two heads:
 per-mode magnitude (rad, non-negative, trained with MAE) and per-mode sign (logits, BCE).
 The paper found that one regression head does not learn; the split is kept.
 
 ``InputNormalisation`` is the one definition of what the network sees, saved in the model
 card: frames as log10 of the pixel power over the unocculted peak, floored, plus a soft floor
-when one is set, mapped linearly to about [-1, 1]; the actuation divided by a scale in rad.
+when one is set, mapped linearly to about [-1, 1]; with a difference scale, the current frame
+minus the previous one in contrast, asinh-compressed; the actuation divided by a scale in rad.
 """
 
 from __future__ import annotations
@@ -32,17 +34,31 @@ class InputNormalisation:
     log alone spreads that noise over decades; log10(contrast + soft_floor) squeezes it below
     about the soft floor and keeps the log above it. The data shards store the floored log
     contrast, so the soft floor is a choice of training, applied to stored data as to frames.
+    ``difference_scale``: when above 0, a third input channel, the frame difference (current minus
+    previous, floored contrasts) as asinh(difference / scale) / asinh(1 / scale): linear below
+    the scale, logarithmic above, signed, 1 at a difference of 1. The DM change is the diversity:
+    what it did to the frame is linear in the unknown field, which the difference shows as it is
+    (a difference of logs shows a ratio), and a static field outside the corrected modes enters it
+    only through its product with the diversity.
     """
 
     peak: float
     log_floor: float = 1e-7
     actuation_scale_rad: float = 1.0
     soft_floor: float = 0.0
+    difference_scale: float = 0.0
 
     def __post_init__(self):
-        if not self.peak > 0 or not self.log_floor > 0 or not self.soft_floor >= 0 or not self.actuation_scale_rad > 0:
-            raise ValueError(f"normalisation: peak, log_floor and actuation_scale_rad must be > 0 and soft_floor "
-                             f">= 0, got {self.peak}, {self.log_floor}, {self.actuation_scale_rad}, {self.soft_floor}")
+        if (not self.peak > 0 or not self.log_floor > 0 or not self.actuation_scale_rad > 0
+                or not self.soft_floor >= 0 or not self.difference_scale >= 0):
+            raise ValueError(f"normalisation: peak, log_floor and actuation_scale_rad must be > 0, soft_floor and "
+                             f"difference_scale >= 0; got {self.peak}, {self.log_floor}, {self.actuation_scale_rad}, "
+                             f"{self.soft_floor}, {self.difference_scale}")
+
+    @property
+    def channels(self) -> int:
+        """Input channels: the current and the previous frame, and their difference when asked for."""
+        return 3 if self.difference_scale > 0 else 2
 
     @property
     def _half(self) -> float:
@@ -69,18 +85,50 @@ class InputNormalisation:
         half = self._half
         return (log_c + half) / half
 
+    def contrast(self, power: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Pixel power -> floored contrast, float32 (what the stored log is the log of)."""
+        a = np.multiply(power, np.float32(1.0 / self.peak), out=out, dtype=np.float32, casting="same_kind")
+        return np.maximum(a, np.float32(self.log_floor), out=a)
+
     def frames(self, power: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Pixel power -> network input, float32 (the same map as ``frames_from_log(log_contrast)``),
         into ``out`` when given (a preallocated float32 buffer of the frame's shape)."""
-        a = np.multiply(power, np.float32(1.0 / self.peak), out=out, dtype=np.float32, casting="same_kind")
-        np.maximum(a, np.float32(self.log_floor), out=a)
-        if self.soft_floor > 0:
-            a += np.float32(self.soft_floor)
+        c = self.contrast(power, out=out)
+        return self.frames_of_contrast(c, out=c)
+
+    def frames_of_contrast(self, contrast: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Floored contrast (``contrast``) -> a frame's network input, float32, into ``out`` (which
+        may be ``contrast`` itself)."""
+        a = np.add(contrast, np.float32(self.soft_floor), out=out, dtype=np.float32, casting="same_kind")
         np.log10(a, out=a)
         half = np.float32(self._half)
         a += half
         a *= np.float32(1.0) / half
         return a
+
+    def difference(self, contrast, previous_contrast, out=None):
+        """Floored contrasts (numpy float32 or torch) -> the difference channel, into ``out`` (numpy)."""
+        s = self.difference_scale
+        if isinstance(contrast, torch.Tensor):
+            return torch.asinh((contrast - previous_contrast) / s) / float(np.arcsinh(1.0 / s))
+        a = np.subtract(contrast, previous_contrast, out=out, dtype=np.float32, casting="same_kind")
+        a *= np.float32(1.0 / s)
+        np.arcsinh(a, out=a)
+        a *= np.float32(1.0 / np.arcsinh(1.0 / s))
+        return a
+
+    def difference_from_log(self, log_pair):
+        """Stored log contrast (B, 2, ny, nx), torch -> the difference channel (B, 1, ny, nx)."""
+        c = 10.0 ** log_pair.float()
+        return self.difference(c[:, :1], c[:, 1:2])
+
+    def inputs(self, power: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """(B, ny, nx) power frames, current and previous -> the network's (B, channels, ny, nx) input."""
+        c, cp = self.contrast(power), self.contrast(previous)
+        parts = [self.frames_of_contrast(c), self.frames_of_contrast(cp)]
+        if self.channels == 3:
+            parts.append(self.difference(c, cp))
+        return np.stack(parts, axis=1)
 
     def actuation(self, a):
         return a / self.actuation_scale_rad
@@ -99,6 +147,7 @@ class NetworkConfig:
     kernel: int = 3
     dense: tuple[int, ...] = (512, 512)
     dropout: float = 0.0
+    in_channels: int = 2  # InputNormalisation.channels
 
     def __post_init__(self):
         ny, nx = self.frame_shape
@@ -118,16 +167,17 @@ class NetworkConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "NetworkConfig":
         return cls(frame_shape=tuple(d["frame_shape"]), num_modes=int(d["num_modes"]), channels=tuple(d["channels"]),
-                   kernel=int(d["kernel"]), dense=tuple(d["dense"]), dropout=float(d.get("dropout", 0.0)))
+                   kernel=int(d["kernel"]), dense=tuple(d["dense"]), dropout=float(d.get("dropout", 0.0)),
+                   in_channels=int(d.get("in_channels", 2)))
 
 
 class TokyoDriftNet(nn.Module):
-    """forward(frames (B, 2, ny, nx), actuation (B, M)) -> (magnitude (B, M), sign logits (B, M))."""
+    """forward(frames (B, in_channels, ny, nx), actuation (B, M)) -> (magnitude (B, M), sign logits (B, M))."""
 
     def __init__(self, config: NetworkConfig):
         super().__init__()
         self.config = config
-        layers, c_in = [], 2
+        layers, c_in = [], config.in_channels
         for c in config.channels:
             layers += [nn.Conv2d(c_in, c, config.kernel, stride=2, padding=config.kernel // 2, bias=False),
                        nn.BatchNorm2d(c), nn.ReLU(inplace=True)]

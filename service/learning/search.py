@@ -56,7 +56,8 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
     shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
     arrays = load_arrays(data_dir, shards)
     inst = Instrument(spec.instrument_config, seed=0)
-    norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor, soft_floor=settings.soft_floor)
+    norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor, soft_floor=settings.soft_floor,
+                              difference_scale=settings.difference_scale)
     symmetries = training_symmetries(inst, settings)
     Path(storage_file).parent.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -70,7 +71,8 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
 
     def objective(trial):
         train_fields, net_fields = suggest(trial)
-        net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, **net_fields)
+        net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, in_channels=norm.channels,
+                                **net_fields)
 
         def report(epoch, row):
             trial.report(objective_value(row), epoch)

@@ -58,6 +58,7 @@ class TrainSettings:
     relative_floor_rad: float | None = None  # see network.magnitude_sign_loss
     augment: bool = False  # each training sample mapped by a random symmetry of the instrument (symmetry.py)
     soft_floor: float = 0.0  # contrast added before the log of the frames (network.InputNormalisation)
+    difference_scale: float = 0.0  # > 0: the frame difference as a third input channel (the same)
     patience: int = 4
     max_minutes: float | None = None
     validation_fraction: float = 0.05
@@ -69,8 +70,9 @@ class TrainSettings:
         for name in ("epochs", "batch_size", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if not self.soft_floor >= 0:
-            raise ValueError(f"soft_floor is a contrast, >= 0, got {self.soft_floor}")
+        if not self.soft_floor >= 0 or not self.difference_scale >= 0:
+            raise ValueError(f"soft_floor and difference_scale are contrasts, >= 0, got {self.soft_floor} and "
+                             f"{self.difference_scale}")
         if not self.learning_rate > 0 or not 0 < self.validation_fraction < 1:
             raise ValueError(f"learning_rate must be > 0 and validation_fraction in (0, 1), got "
                              f"{self.learning_rate} and {self.validation_fraction}")
@@ -129,15 +131,20 @@ class TrainResult:
 
 
 class _Data:
-    """In-memory frames (float16), actuations and targets, normalised per batch (the soft floor,
-    the non-linear part of the map, once at load, into a copy)."""
+    """In-memory frames (float16), actuations and targets, normalised per batch. The non-linear
+    parts of the map (the soft floor, the difference channel) are made once at load, into copies."""
 
     def __init__(self, arrays: dict, norm: InputNormalisation):
         stored = torch.from_numpy(np.ascontiguousarray(arrays["log_contrast"]))
         self.frames = stored if norm.soft_floor <= 0 else torch.empty_like(stored)
-        if norm.soft_floor > 0:
+        self.difference = None if norm.channels == 2 else torch.empty_like(stored[:, :1])
+        if norm.soft_floor > 0 or self.difference is not None:
             for i in range(0, stored.shape[0], 4096):
-                self.frames[i:i + 4096] = norm.soft_log(stored[i:i + 4096].float())
+                chunk = stored[i:i + 4096]
+                if norm.soft_floor > 0:
+                    self.frames[i:i + 4096] = norm.soft_log(chunk.float())
+                if self.difference is not None:
+                    self.difference[i:i + 4096] = norm.difference_from_log(chunk)
         self.act = torch.from_numpy(np.ascontiguousarray(arrays["actuation_rad"], dtype=np.float32))
         self.target = torch.from_numpy(np.ascontiguousarray(arrays["target_rad"], dtype=np.float32))
         self.norm = norm
@@ -147,6 +154,8 @@ class _Data:
 
     def batch(self, idx: torch.Tensor):
         f = self.norm.scale_log(self.frames[idx].float())
+        if self.difference is not None:
+            f = torch.cat([f, self.difference[idx].float()], dim=1)
         return f, self.norm.actuation(self.act[idx]), self.target[idx]
 
 
@@ -260,6 +269,9 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     """
     if settings.threads:
         torch.set_num_threads(settings.threads)
+    if net_config.in_channels != norm.channels:
+        raise ValueError(f"the network takes {net_config.in_channels} input channels, the normalisation makes "
+                         f"{norm.channels}")
     if settings.augment and not symmetries:
         raise ValueError("augment is set but no symmetry of the instrument was given (symmetry.find_symmetries)")
     symmetries = list(symmetries) if settings.augment else []

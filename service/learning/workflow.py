@@ -161,8 +161,10 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
         arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
         inst = Instrument(spec.instrument_config, seed=0)
-        norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor, soft_floor=settings.soft_floor)
-        net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes, **(net_kwargs or {}))
+        norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor, soft_floor=settings.soft_floor,
+                              difference_scale=settings.difference_scale)
+        net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes,
+                                in_channels=norm.channels, **(net_kwargs or {}))
         symmetries = training_symmetries(inst, settings)
         task = bar.add_task("training", total=settings.epochs)
         result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
@@ -178,7 +180,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "coronagraph": cfg.coronagraph.kind,
         "modes": {"basis": "zernike-noll", "first_noll": inst.first_noll, "num_modes": inst.num_modes, "units": "rad"},
         "frame_shape": list(inst.frame_shape), "normalisation": norm.to_dict(),
-        "inputs": {"frames": "(B, 2, ny, nx): channel 0 the current frame, 1 the previous, normalised",
+        "inputs": {"frames": f"(B, {norm.channels}, ny, nx): channel 0 the current frame, 1 the previous, normalised"
+                             + (", 2 their difference" if norm.channels == 3 else ""),
                    "actuation": "(B, modes): DM command change previous -> current, / actuation_scale_rad"},
         "outputs": {"magnitude": "(B, modes) rad", "sign_logits": "(B, modes): P(coefficient > 0) = sigmoid"},
         "data": {"directory": str(data_dir), "recipe": spec.recipe.model_dump(mode="json"), "seed": spec.seed,

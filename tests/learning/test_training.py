@@ -13,7 +13,7 @@ from service.estimators.tokyo_drift import TokyoDrift
 from service.learning.dataset import load_arrays, read_spec
 from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
                                         load_td_estimator, read_model)
-from service.learning.network import TokyoDriftNet
+from service.learning.network import NetworkConfig, TokyoDriftNet
 from service.learning.train import TrainSettings, _Data, evaluate_loss, train
 from service.optics.instrument import Instrument
 
@@ -250,3 +250,63 @@ def test_training_batches_carry_the_soft_floor_and_leave_the_arrays_alone(tiny_d
     torch.testing.assert_close(frames, want, atol=2e-3, rtol=0)
     np.testing.assert_array_equal(arrays["log_contrast"], stored)
     assert not torch.allclose(frames, _Data(arrays, norm).batch(torch.arange(10))[0], atol=1e-2)
+
+
+def test_a_difference_channel_model_trains_and_its_loop_path_matches_the_batch_and_torch(tiny_dataset,
+                                                                                         tiny_instrument, tmp_path):
+    from service.learning.workflow import train_model
+
+    from .conftest import TINY_NET
+
+    settings = TrainSettings(epochs=1, batch_size=50, seed=0, soft_floor=1e-4, difference_scale=1e-4)
+    card = train_model(tiny_dataset, tmp_path / "tiny-diff", None, settings, TINY_NET, command=["lowfc", "train"])
+    assert card["normalisation"]["difference_scale"] == 1e-4 and card["network"]["in_channels"] == 3
+    assert "2 their difference" in card["inputs"]["frames"]
+    card, net = load_network(tmp_path / "tiny-diff")
+    td = load_td_estimator(tmp_path / "tiny-diff", tiny_instrument)
+    rng = np.random.default_rng(1)
+    states = rng.normal(size=(3, 20)) * 0.3
+    powers = tiny_instrument.images(states)
+    x = td.norm.inputs(powers[1:2], powers[0:1])
+    assert x.shape == (1, 3, 32, 32)
+    diff = (powers[1] - powers[0]) / td.norm.peak  # the floor is far below these pixels' differences
+    bright = np.abs(diff) > 1e-2
+    np.testing.assert_allclose(x[0, 2][bright], np.arcsinh(diff[bright] / 1e-4) / np.arcsinh(1e4), rtol=1e-3)
+    # the stored data's path (float16 log contrast) gives the loop's input
+    stored = np.stack([td.norm.log_contrast(powers[1:2]), td.norm.log_contrast(powers[0:1])], axis=1)
+    from_data = _Data({"log_contrast": stored.astype(np.float16), "actuation_rad": np.zeros((1, 20)),
+                       "target_rad": np.zeros((1, 20))}, td.norm).batch(torch.arange(1))[0]
+    np.testing.assert_allclose(from_data.numpy()[:, :2], x[:, :2], atol=3e-3)
+    # float16 logs hold a contrast to about 0.3 %: where the difference is small against the pixel
+    # (a bright pixel), the stored data's difference carries that; about photon noise at 1e8 photons
+    np.testing.assert_allclose(from_data.numpy()[:, 2], x[:, 2], atol=0.03)
+    # the loop path (buffers, the previous frame reused) = the batch path = torch
+    change = states[1] - states[0]
+    td.estimate(powers[0])
+    loop = td.estimate(powers[1], powers[0], change).coefficients_rad
+    batch, _ = td.predict(powers[1:2], powers[0:1], change[None])
+    np.testing.assert_allclose(loop, batch[0], atol=1e-5)
+    reused = td.estimate(powers[2], powers[1], states[2] - states[1]).coefficients_rad
+    fresh, _ = td.predict(powers[2:3], powers[1:2], (states[2] - states[1])[None])
+    np.testing.assert_allclose(reused, fresh[0], atol=1e-5)
+    with torch.no_grad():
+        mag, logit = net(torch.as_tensor(x), torch.as_tensor(change[None], dtype=torch.float32))
+    np.testing.assert_allclose(batch[0], (mag * torch.where(logit >= 0, 1.0, -1.0)).numpy()[0], atol=1e-5)
+
+
+def test_a_normalisation_and_a_network_that_disagree_on_the_channels_are_refused(tiny_model, tiny_instrument,
+                                                                                   tiny_dataset, tmp_path):
+    shutil.copytree(tiny_model, tmp_path / "m")
+    card = json.loads((tmp_path / "m" / "card.json").read_text())
+    card["normalisation"]["difference_scale"] = 1e-4  # three channels; the graph takes two
+    (tmp_path / "m" / "card.json").write_text(json.dumps(card))
+    with pytest.raises(ValueError, match="input 'frames' is .* the card says .*3, 32, 32"):
+        load_td_estimator(tmp_path / "m", tiny_instrument)
+    arrays, sizes, spec = _data(tiny_dataset)
+    norm = tiny_norm(tiny_instrument, spec.recipe)
+    diff = type(norm)(peak=norm.peak, log_floor=norm.log_floor, difference_scale=1e-4)
+    with pytest.raises(ValueError, match="3 input channels, the normalisation makes 2"):
+        train(arrays, sizes, NetworkConfig(**{**tiny_net_config(tiny_instrument).__dict__, "in_channels": 3}), norm,
+              TrainSettings(epochs=1))
+    with pytest.raises(ValueError, match="2 input channels, the normalisation makes 3"):
+        train(arrays, sizes, tiny_net_config(tiny_instrument), diff, TrainSettings(epochs=1))
