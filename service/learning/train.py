@@ -359,7 +359,8 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         end = None
         if epoch - best_epoch >= settings.patience:
             end = f"early stop: no validation improvement for {settings.patience} epochs"
-        elif ranks.any(settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes):
+        elif epoch < settings.epochs - 1 and ranks.any(  # past the budget with epochs left (every rank alike)
+                settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes):
             end = f"time budget of {settings.max_minutes:g} min"
         if ckdir is not None and ranks.root:
             _save_checkpoint(ckdir, net, opt, sched, best_state,

@@ -46,6 +46,9 @@ def test_checkpoints_resume_to_the_same_weights(tiny_dataset, tiny_instrument, t
     first = train(arrays, sizes, cfg, norm, TrainSettings(epochs=3, batch_size=100, seed=2, patience=10,
                                                           max_minutes=0.0), tmp_path / "ck")
     assert len(first.history) == 1  # the time budget stopped it after one epoch, checkpoint written
+    assert first.stopped.startswith("time budget")
+    last = train(arrays, sizes, cfg, norm, TrainSettings(epochs=1, batch_size=100, seed=2, max_minutes=0.0))
+    assert last.stopped == "epochs"  # the budget ran out with the last epoch: every epoch ran
     assert (tmp_path / "ck" / "checkpoint.safetensors").exists() and not (tmp_path / "ck" / "checkpoint.json").exists()
     resumed = train(arrays, sizes, cfg, norm, full, tmp_path / "ck", resume=True)
     assert [h["epoch"] for h in resumed.history] == [0, 1, 2]
