@@ -123,7 +123,7 @@ class TokyoDrift(Estimator):
         else:  # the other buffer's contrast is free: only this slot is ever reused
             cp = self.norm.contrast(prev, out=self._contrast[1 - slot])
             self.norm.frames_of_contrast(cp, out=x[0, 1])
-        if x.shape[1] == 3:
+        if self.norm.channels == 3:
             self.norm.difference(c, cp, out=x[0, 2])
         np.divide(d, self.norm.actuation_scale_rad, out=self._act[0], casting="same_kind")
         self.session.run_with_iobinding(self._bindings[slot])

@@ -43,7 +43,7 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
 
     from ..optics.instrument import Instrument
     from .dataset import load_arrays, read_spec, shard_path
-    from .network import InputNormalisation, NetworkConfig
+    from .network import NetworkConfig
     from .symmetry import training_symmetries
     from .train import train
     from .workflow import make_dataset
@@ -56,8 +56,7 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
     shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
     arrays = load_arrays(data_dir, shards)
     inst = Instrument(spec.instrument_config, seed=0)
-    norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor, soft_floor=settings.soft_floor,
-                              difference_scale=settings.difference_scale)
+    norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
     symmetries = training_symmetries(inst, settings)
     Path(storage_file).parent.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)

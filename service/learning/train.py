@@ -80,6 +80,11 @@ class TrainSettings:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def normalisation(self, peak: float, log_floor: float) -> InputNormalisation:
+        """The network's input map for an instrument's peak and a dataset's floor, with these settings'."""
+        return InputNormalisation(peak=peak, log_floor=log_floor, soft_floor=self.soft_floor,
+                                  difference_scale=self.difference_scale)
+
 
 @dataclass(frozen=True)
 class Ranks:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import DatasetSpec, generate, read_spec, shard_path
-from .network import InputNormalisation, NetworkConfig
+from .network import NetworkConfig
 from .recipe import DataRecipe
 
 __all__ = ["RECIPES", "load_recipe", "make_dataset", "train_model"]
@@ -161,8 +161,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
         arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
         inst = Instrument(spec.instrument_config, seed=0)
-        norm = InputNormalisation(peak=inst.unocculted_peak, log_floor=spec.recipe.log_floor, soft_floor=settings.soft_floor,
-                              difference_scale=settings.difference_scale)
+        norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
         net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes,
                                 in_channels=norm.channels, **(net_kwargs or {}))
         symmetries = training_symmetries(inst, settings)
