@@ -283,13 +283,15 @@ def test_a_difference_channel_model_trains_and_its_loop_path_matches_the_batch_a
     # float16 logs hold a contrast to about 0.3 %: where the difference is small against the pixel
     # (a bright pixel), the stored data's difference carries that; about photon noise at 1e8 photons
     np.testing.assert_allclose(from_data.numpy()[:, 2], x[:, 2], atol=0.03)
-    # the loop path (buffers, the previous frame reused) = the batch path = torch
+    # the loop path (buffers; the previous frame reused when it is the array given last) = batch = torch
+    p0, p1, p2 = powers  # the same objects each call, as a loop hands them on
     change = states[1] - states[0]
-    td.estimate(powers[0])
-    loop = td.estimate(powers[1], powers[0], change).coefficients_rad
+    td.estimate(p0)
+    loop = td.estimate(p1, p0, change).coefficients_rad
     batch, _ = td.predict(powers[1:2], powers[0:1], change[None])
     np.testing.assert_allclose(loop, batch[0], atol=1e-5)
-    reused = td.estimate(powers[2], powers[1], states[2] - states[1]).coefficients_rad
+    assert td._last[0] is p1
+    reused = td.estimate(p2, p1, states[2] - states[1]).coefficients_rad
     fresh, _ = td.predict(powers[2:3], powers[1:2], (states[2] - states[1])[None])
     np.testing.assert_allclose(reused, fresh[0], atol=1e-5)
     with torch.no_grad():
