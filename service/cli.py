@@ -377,15 +377,34 @@ def bench_loop(
         _fail(str(e))
 
 
-def _dataset_spec(preset, set_, recipe, pairs, shard_size, seed):
+def _dataset_spec(preset, set_, recipe, pairs, shard_size, seed, policy=None, loop_steps=10, loop_gain="0.2,1.0"):
     from .files import resolve_instrument_config
-    from .learning.dataset import DatasetSpec
+    from .learning.dataset import DatasetSpec, LoopPolicy
     from .learning.workflow import load_recipe, pairs_to_shards
 
     if pairs < 1 or shard_size < 1:
         _fail("--pairs and --shard-size must be positive")
     cfg = resolve_instrument_config(preset, set_)
-    return DatasetSpec(cfg, load_recipe(recipe), seed, shard_size, pairs_to_shards(pairs, shard_size))
+    loop = None
+    if policy is not None:
+        loop = LoopPolicy.of_model(policy, steps=loop_steps, gain_range=_gain_range(loop_gain))
+    return DatasetSpec(cfg, load_recipe(recipe), seed, shard_size, pairs_to_shards(pairs, shard_size), loop)
+
+
+def _gain_range(text: str) -> tuple[float, float]:
+    try:
+        gains = tuple(float(g) for g in text.split(","))
+    except ValueError:
+        gains = ()
+    if len(gains) != 2:
+        _fail(f"--loop-gain is LOW,HIGH, got {text!r}")
+    return gains
+
+
+PolicyOpt = Annotated[Optional[str], typer.Option(
+    help="on-policy data: the pairs of closed loops that this model directory steers")]
+LoopStepsOpt = Annotated[int, typer.Option(help="with --policy: pairs per loop (divides --shard-size)")]
+LoopGainOpt = Annotated[str, typer.Option(help="with --policy: LOW,HIGH range of the loop gain")]
 
 
 RecipeOpt = Annotated[str, typer.Option(help="'ideal', 'randomised', 'mixed' (randomised, a quarter ideal) or a JSON file of recipe fields")]
@@ -400,6 +419,7 @@ def data_generate(
     seed: Annotated[int, typer.Option(help="base seed; shard k is drawn with (seed, k)")] = 0,
     workers: Annotated[int, typer.Option(help="processes making shards")] = 2,
     shards: Annotated[Optional[str], typer.Option(help="only these shards, e.g. 0-9 (a job array's slice)")] = None,
+    policy: PolicyOpt = None, loop_steps: LoopStepsOpt = 10, loop_gain: LoopGainOpt = "0.2,1.0",
 ):
     """Make Tokyo Drift training pairs (resumable: shards on disk are kept)."""
     from rich.console import Console
@@ -409,7 +429,7 @@ def data_generate(
     from .learning.workflow import make_dataset
 
     try:
-        spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed)
+        spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed, policy, loop_steps, loop_gain)
         with Progress(transient=True) as bar:
             task = bar.add_task("shards", total=spec.num_shards)
             if shards:
@@ -453,16 +473,25 @@ def train(
         help="under torchrun: 'shards' splits the training shards across the ranks, 'all' gives each rank all")] = "shards",
     search: Annotated[Optional[int], typer.Option(help="run an Optuna TPE + Hyperband search of this many trials")] = None,
     study: Annotated[str, typer.Option(help="SQLite file of the search (resumes)")] = "out/td-search.sqlite",
+    init: Annotated[Optional[str], typer.Option(
+        help="fine-tune this model directory (its network and weights; repeat its normalisation options)")] = None,
+    policy: PolicyOpt = None, loop_steps: LoopStepsOpt = 10, loop_gain: LoopGainOpt = "0.2,1.0",
+    loop_rounds: Annotated[int, typer.Option(
+        help="then this many rounds of on-policy data (closed loops the last model steers) and fine-tuning")] = 0,
+    loop_pairs: Annotated[int, typer.Option(help="pairs of each round")] = 50_000,
+    loop_epochs: Annotated[int, typer.Option(help="fine-tuning epochs of each round")] = 3,
+    loop_learning_rate: Annotated[float, typer.Option(help="peak learning rate of the rounds")] = 5e-4,
 ):
     """Train a Tokyo Drift model into a model directory (card, safetensors weights, ONNX)."""
     from rich.console import Console
 
     from .learning.train import TrainSettings
-    from .learning.workflow import train_model
+    from .learning.workflow import LoopRounds, train_model, train_with_loop_rounds
 
     console = Console()
     try:
-        spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed) if pairs else None
+        spec = (_dataset_spec(preset, set_, recipe, pairs, shard_size, seed, policy, loop_steps, loop_gain)
+                if pairs else None)
     except ValueError as e:
         _fail(str(e))
     try:
@@ -473,6 +502,14 @@ def train(
     except ValueError as e:
         _fail(str(e))
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}
+    if search and (init or loop_rounds):
+        _fail("--search trains new networks: it takes no --init or --loop-rounds")
+    if loop_rounds and policy:
+        _fail("--loop-rounds makes its own policies (the last model of each round): give no --policy")
+    try:
+        loop = LoopRounds(loop_rounds, loop_pairs, loop_epochs, loop_learning_rate, loop_steps, _gain_range(loop_gain))
+    except ValueError as e:
+        _fail(str(e))
     try:
         if search:
             from .learning.search import run_search
@@ -480,7 +517,12 @@ def train(
             best = run_search(data, spec, settings, search, study, workers=workers, console=console)
             console.print(f"best trial {best['number']}: validation loss {best['value']:.4f}, {best['params']}")
             return
-        card = train_model(data, out, spec, settings, net, workers, resume, console, rank_data=rank_data)
+        if loop.rounds:
+            card = train_with_loop_rounds(data, out, spec, settings, loop, net, workers, resume, console,
+                                          init_model=init)
+        else:
+            card = train_model(data, out, spec, settings, net, workers, resume, console, rank_data=rank_data,
+                               init_model=init)
     except (ValueError, RuntimeError, FileNotFoundError) as e:
         _fail(str(e))
     t = card["training"]

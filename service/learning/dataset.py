@@ -21,33 +21,95 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .recipe import DataRecipe, Generator
 
-__all__ = ["DatasetSpec", "generate", "generate_shard", "load_arrays", "shard_path", "read_spec"]
+__all__ = ["DatasetSpec", "LoopPolicy", "generate", "generate_shard", "load_arrays", "shard_path", "read_spec"]
 
 SPEC_FILE = "dataset.json"
 
 
-class DatasetSpec:
-    """What a dataset directory is made of."""
+class LoopPolicy(BaseModel):
+    """On-policy data (``Generator.closed_loop_sample``): the model whose closed loops make the
+    pairs, the loop steps per initial error and the range of the loop gain."""
 
-    def __init__(self, instrument_config, recipe: DataRecipe, seed: int, shard_size: int, num_shards: int):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model: str = Field(description="model directory steering the loops")
+    weights_sha256: str = Field(description="its weights (the data depends on them)")
+    steps: int = Field(10, ge=1, le=100, description="pairs per loop")
+    gain_range: tuple[float, float] = Field((0.2, 1.0), description="uniform range of the loop gain")
+
+    @model_validator(mode="after")
+    def _check(self):
+        lo, hi = self.gain_range
+        if not 0 < lo <= hi <= 1:
+            raise ValueError(f"gain_range: 0 < low <= high <= 1, got ({lo}, {hi})")
+        return self
+
+    @classmethod
+    def of_model(cls, directory, **kw) -> "LoopPolicy":
+        from .model_dir import WEIGHTS, ModelDirectoryError, load_card
+
+        sha = load_card(directory)["files"].get(WEIGHTS, {}).get("sha256")
+        if sha is None:
+            raise ModelDirectoryError(f"{directory}: the card gives no sha256 for {WEIGHTS}")
+        return cls(model=str(directory), weights_sha256=sha, **kw)
+
+    def load(self, instrument):
+        """The policy function of ``closed_loop_sample``: the model's torch network (its weights
+        checked against ``weights_sha256``) on the instrument it must match."""
+        import torch
+
+        from .model_dir import WEIGHTS, ModelDirectoryError, check_matches, load_network
+        from .network import InputNormalisation
+
+        card, net = load_network(self.model)
+        if card["files"][WEIGHTS]["sha256"] != self.weights_sha256:
+            raise ModelDirectoryError(f"{self.model} is not the model this dataset was made with (its weights "
+                                      f"changed): make the data with it again, in another directory")
+        check_matches(card, instrument)
+        norm = InputNormalisation(**card["normalisation"])
+
+        @torch.no_grad()
+        def policy(current, previous, change):
+            x = torch.from_numpy(norm.inputs(current.numpy(), previous.numpy()))
+            mag, logit = net(x, torch.as_tensor(norm.actuation(change), dtype=torch.float32))
+            return (mag * torch.where(logit >= 0, 1.0, -1.0)).numpy()
+
+        return policy
+
+
+class DatasetSpec:
+    """What a dataset directory is made of: random pairs of the recipe, or with a ``policy`` the
+    pairs of closed loops that a model steers over the recipe's instruments."""
+
+    def __init__(self, instrument_config, recipe: DataRecipe, seed: int, shard_size: int, num_shards: int,
+                 policy: LoopPolicy | None = None):
         self.instrument_config, self.recipe = instrument_config, recipe
         self.seed, self.shard_size, self.num_shards = int(seed), int(shard_size), int(num_shards)
+        self.policy = policy
+        if policy is not None and self.shard_size % policy.steps:
+            raise ValueError(f"a shard of on-policy data holds whole loops: shard_size {self.shard_size} is not a "
+                             f"multiple of the {policy.steps} steps per loop")
 
     def to_dict(self) -> dict:
-        return {"instrument": self.instrument_config.model_dump(mode="json"), "recipe": self.recipe.model_dump(mode="json"),
-                "seed": self.seed, "shard_size": self.shard_size, "num_shards": self.num_shards,
-                "layout": "log_contrast (N, 2, ny, nx) float16: channel 0 current frame, 1 previous; "
-                          "actuation_rad = DM change previous -> current; target_rad = current error"}
+        d = {"instrument": self.instrument_config.model_dump(mode="json"), "recipe": self.recipe.model_dump(mode="json"),
+             "seed": self.seed, "shard_size": self.shard_size, "num_shards": self.num_shards,
+             "layout": "log_contrast (N, 2, ny, nx) float16: channel 0 current frame, 1 previous; "
+                       "actuation_rad = DM change previous -> current; target_rad = current error"}
+        if self.policy is not None:
+            d["policy"] = self.policy.model_dump(mode="json")
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "DatasetSpec":
         from ..optics.presets import InstrumentConfig
 
+        policy = None if d.get("policy") is None else LoopPolicy.model_validate(d["policy"])
         return cls(InstrumentConfig.model_validate(d["instrument"]), DataRecipe.model_validate(d["recipe"]),
-                   d["seed"], d["shard_size"], d["num_shards"])
+                   d["seed"], d["shard_size"], d["num_shards"], policy)
 
 
 def shard_path(directory, k: int) -> Path:
@@ -71,8 +133,8 @@ def write_spec(directory, spec: DatasetSpec) -> None:
         old = json.loads(p.read_text())
         # Read back through the models: a field added since, at its default, is the same data.
         known = DatasetSpec.from_dict(old).to_dict()
-        for k in ("instrument", "recipe", "seed", "shard_size"):
-            if known[k] != doc[k]:
+        for k in ("instrument", "recipe", "seed", "shard_size", "policy"):
+            if known.get(k) != doc.get(k):
                 raise ValueError(f"{directory} already holds a dataset with a different {k}; choose another directory")
         if int(old.get("num_shards", 0)) >= spec.num_shards:
             return  # the same data, as large or larger: nothing to write
@@ -106,15 +168,23 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 
 def make_generator(spec: DatasetSpec) -> Generator:
+    """The spec's generator; with a policy, its loaded policy function as ``gen.policy``."""
     from ..optics.instrument import Instrument
 
-    return Generator(Instrument(spec.instrument_config, seed=0), spec.recipe)
+    gen = Generator(Instrument(spec.instrument_config, seed=0), spec.recipe)
+    gen.policy = None if spec.policy is None else spec.policy.load(gen.instrument)
+    return gen
 
 
 def generate_shard(spec: DatasetSpec, k: int, generator: Generator | None = None) -> dict:
     """Draw shard k (numpy arrays) with seed (spec.seed, k)."""
     gen = generator or make_generator(spec)
-    return gen.sample(spec.shard_size, np.random.default_rng([spec.seed, k])).arrays()
+    rng = np.random.default_rng([spec.seed, k])
+    if spec.policy is None:
+        return gen.sample(spec.shard_size, rng).arrays()
+    p = spec.policy
+    policy = getattr(gen, "policy", None) or p.load(gen.instrument)
+    return gen.closed_loop_sample(spec.shard_size // p.steps, p.steps, policy, p.gain_range, rng).arrays()
 
 
 def _write_shard(directory, k: int, arrays: dict) -> None:

@@ -21,7 +21,7 @@ import torch
 from .network import NetworkConfig, TokyoDriftNet
 
 __all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network",
-           "load_td_estimator", "read_model", "save_model", "list_models"]
+           "load_td_estimator", "read_model", "save_model", "list_models", "write_card"]
 
 CARD, WEIGHTS, ONNX = "card.json", "weights.safetensors", "model.onnx"
 CARD_FORMAT = "lowfc-td-model/1"
@@ -67,6 +67,13 @@ def save_model(directory, net: TokyoDriftNet, card: dict) -> dict:
     card = {**card, "format": CARD_FORMAT, "network": net.config.to_dict(), "parameters": net.num_parameters(),
             "files": {WEIGHTS: {"sha256": _sha256(d / WEIGHTS), "bytes": (d / WEIGHTS).stat().st_size},
                       ONNX: {"sha256": _sha256(d / ONNX), "bytes": (d / ONNX).stat().st_size}}}
+    return write_card(d, card)
+
+
+def write_card(directory, card: dict) -> dict:
+    """Write a model directory's card.json whole (a temporary file renamed); the weights are not
+    touched, so their hashes in the card stay valid. Returns the card."""
+    d = Path(directory)
     tmp = d / (CARD + ".part")
     tmp.write_text(json.dumps(card, indent=1))
     os.replace(tmp, d / CARD)

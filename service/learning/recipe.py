@@ -22,6 +22,10 @@ samples gets none of it (the nominal instrument: noise-free, monochromatic, alig
 orders, no jitter), so that a randomised network still sees the unperturbed instrument often;
 the ``mixed`` recipe of ``service.learning.workflow`` is the randomised one with a quarter ideal.
 
+On-policy data (``Generator.closed_loop_sample``): the same instruments and initial errors, but the
+pairs are the steps of closed loops that a trained model steers (its estimate times a loop gain
+is the next DM change), so that fine-tuning sees the states where that model's loop stalls.
+
 Frames are stored as log10 of the pixel power over the unocculted, unaberrated peak (floored at
 ``log_floor``): the network's normalisation (``network.InputNormalisation``) maps them linearly.
 Pure computation: ``service.learning.dataset`` writes the shards.
@@ -262,25 +266,28 @@ class Generator:
             electrons = electrons.clamp(max=r.full_well_e)
         return (electrons - bg) / ph  # calibrated with the nominal flux: the flux error stays
 
-    def sample(self, n: int, rng: np.random.Generator) -> SampleBatch:
-        """Draw and render n training pairs."""
-        r, inst = self.recipe, self.instrument
-        d = self.draw_errors(n, rng)
-        phases = [inst.phases(d["target_rad"], include_extra=False), inst.phases(d["initial_rad"], include_extra=False)]
-        ideal = d["ideal"]
-        ho_rms = np.zeros(n)
-        if self.higher is not None:
-            k = self.higher.shape[0]
-            ho_rms = np.where(ideal, 0.0, rng.uniform(*r.higher_order_rms_rad, n))
-            vary_rms = np.where(ideal, 0.0, rng.uniform(0, r.higher_order_varying_rms_rad, n))
-            static = torch.as_tensor(_random_directions(rng, n, k, ho_rms), dtype=torch.float32) @ self.higher
-            vary = torch.as_tensor(_random_directions(rng, n, k, vary_rms), dtype=torch.float32) @ self.higher
-            phases = [phases[0] + static + vary, phases[1] + static]
-        probs = r.bandwidth_probabilities
-        bw_idx = rng.choice(len(r.bandwidths), size=n, p=probs)
+    def _higher_orders(self, n: int, ideal: np.ndarray, rng: np.random.Generator):
+        """(static rms, max varying rms, static phases or None) of n samples."""
+        r = self.recipe
+        if self.higher is None:
+            return np.zeros(n), np.zeros(n), None
+        k = self.higher.shape[0]
+        ho_rms = np.where(ideal, 0.0, rng.uniform(*r.higher_order_rms_rad, n))
+        vary_rms = np.where(ideal, 0.0, rng.uniform(0, r.higher_order_varying_rms_rad, n))
+        static = torch.as_tensor(_random_directions(rng, n, k, ho_rms), dtype=torch.float32) @ self.higher
+        return ho_rms, vary_rms, static
+
+    def _varying(self, vary_rms: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+        """One frame's varying higher-order phases (rms up to ``vary_rms`` each)."""
+        n, k = vary_rms.shape[0], self.higher.shape[0]
+        return torch.as_tensor(_random_directions(rng, n, k, vary_rms), dtype=torch.float32) @ self.higher
+
+    def _optics(self, n: int, ideal: np.ndarray, rng: np.random.Generator) -> dict:
+        """Each sample's bandwidth and (mis)aligned pupil and Lyot stop."""
+        r = self.recipe
+        bw_idx = rng.choice(len(r.bandwidths), size=n, p=r.bandwidth_probabilities)
         if ideal.any():
             bw_idx = np.where(ideal, r.bandwidths.index(0.0), bw_idx)
-        bandwidth = np.asarray(r.bandwidths)[bw_idx]
         misaligned = (rng.random(n) < r.misaligned_fraction) & ~ideal
         stops = pupils = None
         if misaligned.any():
@@ -290,25 +297,112 @@ class Generator:
             pupils = torch.where(which, bank_pupils[pick], self._nominal_pupil)
             if bank_stops is not None:
                 stops = torch.where(which, bank_stops[pick], self._nominal_stop)
-        ny, nx = inst.frame_shape
-        power = torch.empty((n, 2, ny, nx), dtype=torch.float32)
-        for b, bw in enumerate(r.bandwidths):
-            sel = np.flatnonzero(bw_idx == b)
+        return {"bw_idx": bw_idx, "bandwidth": np.asarray(r.bandwidths)[bw_idx], "misaligned": misaligned,
+                "pupils": pupils, "stops": stops}
+
+    def _render(self, phases: torch.Tensor, optics: dict) -> torch.Tensor:
+        """Noise-free frames (n, ny, nx) of pupil phases, each with its sample's optics."""
+        ny, nx = self.instrument.frame_shape
+        power = torch.empty((phases.shape[0], ny, nx), dtype=torch.float32)
+        pupils, stops = optics["pupils"], optics["stops"]
+        for b, bw in enumerate(self.recipe.bandwidths):
+            sel = np.flatnonzero(optics["bw_idx"] == b)
             if sel.size == 0:
                 continue
             idx = torch.as_tensor(sel)
-            prop = self.propagators[bw]
-            for ch in range(2):
-                power[idx, ch] = prop.images(phases[ch][idx], True, None if pupils is None else pupils[idx],
-                                             None if stops is None else stops[idx])
+            power[idx] = self.propagators[bw].images(phases[idx], True, None if pupils is None else pupils[idx],
+                                                     None if stops is None else stops[idx])
+        return power
+
+    def _noise_plan(self, n: int, ideal: np.ndarray, rng: np.random.Generator):
+        """(noisy, photons): which samples get detector noise, at what flux (0: noise-free)."""
+        r = self.recipe
         noisy = (rng.random(n) >= r.noise_free_fraction) & ~ideal
-        photons = np.where(noisy, _log_uniform(rng, r.photons_per_frame, n), 0.0)
+        return noisy, np.where(noisy, _log_uniform(rng, r.photons_per_frame, n), 0.0)
+
+    def _apply_noise(self, power: torch.Tensor, noisy: np.ndarray, photons: np.ndarray,
+                     rng: np.random.Generator) -> None:
+        """Detector noise on one frame of the noisy samples, in place."""
         if noisy.any():
-            idx = torch.as_tensor(np.flatnonzero(noisy))
-            for ch in range(2):
-                power[idx, ch] = self._noisy(power[idx, ch], photons[idx.numpy()], rng)
-        log_c = torch.log10(torch.clamp(power / self.peak, min=r.log_floor)).to(torch.float16).numpy()
-        return SampleBatch(log_c, d["actuation_rad"].astype(np.float32), d["target_rad"].astype(np.float32),
-                           d["initial_rad"].astype(np.float32), d["gain"].astype(np.float32), d["probe"],
-                           photons.astype(np.float64), ho_rms.astype(np.float32), bandwidth.astype(np.float32),
-                           misaligned)
+            sel = np.flatnonzero(noisy)
+            idx = torch.as_tensor(sel)
+            power[idx] = self._noisy(power[idx], photons[sel], rng)
+
+    def _log_contrast(self, power: torch.Tensor) -> np.ndarray:
+        return torch.log10(torch.clamp(power / self.peak, min=self.recipe.log_floor)).to(torch.float16).numpy()
+
+    def sample(self, n: int, rng: np.random.Generator) -> SampleBatch:
+        """Draw and render n training pairs."""
+        inst = self.instrument
+        d = self.draw_errors(n, rng)
+        phases = [inst.phases(d["target_rad"], include_extra=False), inst.phases(d["initial_rad"], include_extra=False)]
+        ideal = d["ideal"]
+        ho_rms, vary_rms, static = self._higher_orders(n, ideal, rng)
+        if static is not None:
+            phases = [phases[0] + static + self._varying(vary_rms, rng), phases[1] + static]
+        optics = self._optics(n, ideal, rng)
+        power = torch.stack([self._render(phases[ch], optics) for ch in range(2)], dim=1)
+        noisy, photons = self._noise_plan(n, ideal, rng)
+        for ch in range(2):
+            frame = power[:, ch].clone()
+            self._apply_noise(frame, noisy, photons, rng)
+            power[:, ch] = frame
+        return SampleBatch(self._log_contrast(power), d["actuation_rad"].astype(np.float32),
+                           d["target_rad"].astype(np.float32), d["initial_rad"].astype(np.float32),
+                           d["gain"].astype(np.float32), d["probe"], photons.astype(np.float64),
+                           ho_rms.astype(np.float32), optics["bandwidth"].astype(np.float32), optics["misaligned"])
+
+    def closed_loop_sample(self, loops: int, steps: int, policy, gain_range: Range,
+                           rng: np.random.Generator) -> SampleBatch:
+        """``loops * steps`` pairs drawn along closed loops steered by ``policy`` (on-policy data).
+
+        A network trained on random pairs meets other states in its own loop: the loop removes
+        what it sees and keeps what it does not, so with higher orders or few photons it stalls on
+        residuals its training rarely showed. Here each loop starts from an initial error of the
+        recipe, with one instrument (static higher orders, optics, flux) drawn by the recipe for
+        the whole loop; its first DM change is a probe (``probe_rms_rad``), every later one
+        ``-gain * policy(frame, previous frame, change)`` with a gain drawn in ``gain_range`` per
+        loop; jitter and the varying higher orders change every frame, and so does the detector
+        noise. Each step is a sample: the frame and the one before it, the change between them
+        and the error in the frame (``initial_rad`` the error in the previous one). ``policy``
+        maps (current power, previous power, change) batches to estimates (loops, modes), rad.
+        """
+        r, inst, m = self.recipe, self.instrument, self.num_modes
+        ideal = rng.random(loops) < r.ideal_fraction if r.ideal_fraction > 0 else np.zeros(loops, bool)
+        small = rng.random(loops) < r.small_error_fraction
+        rms = np.where(small, _log_uniform(rng, r.small_rms_rad, loops), rng.uniform(*r.initial_rms_rad, loops))
+        error = _random_directions(rng, loops, m, rms)
+        ho_rms, vary_rms, static = self._higher_orders(loops, ideal, rng)
+        optics = self._optics(loops, ideal, rng)
+        noisy, photons = self._noise_plan(loops, ideal, rng)
+        gain = rng.uniform(*gain_range, loops)
+        change = _random_directions(rng, loops, m, rng.uniform(*r.probe_rms_rad, loops))
+        jitter_max = np.where(ideal, 0.0, r.jitter_rms_rad)
+
+        def frame(err: np.ndarray) -> torch.Tensor:
+            ph = inst.phases(err, include_extra=False)
+            if static is not None:
+                ph = ph + static + self._varying(vary_rms, rng)
+            power = self._render(ph, optics)
+            self._apply_noise(power, noisy, photons, rng)
+            return power
+
+        previous = frame(error)
+        parts = []
+        for k in range(steps):
+            jitter = np.zeros((loops, m))
+            if r.jitter_rms_rad > 0:
+                kk = min(2, m)
+                jitter[:, :kk] = _random_directions(rng, loops, kk, rng.uniform(0, 1, loops) * jitter_max)
+            before, error = error, error + change + jitter
+            current = frame(error)
+            parts.append((self._log_contrast(torch.stack([current, previous], dim=1)), change.astype(np.float32),
+                          error.astype(np.float32), before.astype(np.float32),
+                          np.full(loops, 0.0 if k == 0 else 1.0, np.float32) * gain.astype(np.float32),
+                          np.full(loops, k == 0)))
+            change = -gain[:, None] * np.asarray(policy(current, previous, change), dtype=np.float64)
+            previous = current
+        cat = [np.concatenate(x) for x in zip(*parts)]
+        rep = lambda a: np.tile(a, steps)  # noqa: E731  (the per-loop draws of each step's samples)
+        return SampleBatch(*cat, rep(photons.astype(np.float64)), rep(ho_rms.astype(np.float32)),
+                           rep(optics["bandwidth"].astype(np.float32)), rep(optics["misaligned"]))

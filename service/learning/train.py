@@ -261,7 +261,8 @@ def _load_checkpoint(directory: Path, net, opt, sched, expect: dict):
 
 def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm: InputNormalisation,
           settings: TrainSettings, checkpoint_dir=None, resume: bool = False, progress=None,
-          epoch_callback=None, symmetries=(), rank_shards: RankShards | None = None) -> TrainResult:
+          epoch_callback=None, symmetries=(), rank_shards: RankShards | None = None,
+          init: tuple[str, dict] | None = None) -> TrainResult:
     """Train a network on in-memory arrays (``dataset.load_arrays``); see the module docstring.
 
     ``symmetries`` (``symmetry.find_symmetries`` of the data's instrument): with
@@ -294,6 +295,11 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         va = np.arange(rank_shards.local_train, len(data))
         global_train = rank_shards.global_train
     net = TokyoDriftNet(net_config)
+    if init is not None:
+        try:
+            net.load_state_dict(init[1])
+        except RuntimeError as e:
+            raise ValueError(f"the initial weights ({init[0]}) do not fit the network: {e}") from None
     model = net
     if ranks.world > 1:  # the same initial weights everywhere (seeded), gradients averaged by DDP
         model = torch.nn.parallel.DistributedDataParallel(net)
@@ -312,6 +318,8 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         run_id["rank_shards"] = [rank_shards.local_train, rank_shards.validation, rank_shards.global_train]
     if symmetries:
         run_id["symmetries"] = [sym.to_dict() for sym in symmetries]
+    if init is not None:
+        run_id["init"] = init[0]
     stopped = "epochs"
     if resume and ckdir is not None and (ckdir / CHECKPOINT).exists():
         meta, best_state = _load_checkpoint(ckdir, net, opt, sched, run_id)

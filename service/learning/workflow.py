@@ -9,12 +9,14 @@ the machine, and the command that retrains it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 import platform
 import shlex
 import sys
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -127,17 +129,19 @@ def _rank_part(data_dir, spec: DatasetSpec, shards: list[int], settings, ranks, 
 
 def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwargs: dict | None = None,
                 workers: int = 2, resume: bool = False, console=None, command: list[str] | None = None,
-                rank_data: str = "shards") -> dict:
+                rank_data: str = "shards", init_model=None) -> dict:
     """Generate what is missing, train, and write the model directory; returns its card.
 
     ``rank_data`` (under torchrun): ``shards`` splits the training shards across the ranks,
-    ``all`` gives every rank all of them (see ``train``'s module docstring).
+    ``all`` gives every rank all of them (see ``train``'s module docstring). ``init_model``: a
+    model directory to fine-tune (its network, its normalisation, which the settings must
+    repeat, and its weights); the card then adds its cost to this run's.
     """
     from rich.progress import Progress
 
     from ..optics.instrument import Instrument
     from .dataset import generation_record
-    from .model_dir import save_model
+    from .model_dir import WEIGHTS, save_model
     from .symmetry import training_symmetries
     from .train import Ranks, train
 
@@ -164,6 +168,10 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
         net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes,
                                 in_channels=norm.channels, **(net_kwargs or {}))
+        init, init_card = None, None
+        if init_model is not None:
+            init_card, init_net, net_cfg = _initial_network(init_model, inst, norm)
+            init = (f"{init_card.get('name')} {init_card['files'][WEIGHTS]['sha256']}", init_net.state_dict())
         symmetries = training_symmetries(inst, settings)
         task = bar.add_task("training", total=settings.epochs)
         result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
@@ -172,7 +180,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                            f"epoch {e}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f} "
                            f"(MAE {row['val_mae_rad']:.4f} rad, BCE {row['val_bce']:.4f}), "
                            f"sign accuracy {row['val_sign_accuracy']:.3f}, {row['seconds'] / 60:.1f} min")
-                       if console is not None else None, symmetries=symmetries, rank_shards=rank_shards)
+                       if console is not None else None, symmetries=symmetries, rank_shards=rank_shards,
+                       init=init)
     cfg = spec.instrument_config
     card = {
         "name": out_dir.name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
@@ -186,7 +195,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "data": {"directory": str(data_dir), "recipe": spec.recipe.model_dump(mode="json"), "seed": spec.seed,
                  "pairs": len(shards) * spec.shard_size, "shard_size": spec.shard_size,
                  "generation_seconds_this_run": gen["seconds"], "generation_pairs_per_s": gen["pairs_per_s"],
-                 "generation_seconds": generation_record(data_dir)["seconds"], "workers": workers},
+                 "generation_seconds": generation_record(data_dir)["seconds"], "workers": workers,
+                 **({} if spec.policy is None else {"policy": spec.policy.model_dump(mode="json")})},
         "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
                      "total_minutes_data_and_training": (generation_record(data_dir)["seconds"] + result.seconds) / 60,
@@ -195,6 +205,12 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
         "metrics": {},
     }
+    if init_card is not None:
+        before = float(init_card.get("training", {}).get("total_minutes_data_and_training", 0.0))
+        card["init"] = {"model": str(init_model), "name": init_card.get("name"),
+                        "weights_sha256": init_card["files"][WEIGHTS]["sha256"], "command": init_card.get("command"),
+                        "total_minutes_data_and_training": before}
+        card["training"]["total_minutes_data_and_training"] += before
     if ranks.world > 1:
         card["training"]["rank_data"] = rank_data
         card["training"]["rank0_shards"] = loaded if rank_shards is not None else "all"
@@ -204,17 +220,96 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     return card
 
 
+@dataclass(frozen=True)
+class LoopRounds:
+    """On-policy rounds after the first training (``train_with_loop_rounds``): each makes
+    ``pairs`` pairs along closed loops steered by the last model (``steps`` per loop, the loop
+    gain uniform in ``gain_range``) and fine-tunes that model on them for ``epochs`` epochs at a
+    peak learning rate of ``learning_rate``."""
+
+    rounds: int = 0
+    pairs: int = 50_000
+    epochs: int = 3
+    learning_rate: float = 5e-4
+    steps: int = 10
+    gain_range: tuple[float, float] = (0.2, 1.0)
+
+    def __post_init__(self):
+        if self.rounds < 0 or self.pairs < self.steps or self.epochs < 1 or not self.learning_rate > 0:
+            raise ValueError(f"loop rounds: rounds >= 0, pairs >= steps, epochs >= 1 and learning_rate > 0, got "
+                             f"{self.rounds}, {self.pairs}, {self.epochs} and {self.learning_rate}")
+        from .dataset import LoopPolicy
+
+        LoopPolicy(model="-", weights_sha256="-", steps=self.steps, gain_range=self.gain_range)  # their checks
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "gain_range": list(self.gain_range)}
+
+
+def round_paths(data_dir, out_dir, k: int, rounds: int) -> tuple[Path, Path]:
+    """(data, model) directories of round k: round 0 trains on ``data_dir``; round k's data is
+    ``data_dir/rounds/loopK``; every model but the last is ``data_dir/rounds/NAME-rK``."""
+    base, name = Path(data_dir) / "rounds", Path(out_dir).name
+    return (Path(data_dir) if k == 0 else base / f"loop{k}"), (Path(out_dir) if k == rounds else base / f"{name}-r{k}")
+
+
+def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings, loop: LoopRounds,
+                           net_kwargs: dict | None = None, workers: int = 2, resume: bool = False, console=None,
+                           command: list[str] | None = None, init_model=None) -> dict:
+    """Train on the data (round 0), then ``loop.rounds`` rounds of on-policy data and fine-tuning
+    (DAgger: the training data follows the states the model's own loop visits). Each round's
+    card adds the cost of the ones before it; returns the last card, written to ``out_dir``."""
+    from .dataset import LoopPolicy
+    from .train import Ranks
+
+    if loop.rounds and Ranks.from_env().world > 1:
+        raise ValueError("loop rounds run on one process: train the first model under torchrun, then the rounds "
+                         "(lowfc data generate --policy, lowfc train --init) one by one")
+    if loop.rounds == 0:
+        return train_model(data_dir, out_dir, spec, settings, net_kwargs, workers, resume, console, command,
+                           init_model=init_model)
+    command = command if command is not None else ["lowfc"] + sys.argv[1:]
+    _, model = round_paths(data_dir, out_dir, 0, loop.rounds)
+    card = train_model(data_dir, model, spec, settings, net_kwargs, workers, resume, console, command,
+                       init_model=init_model)
+    base = spec or read_spec(data_dir)
+    tune = dataclasses.replace(settings, epochs=loop.epochs, learning_rate=loop.learning_rate)
+    for k in range(1, loop.rounds + 1):
+        data_k, model_k = round_paths(data_dir, out_dir, k, loop.rounds)
+        policy = LoopPolicy.of_model(model, steps=loop.steps, gain_range=loop.gain_range)
+        spec_k = DatasetSpec(base.instrument_config, base.recipe, base.seed + k, base.shard_size,
+                             pairs_to_shards(loop.pairs, base.shard_size), policy)
+        if console is not None:
+            console.print(f"round {k} of {loop.rounds}: on-policy data from {model}")
+        card = train_model(data_k, model_k, spec_k, tune, None, workers, resume, console, command, init_model=model)
+        model = model_k
+    from .model_dir import write_card
+
+    card["loop_rounds"] = loop.to_dict()
+    return write_card(out_dir, card)
+
+
+def _initial_network(directory, instrument, norm):
+    """(card, network, its config) of a model to fine-tune, checked against the data's instrument
+    and the normalisation the settings make."""
+    from .model_dir import check_matches, load_network
+
+    card, net = load_network(directory)
+    check_matches(card, instrument)
+    if card["normalisation"] != norm.to_dict():
+        raise ValueError(f"{directory} normalises its inputs as {card['normalisation']}, these settings as "
+                         f"{norm.to_dict()}: give the same --soft-floor and --difference-scale")
+    return card, net, net.config
+
+
 def campaign_metrics_into_card(out_dir, name: str, rows: list[dict]) -> None:
     """Record a campaign's rows in a model card (``metrics[name]``), rewriting its hash-free part only."""
-    import os
+    from .model_dir import write_card
 
-    p = Path(out_dir) / "card.json"
-    card = json.loads(p.read_text())
+    card = json.loads((Path(out_dir) / "card.json").read_text())
     card.setdefault("metrics", {})[name] = [{k: r[k] for k in ("x", "trials", "converged_fraction", "final_rms_mean",
                                                                 "final_rms_median") if k in r} for r in rows]
-    tmp = p.with_suffix(".part")
-    tmp.write_text(json.dumps(card, indent=1))
-    os.replace(tmp, p)
+    write_card(out_dir, card)
 
 
 def pairs_to_shards(pairs: int, shard_size: int) -> int:
