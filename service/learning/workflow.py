@@ -285,8 +285,26 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
         model = model_k
     from .model_dir import write_card
 
-    card["loop_rounds"] = loop.to_dict()
+    card["loop_rounds"] = {**loop.to_dict(), "made": rounds_summary(data_dir, out_dir, loop.rounds)}
     return write_card(out_dir, card)
+
+
+def rounds_summary(data_dir, out_dir, rounds: int) -> list[dict]:
+    """One row per round of a ``train_with_loop_rounds`` run, read from the rounds' cards: the
+    model (name, weight hash), its data (directory, pairs, seed), the minutes of data and of
+    training, the epochs run and the best validation MAE, so the last card tells the whole chain."""
+    from .model_dir import WEIGHTS, load_card
+
+    rows = []
+    for k in range(rounds + 1):
+        c = load_card(round_paths(data_dir, out_dir, k, rounds)[1])
+        t, best = c["training"], c["training"]["history"][c["training"]["best_epoch"]]
+        rows.append({"round": k, "name": c["name"], "weights_sha256": c["files"][WEIGHTS]["sha256"],
+                     "data": c["data"]["directory"], "pairs": c["data"]["pairs"], "seed": c["data"]["seed"],
+                     "generation_minutes": c["data"]["generation_seconds"] / 60, "training_minutes": t["seconds"] / 60,
+                     "epochs_run": len(t["history"]), "stopped": t["stopped"], "val_mae_rad": best["val_mae_rad"],
+                     "val_sign_accuracy": best["val_sign_accuracy"]})
+    return rows
 
 
 def _initial_network(directory, instrument, norm):

@@ -198,6 +198,11 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
             assert cards[k]["training"]["total_minutes_data_and_training"] == pytest.approx(
                 cards[k - 1]["training"]["total_minutes_data_and_training"] + own)
     assert [c["name"] for c in cards] == ["tiny-rounds-r0", "tiny-rounds-r1", "tiny-rounds"]
+    made = card["loop_rounds"]["made"]  # the last card tells the whole chain
+    assert [m["name"] for m in made] == [c["name"] for c in cards] and made[0]["data"] == str(tiny_dataset)
+    assert [m["weights_sha256"] for m in made] == [c["files"][WEIGHTS]["sha256"] for c in cards]
+    assert sum(m["generation_minutes"] + m["training_minutes"] for m in made) == pytest.approx(
+        card["training"]["total_minutes_data_and_training"])
     assert load_network(out)[1].config == load_network(round_paths(tiny_dataset, out, 0, 2)[1])[1].config
     with pytest.raises(ValueError, match="gain_range"):
         LoopRounds(rounds=1, gain_range=(0.5, 1.5))
