@@ -268,11 +268,14 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
     if loop.rounds == 0:
         return train_model(data_dir, out_dir, spec, settings, net_kwargs, workers, resume, console, command,
                            init_model=init_model)
+    base = spec or read_spec(data_dir)
+    if base.shard_size % loop.steps:  # refused before the first training, not after it
+        raise ValueError(f"a round's shards hold whole loops: the shard size {base.shard_size} is not a multiple "
+                         f"of the {loop.steps} steps per loop")
     command = command if command is not None else ["lowfc"] + sys.argv[1:]
     _, model = round_paths(data_dir, out_dir, 0, loop.rounds)
     card = train_model(data_dir, model, spec, settings, net_kwargs, workers, resume, console, command,
                        init_model=init_model)
-    base = spec or read_spec(data_dir)
     tune = dataclasses.replace(settings, epochs=loop.epochs, learning_rate=loop.learning_rate)
     for k in range(1, loop.rounds + 1):
         data_k, model_k = round_paths(data_dir, out_dir, k, loop.rounds)

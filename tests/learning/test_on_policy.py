@@ -204,6 +204,10 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
     assert sum(m["generation_minutes"] + m["training_minutes"] for m in made) == pytest.approx(
         card["training"]["total_minutes_data_and_training"])
     assert load_network(out)[1].config == load_network(round_paths(tiny_dataset, out, 0, 2)[1])[1].config
+    odd = tmp_path / "models" / "odd"
+    with pytest.raises(ValueError, match="not a multiple of the 7 steps"):  # before any training
+        train_with_loop_rounds(tiny_dataset, odd, None, settings, LoopRounds(rounds=1, pairs=40, steps=7))
+    assert not odd.exists() and not round_paths(tiny_dataset, odd, 0, 1)[1].exists()
     with pytest.raises(ValueError, match="gain_range"):
         LoopRounds(rounds=1, gain_range=(0.5, 1.5))
     with pytest.raises(ValueError, match="pairs >= steps"):
