@@ -172,7 +172,8 @@ def make_generator(spec: DatasetSpec) -> Generator:
     from ..optics.instrument import Instrument
 
     gen = Generator(Instrument(spec.instrument_config, seed=0), spec.recipe)
-    gen.policy = None if spec.policy is None else spec.policy.load(gen.instrument)
+    if spec.policy is not None:
+        gen.policy = spec.policy.load(gen.instrument)
     return gen
 
 
@@ -183,7 +184,7 @@ def generate_shard(spec: DatasetSpec, k: int, generator: Generator | None = None
     if spec.policy is None:
         return gen.sample(spec.shard_size, rng).arrays()
     p = spec.policy
-    policy = getattr(gen, "policy", None) or p.load(gen.instrument)
+    policy = gen.policy or p.load(gen.instrument)
     return gen.closed_loop_sample(spec.shard_size // p.steps, p.steps, policy, p.gain_range, rng).arrays()
 
 

@@ -179,6 +179,7 @@ class Generator:
         from ..optics.zernike import make_zernike_modes
 
         self.instrument, self.recipe = instrument, recipe
+        self.policy = None  # closed_loop_sample's steering function, when a dataset has one
         sysm = instrument.system
         self.num_modes = instrument.num_modes
         self.peak = instrument.unocculted_peak

@@ -52,6 +52,10 @@ def make_dataset(directory, spec: DatasetSpec, workers: int = 2, progress=None) 
     """Make the missing shards of a dataset directory; returns {shards_made, seconds, pairs_per_s}."""
     from .dataset import write_spec
 
+    if spec.policy is not None:  # refused here, with the field that differs, not inside a worker
+        from ..optics.instrument import Instrument
+
+        spec.policy.load(Instrument(spec.instrument_config, seed=0))
     write_spec(directory, spec)
     todo = [k for k in range(spec.num_shards) if not shard_path(directory, k).exists()]
     t0 = time.perf_counter()

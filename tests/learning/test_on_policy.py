@@ -212,3 +212,15 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
         LoopRounds(rounds=1, gain_range=(0.5, 1.5))
     with pytest.raises(ValueError, match="pairs >= steps"):
         LoopRounds(rounds=1, pairs=5, steps=10)
+
+
+def test_a_policy_for_another_instrument_is_refused_before_any_shard(tiny_model, tmp_path):
+    from service.files import apply_overrides
+    from service.learning.workflow import make_dataset
+
+    other = apply_overrides(tiny_config(), ["dm.num_modes=12"])
+    spec = DatasetSpec(other, DataRecipe(), seed=0, shard_size=20, num_shards=1,
+                       policy=LoopPolicy.of_model(tiny_model, steps=5))
+    with pytest.raises(ModelDirectoryError, match="num_modes"):
+        make_dataset(tmp_path / "d", spec, workers=1)
+    assert not (tmp_path / "d").exists()  # nothing written
