@@ -200,7 +200,7 @@ def evaluate_loss(net: TokyoDriftNet, data: _Data, idx: np.ndarray, settings: Tr
     tot = {"loss": 0.0, "mae": 0.0, "bce": 0.0, "correct": 0, "counted": 0}
     for i in range(0, len(idx), batch):
         f, a, t = data.batch(torch.as_tensor(idx[i:i + batch]))
-        mag, logit = net(f, a)
+        mag, logit = net(f.contiguous(memory_format=torch.channels_last), a)
         loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
         tot["loss"] += float(loss) * len(t)
         tot["mae"] += float(mae) * len(t)
@@ -300,6 +300,9 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             net.load_state_dict(init[1])
         except RuntimeError as e:
             raise ValueError(f"the initial weights ({init[0]}) do not fit the network: {e}") from None
+    # The conv layers train about 1.5 times faster on this CPU with channels-last tensors (measured:
+    # one 256-sample step); the network is handed back in the default layout for saving and export.
+    net.to(memory_format=torch.channels_last)
     model = net
     if ranks.world > 1:  # the same initial weights everywhere (seeded), gradients averaged by DDP
         model = torch.nn.parallel.DistributedDataParallel(net)
@@ -351,7 +354,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             f, a, t = data.batch(idx)
             if symmetries:
                 f, a, t = apply_symmetries(f, a, t, symmetries, aug_gen)
-            mag, logit = model(f, a)
+            mag, logit = model(f.contiguous(memory_format=torch.channels_last), a)
             loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -387,6 +390,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             stopped = end
             break
     net.load_state_dict(best_state)
+    net.to(memory_format=torch.contiguous_format)
     net.eval()
     seconds = time.perf_counter() - t_start
     seen = ranks.mean([seen])[0] * ranks.world
