@@ -354,6 +354,25 @@ def bench_estimators(
         _fail(str(e))
 
 
+@bench_app.command("train")
+def bench_train(
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
+    model: Annotated[Optional[str], typer.Option(
+        help="a model directory whose network to time (default: the shipped model's shape)")] = None,
+    batch: Annotated[int, typer.Option(help="samples per step")] = 256,
+    steps: Annotated[int, typer.Option(help="optimiser steps per timed run")] = 10,
+    repeats: Annotated[int, typer.Option(help="timed runs; the best is kept")] = 3,
+    threads: Annotated[Optional[int], typer.Option(help="torch threads (default: all cores)")] = None,
+):
+    """Training throughput of a TD network (samples/s), default and channels-last conv layouts."""
+    from .bench import train as bench
+
+    try:
+        bench.run(json_path, model=model, batch=batch, steps=steps, repeats=repeats, torch_threads=threads)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+
+
 @bench_app.command("loop")
 def bench_loop(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
@@ -481,6 +500,8 @@ def train(
     loop_pairs: Annotated[int, typer.Option(help="pairs of each round")] = 50_000,
     loop_epochs: Annotated[int, typer.Option(help="fine-tuning epochs of each round")] = 3,
     loop_learning_rate: Annotated[float, typer.Option(help="peak learning rate of the rounds")] = 5e-4,
+    loop_average: Annotated[int, typer.Option(
+        help="the model is the mean of the weights of the last this many rounds (1: the last round's model)")] = 1,
 ):
     """Train a Tokyo Drift model into a model directory (card, safetensors weights, ONNX)."""
     from rich.console import Console
@@ -507,7 +528,8 @@ def train(
     if loop_rounds and policy:
         _fail("--loop-rounds makes its own policies (the last model of each round): give no --policy")
     try:
-        loop = LoopRounds(loop_rounds, loop_pairs, loop_epochs, loop_learning_rate, loop_steps, _gain_range(loop_gain))
+        loop = LoopRounds(loop_rounds, loop_pairs, loop_epochs, loop_learning_rate, loop_steps, _gain_range(loop_gain),
+                          loop_average)
     except ValueError as e:
         _fail(str(e))
     try:

@@ -85,6 +85,23 @@ def test_bench_estimators_writes_the_documented_json(tmp_path):
     assert res.returncode == 2 and "not a model directory" in res.stderr
 
 
+def test_bench_train_times_both_layouts_of_the_shipped_network(tmp_path):
+    out = tmp_path / "train.json"
+    res = lowfc("bench", "train", "--model", "models/nirc2-vortex-20", "--batch", "16", "--steps", "2",
+                "--repeats", "1", "--threads", "1", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert doc["settings"]["network"]["in_channels"] == 3 and doc["settings"]["torch_threads"] == 1
+    card = json.loads((ROOT / "models/nirc2-vortex-20/card.json").read_text())
+    assert doc["settings"]["parameters"] == card["parameters"]
+    assert [c["layout"] for c in doc["cases"]] == ["contiguous", "channels-last"]
+    for c in doc["cases"]:
+        assert c["samples_per_s"] > 0 and c["ms_per_step"] == pytest.approx(16e3 / c["samples_per_s"])
+    assert doc["cases"][0]["speedup"] == 1.0 and "samples/s" in res.stdout
+    res = lowfc("bench", "train", "--batch", "0")
+    assert res.returncode == 2 and "batch, steps and repeats must be >= 1" in res.stderr
+
+
 def test_evaluate_runs_a_reduced_campaign_and_refuses_bad_options(tmp_path):
     res = lowfc("evaluate", "2f2f-variants", "--trials", "2", "--iterations", "2", "--out", str(tmp_path))
     assert res.returncode == 0, res.stderr

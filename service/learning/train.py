@@ -43,7 +43,8 @@ import torch
 from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss
 from .symmetry import apply_symmetries
 
-__all__ = ["Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "evaluate_loss", "validation_shards"]
+__all__ = ["Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step", "evaluate_loss",
+           "validation_shards"]
 
 CHECKPOINT = "checkpoint.safetensors"
 
@@ -162,6 +163,18 @@ class _Data:
         if self.difference is not None:
             f = torch.cat([f, self.difference[idx].float()], dim=1)
         return f, self.norm.actuation(self.act[idx]), self.target[idx]
+
+
+def training_step(model, opt, frames, actuation, target, settings: TrainSettings, channels_last: bool = True):
+    """One optimiser step on a batch; returns (loss, MAE, BCE). The frames go in channels-last when
+    the network's weights are (``train`` puts them so; ``lowfc bench train`` times both layouts)."""
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    mag, logit = model(frames.contiguous(memory_format=fmt), actuation)
+    loss, mae, bce = magnitude_sign_loss(mag, logit, target, settings.sign_weight, settings.relative_floor_rad)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss, mae, bce
 
 
 def validation_shards(n_shards: int, fraction: float) -> int:
@@ -354,11 +367,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             f, a, t = data.batch(idx)
             if symmetries:
                 f, a, t = apply_symmetries(f, a, t, symmetries, aug_gen)
-            mag, logit = model(f.contiguous(memory_format=torch.channels_last), a)
-            loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            loss, mae, bce = training_step(model, opt, f, a, t, settings)
             sched.step()
             sums += (loss.item(), mae.item(), bce.item())
             seen += len(idx)

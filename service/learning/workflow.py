@@ -229,7 +229,11 @@ class LoopRounds:
     """On-policy rounds after the first training (``train_with_loop_rounds``): each makes
     ``pairs`` pairs along closed loops steered by the last model (``steps`` per loop, the loop
     gain uniform in ``gain_range``) and fine-tunes that model on them for ``epochs`` epochs at a
-    peak learning rate of ``learning_rate``."""
+    peak learning rate of ``learning_rate``. ``average``: the model written is the mean of the
+    weights of the last ``average`` rounds' models (1: the last round's own). Each round's
+    fine-tuning moves the network by a step as large as the one before, so the last model is one
+    draw among its neighbours; the mean of the chain's last steps is the steadier estimate
+    (Polyak averaging, as in stochastic weight averaging)."""
 
     rounds: int = 0
     pairs: int = 50_000
@@ -237,11 +241,15 @@ class LoopRounds:
     learning_rate: float = 5e-4
     steps: int = 10
     gain_range: tuple[float, float] = (0.2, 1.0)
+    average: int = 1
 
     def __post_init__(self):
         if self.rounds < 0 or self.pairs < self.steps or self.epochs < 1 or not self.learning_rate > 0:
             raise ValueError(f"loop rounds: rounds >= 0, pairs >= steps, epochs >= 1 and learning_rate > 0, got "
                              f"{self.rounds}, {self.pairs}, {self.epochs} and {self.learning_rate}")
+        if not 1 <= self.average <= max(self.rounds, 1):
+            raise ValueError(f"loop rounds: the model averages 1 to {max(self.rounds, 1)} rounds (the rounds run), "
+                             f"got {self.average}")
         from .dataset import LoopPolicy
 
         LoopPolicy(model="-", weights_sha256="-", steps=self.steps, gain_range=self.gain_range)  # their checks
@@ -250,11 +258,14 @@ class LoopRounds:
         return {**asdict(self), "gain_range": list(self.gain_range)}
 
 
-def round_paths(data_dir, out_dir, k: int, rounds: int) -> tuple[Path, Path]:
+def round_paths(data_dir, out_dir, k: int, rounds: int, averaged: bool = False) -> tuple[Path, Path]:
     """(data, model) directories of round k: round 0 trains on ``data_dir``; round k's data is
-    ``data_dir/rounds/loopK``; every model but the last is ``data_dir/rounds/NAME-rK``."""
+    ``data_dir/rounds/NAME-loopK`` (NAME the model's: chains to two models from one dataset do not
+    meet); every model but the last is ``data_dir/rounds/NAME-rK``, and the last too when the
+    rounds are ``averaged`` (``out_dir`` is then their mean)."""
     base, name = Path(data_dir) / "rounds", Path(out_dir).name
-    return (Path(data_dir) if k == 0 else base / f"loop{k}"), (Path(out_dir) if k == rounds else base / f"{name}-r{k}")
+    last = k == rounds and not averaged
+    return (Path(data_dir) if k == 0 else base / f"{name}-loop{k}"), (Path(out_dir) if last else base / f"{name}-r{k}")
 
 
 def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings, loop: LoopRounds,
@@ -277,12 +288,13 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
         raise ValueError(f"a round's shards hold whole loops: the shard size {base.shard_size} is not a multiple "
                          f"of the {loop.steps} steps per loop")
     command = command if command is not None else ["lowfc"] + sys.argv[1:]
-    _, model = round_paths(data_dir, out_dir, 0, loop.rounds)
+    averaged = loop.average > 1
+    _, model = round_paths(data_dir, out_dir, 0, loop.rounds, averaged)
     card = train_model(data_dir, model, spec, settings, net_kwargs, workers, resume, console, command,
                        init_model=init_model)
     tune = dataclasses.replace(settings, epochs=loop.epochs, learning_rate=loop.learning_rate)
     for k in range(1, loop.rounds + 1):
-        data_k, model_k = round_paths(data_dir, out_dir, k, loop.rounds)
+        data_k, model_k = round_paths(data_dir, out_dir, k, loop.rounds, averaged)
         policy = LoopPolicy.of_model(model, steps=loop.steps, gain_range=loop.gain_range)
         spec_k = DatasetSpec(base.instrument_config, base.recipe, base.seed + k, base.shard_size,
                              pairs_to_shards(loop.pairs, base.shard_size), policy)
@@ -292,11 +304,38 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
         model = model_k
     from .model_dir import write_card
 
-    card["loop_rounds"] = {**loop.to_dict(), "made": rounds_summary(data_dir, out_dir, loop.rounds)}
+    made = rounds_summary(data_dir, out_dir, loop.rounds, averaged)
+    if averaged:
+        card = average_models([round_paths(data_dir, out_dir, k, loop.rounds, True)[1]
+                               for k in range(loop.rounds - loop.average + 1, loop.rounds + 1)], out_dir)
+    card["loop_rounds"] = {**loop.to_dict(), "made": made}
     return write_card(out_dir, card)
 
 
-def rounds_summary(data_dir, out_dir, rounds: int) -> list[dict]:
+def average_models(directories, out_dir) -> dict:
+    """Write ``out_dir``: the mean of the weights (and the batch-norm statistics) of model
+    directories of one network, with the card of the last, renamed, ``averaged`` listing them
+    (names and weight hashes); its cost is the last one's, which includes the others'. Returns
+    the card."""
+    import torch
+
+    from .model_dir import WEIGHTS, load_network, save_model
+
+    loaded = [load_network(d) for d in directories]
+    cards, nets = [c for c, _ in loaded], [n for _, n in loaded]
+    if any(n.config != nets[0].config for n in nets):
+        raise ValueError(f"the models {[str(d) for d in directories]} are not one network: they cannot be averaged")
+    states = [n.state_dict() for n in nets]
+    mean = {k: (torch.stack([st[k] for st in states]).mean(0) if v.is_floating_point() else v)
+            for k, v in states[-1].items()}  # integer entries (batch-norm step counts): the last model's
+    net = nets[-1]
+    net.load_state_dict(mean)
+    card = {**cards[-1], "name": Path(out_dir).name,
+            "averaged": [{"name": c["name"], "weights_sha256": c["files"][WEIGHTS]["sha256"]} for c in cards]}
+    return save_model(out_dir, net.eval(), card)
+
+
+def rounds_summary(data_dir, out_dir, rounds: int, averaged: bool = False) -> list[dict]:
     """One row per round of a ``train_with_loop_rounds`` run, read from the rounds' cards: the
     model (name, weight hash), its data (directory, pairs, seed), the minutes of data and of
     training, the epochs run and the best validation MAE, so the last card tells the whole chain."""
@@ -304,7 +343,7 @@ def rounds_summary(data_dir, out_dir, rounds: int) -> list[dict]:
 
     rows = []
     for k in range(rounds + 1):
-        c = load_card(round_paths(data_dir, out_dir, k, rounds)[1])
+        c = load_card(round_paths(data_dir, out_dir, k, rounds, averaged)[1])
         t, best = c["training"], c["training"]["history"][c["training"]["best_epoch"]]
         rows.append({"round": k, "name": c["name"], "weights_sha256": c["files"][WEIGHTS]["sha256"],
                      "data": c["data"]["directory"], "pairs": c["data"]["pairs"], "seed": c["data"]["seed"],

@@ -1,5 +1,6 @@
 """On-policy data (pairs along closed loops a model steers) and fine-tuning from a model."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -7,9 +8,11 @@ import pytest
 import torch
 
 from service.learning.dataset import DatasetSpec, LoopPolicy, generate, generate_shard, load_arrays, read_spec
-from service.learning.model_dir import WEIGHTS, ModelDirectoryError, load_card, load_network
+from service.learning.model_dir import WEIGHTS, ModelDirectoryError, load_card, load_network, load_td_estimator
 from service.learning.recipe import DataRecipe, Generator
 from service.learning.train import TrainSettings
+
+from service.optics.instrument import Instrument
 
 from .conftest import tiny_config
 
@@ -208,6 +211,29 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
     with pytest.raises(ValueError, match="not a multiple of the 7 steps"):  # before any training
         train_with_loop_rounds(tiny_dataset, odd, None, settings, LoopRounds(rounds=1, pairs=40, steps=7))
     assert not odd.exists() and not round_paths(tiny_dataset, odd, 0, 1)[1].exists()
+    # averaged: every round's model under DATA/rounds, the model the mean of the last two's weights
+    mean_out = tmp_path / "models" / "tiny-mean"
+    card = train_with_loop_rounds(tiny_dataset, mean_out, None, settings, dataclasses.replace(loop, average=2),
+                                  {"channels": (4, 8), "dense": (32,)}, workers=1, command=["lowfc", "train", "..."])
+    r1, r2 = (round_paths(tiny_dataset, mean_out, k, 2, averaged=True)[1] for k in (1, 2))
+    assert r2.name == "tiny-mean-r2" and card["name"] == "tiny-mean" and card["loop_rounds"]["average"] == 2
+    (_, n1), (_, n2), (_, mean) = (load_network(d) for d in (r1, r2, mean_out))
+    for k, v in mean.state_dict().items():
+        want = (n1.state_dict()[k] + n2.state_dict()[k]) / 2 if v.is_floating_point() else n2.state_dict()[k]
+        torch.testing.assert_close(v, want)
+    assert not torch.equal(n1.state_dict()["sign.weight"], n2.state_dict()["sign.weight"])  # two models, one mean
+    assert [a["name"] for a in card["averaged"]] == ["tiny-mean-r1", "tiny-mean-r2"]
+    assert [m["name"] for m in card["loop_rounds"]["made"]] == ["tiny-mean-r0", "tiny-mean-r1", "tiny-mean-r2"]
+    assert card["training"]["total_minutes_data_and_training"] == load_card(r2)["training"][
+        "total_minutes_data_and_training"]
+    td = load_td_estimator(mean_out, Instrument(tiny_config(), seed=0))
+    frames = np.abs(np.random.default_rng(3).normal(size=(2, 32, 32))) * 1e-4
+    got, _ = td.predict(frames[:1], frames[1:], np.full((1, 20), 0.1))
+    with torch.no_grad():
+        mag, logit = mean(torch.as_tensor(td.norm.inputs(frames[:1], frames[1:])), torch.full((1, 20), 0.1))
+    np.testing.assert_allclose(got, (mag * torch.where(logit >= 0, 1.0, -1.0)).numpy(), atol=1e-5)  # its ONNX
+    with pytest.raises(ValueError, match="averages 1 to 2 rounds"):
+        LoopRounds(rounds=2, average=3)
     with pytest.raises(ValueError, match="gain_range"):
         LoopRounds(rounds=1, gain_range=(0.5, 1.5))
     with pytest.raises(ValueError, match="pairs >= steps"):

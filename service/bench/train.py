@@ -1,0 +1,92 @@
+"""``lowfc bench train``: training throughput of a Tokyo Drift network, in samples per second.
+
+It times the optimiser step that ``lowfc train`` runs (``service.learning.train.training_step``:
+forward, magnitude and sign loss, backward, AdamW) on random inputs of a model's shape (its
+card's network: frame size, channels, layers), in both memory layouts of the conv tensors:
+the default (NCHW) and channels-last (NHWC), which ``lowfc train`` uses. Best of ``repeats``
+runs of ``steps`` steps each, after one untimed run. What a training run adds (loading the
+shards, augmentation, validation) is not in it: a card's ``samples_per_s`` is the whole run's.
+"""
+
+from __future__ import annotations
+
+from .common import best_time_s, machine_info, set_torch_threads, write_json
+
+__all__ = ["LAYOUTS", "run_case", "run"]
+
+LAYOUTS = ("contiguous", "channels-last")
+
+
+def _network_config(model: str | None):
+    from ..learning.network import NetworkConfig
+
+    if model is None:  # the shipped model's shape: 64-px frames and their difference, 20 modes
+        return NetworkConfig(frame_shape=(64, 64), num_modes=20, in_channels=3)
+    from ..learning.model_dir import load_card
+
+    return NetworkConfig.from_dict(load_card(model)["network"])
+
+
+def run_case(config, layout: str, *, batch: int = 256, steps: int = 10, repeats: int = 3, seed: int = 0) -> dict:
+    import torch
+
+    from ..learning.network import TokyoDriftNet
+    from ..learning.train import TrainSettings, training_step
+
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; choose from {', '.join(LAYOUTS)}")
+    if batch < 1 or steps < 1 or repeats < 1:
+        raise ValueError(f"batch, steps and repeats must be >= 1, got {batch}, {steps} and {repeats}")
+    torch.manual_seed(seed)
+    net = TokyoDriftNet(config).train()
+    channels_last = layout == "channels-last"
+    if channels_last:
+        net.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
+    ny, nx = config.frame_shape
+    frames = torch.randn(batch, config.in_channels, ny, nx)
+    act, target = torch.randn(batch, config.num_modes), torch.randn(batch, config.num_modes) * 0.3
+    settings = TrainSettings(batch_size=batch)
+
+    def steps_once():
+        for _ in range(steps):
+            training_step(net, opt, frames, act, target, settings, channels_last)
+
+    seconds = best_time_s(steps_once, repeats)
+    return {"layout": layout, "batch": batch, "steps": steps, "parameters": net.num_parameters(),
+            "samples_per_s": batch * steps / seconds, "ms_per_step": 1e3 * seconds / steps}
+
+
+def run(json_path: str | None = None, *, model: str | None = None, batch: int = 256, steps: int = 10,
+        repeats: int = 3, torch_threads: int | None = None, console=None) -> dict:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    threads = set_torch_threads(torch_threads)
+    config = _network_config(model)
+    cases = []
+    for layout in LAYOUTS:
+        with console.status(f"train: {layout}"):
+            cases.append(run_case(config, layout, batch=batch, steps=steps, repeats=repeats))
+    base = cases[0]["samples_per_s"]
+    for c in cases:
+        c["speedup"] = c["samples_per_s"] / base
+    result = {
+        "benchmark": "train",
+        "settings": {"model": model, "network": config.to_dict(),
+                     "parameters": cases[0]["parameters"], "batch": batch, "steps": steps,
+                     "repeats": repeats, "torch_threads": threads, "timing": "best of repeats",
+                     "optimiser": "AdamW", "inputs": "random"},
+        "machine": machine_info(),
+        "cases": cases,
+    }
+    table = Table(title=f"lowfc bench train ({result['settings']['parameters']:,} parameters, batch {batch}, "
+                        f"torch {threads} thread(s))")
+    for col in ("layout", "samples/s", "ms per step", "speed-up"):
+        table.add_column(col, justify="right")
+    for c in cases:
+        table.add_row(c["layout"], f"{c['samples_per_s']:.0f}", f"{c['ms_per_step']:.1f}", f"{c['speedup']:.2f}x")
+    console.print(table)
+    write_json(result, json_path, console)
+    return result
