@@ -4,7 +4,7 @@ It times the optimiser step that ``lowfc train`` runs (``service.learning.train.
 forward, magnitude and sign loss, backward, AdamW) on random inputs of a model's shape (its
 card's network: frame size, channels, layers), in both memory layouts of the conv tensors:
 the default (NCHW) and channels-last (NHWC), which ``lowfc train`` uses. Best of ``repeats``
-runs of ``steps`` steps each, after one untimed run. What a training run adds (loading the
+runs of ``steps`` steps each, after one untimed run, the layouts taking turns. What a training run adds (loading the
 shards, augmentation, validation) is not in it: a card's ``samples_per_s`` is the whole run's.
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from .common import best_time_s, machine_info, set_torch_threads, write_json
 
-__all__ = ["LAYOUTS", "run_case", "run"]
+__all__ = ["LAYOUTS", "run_cases", "run"]
 
 LAYOUTS = ("contiguous", "channels-last")
 
@@ -27,7 +27,8 @@ def _network_config(model: str | None):
     return NetworkConfig.from_dict(load_card(model)["network"])
 
 
-def run_case(config, layout: str, *, batch: int = 256, steps: int = 10, repeats: int = 3, seed: int = 0) -> dict:
+def _case(config, layout: str, batch: int, steps: int, seed: int):
+    """(one timed run of ``steps`` optimiser steps, the network's parameter count) for a layout."""
     import torch
 
     from ..learning.network import TokyoDriftNet
@@ -35,8 +36,6 @@ def run_case(config, layout: str, *, batch: int = 256, steps: int = 10, repeats:
 
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; choose from {', '.join(LAYOUTS)}")
-    if batch < 1 or steps < 1 or repeats < 1:
-        raise ValueError(f"batch, steps and repeats must be >= 1, got {batch}, {steps} and {repeats}")
     torch.manual_seed(seed)
     net = TokyoDriftNet(config).train()
     channels_last = layout == "channels-last"
@@ -44,17 +43,33 @@ def run_case(config, layout: str, *, batch: int = 256, steps: int = 10, repeats:
         net.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
     ny, nx = config.frame_shape
-    frames = torch.randn(batch, config.in_channels, ny, nx)
+    frames = torch.randn(batch, config.in_channels, ny, nx)  # NCHW, as the training batches come
     act, target = torch.randn(batch, config.num_modes), torch.randn(batch, config.num_modes) * 0.3
     settings = TrainSettings(batch_size=batch)
 
-    def steps_once():
+    def run_steps():
         for _ in range(steps):
             training_step(net, opt, frames, act, target, settings, channels_last)
 
-    seconds = best_time_s(steps_once, repeats)
-    return {"layout": layout, "batch": batch, "steps": steps, "parameters": net.num_parameters(),
-            "samples_per_s": batch * steps / seconds, "ms_per_step": 1e3 * seconds / steps}
+    return run_steps, net.num_parameters()
+
+
+def run_cases(config, layouts=LAYOUTS, *, batch: int = 256, steps: int = 10, repeats: int = 3,
+              seed: int = 0) -> list[dict]:
+    """Time every layout, the layouts taking turns in each repeat (a shared machine's drift hits
+    them alike); best of ``repeats`` after one untimed run each."""
+    if batch < 1 or steps < 1 or repeats < 1:
+        raise ValueError(f"batch, steps and repeats must be >= 1, got {batch}, {steps} and {repeats}")
+    cases = {layout: _case(config, layout, batch, steps, seed) for layout in layouts}
+    best = {layout: float("inf") for layout in layouts}
+    for fn, _ in cases.values():
+        fn()
+    for _ in range(repeats):
+        for layout, (fn, _) in cases.items():
+            best[layout] = min(best[layout], best_time_s(fn, 1, warmup=0))
+    return [{"layout": layout, "batch": batch, "steps": steps, "parameters": cases[layout][1],
+             "samples_per_s": batch * steps / best[layout], "ms_per_step": 1e3 * best[layout] / steps}
+            for layout in layouts]
 
 
 def run(json_path: str | None = None, *, model: str | None = None, batch: int = 256, steps: int = 10,
@@ -65,10 +80,8 @@ def run(json_path: str | None = None, *, model: str | None = None, batch: int = 
     console = console or Console()
     threads = set_torch_threads(torch_threads)
     config = _network_config(model)
-    cases = []
-    for layout in LAYOUTS:
-        with console.status(f"train: {layout}"):
-            cases.append(run_case(config, layout, batch=batch, steps=steps, repeats=repeats))
+    with console.status("train: " + ", ".join(LAYOUTS)):
+        cases = run_cases(config, batch=batch, steps=steps, repeats=repeats)
     base = cases[0]["samples_per_s"]
     for c in cases:
         c["speedup"] = c["samples_per_s"] / base

@@ -313,8 +313,8 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             net.load_state_dict(init[1])
         except RuntimeError as e:
             raise ValueError(f"the initial weights ({init[0]}) do not fit the network: {e}") from None
-    # The conv layers train about 1.5 times faster on this CPU with channels-last tensors (measured:
-    # one 256-sample step); the network is handed back in the default layout for saving and export.
+    # The conv layers train 1.3-1.4 times faster on this CPU with channels-last tensors (``lowfc bench
+    # train``); the network is handed back in the default layout for saving and export.
     net.to(memory_format=torch.channels_last)
     model = net
     if ranks.world > 1:  # the same initial weights everywhere (seeded), gradients averaged by DDP
