@@ -4,8 +4,9 @@ It times the optimiser step that ``lowfc train`` runs (``service.learning.train.
 forward, magnitude and sign loss, backward, AdamW) on random inputs of a model's shape (its
 card's network: frame size, channels, layers), in both memory layouts of the conv tensors:
 the default (NCHW) and channels-last (NHWC), which ``lowfc train`` uses. Best of ``repeats``
-runs of ``steps`` steps each, after one untimed run, the layouts taking turns. What a training run adds (loading the
-shards, augmentation, validation) is not in it: a card's ``samples_per_s`` is the whole run's.
+runs of ``steps`` steps each, after one untimed run, the layouts taking turns. What a training
+run adds (loading the shards, augmentation, validation) is not in it: a card's
+``samples_per_s`` is the whole run's.
 """
 
 from __future__ import annotations

@@ -314,9 +314,9 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
 
 def average_models(directories, out_dir) -> dict:
     """Write ``out_dir``: the mean of the weights (and the batch-norm statistics) of model
-    directories of one network, with the card of the last, renamed, ``averaged`` listing them
-    (names and weight hashes); its cost is the last one's, which includes the others'. Returns
-    the card."""
+    directories of one network, with the card of the last (renamed, without its campaign
+    metrics), ``averaged`` listing them (names and weight hashes); its cost is the last one's,
+    which includes the others'. Returns the card."""
     import torch
 
     from .model_dir import WEIGHTS, load_network, save_model
@@ -330,7 +330,8 @@ def average_models(directories, out_dir) -> dict:
             for k, v in states[-1].items()}  # integer entries (batch-norm step counts): the last model's
     net = nets[-1]
     net.load_state_dict(mean)
-    card = {**cards[-1], "name": Path(out_dir).name,
+    card = {**{k: v for k, v in cards[-1].items() if k != "metrics"},  # campaigns measure a model, not its mean
+            "name": Path(out_dir).name,
             "averaged": [{"name": c["name"], "weights_sha256": c["files"][WEIGHTS]["sha256"]} for c in cards]}
     return save_model(out_dir, net.eval(), card)
 

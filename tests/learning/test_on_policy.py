@@ -222,7 +222,7 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
         want = (n1.state_dict()[k] + n2.state_dict()[k]) / 2 if v.is_floating_point() else n2.state_dict()[k]
         torch.testing.assert_close(v, want)
     assert not torch.equal(n1.state_dict()["sign.weight"], n2.state_dict()["sign.weight"])  # two models, one mean
-    assert [a["name"] for a in card["averaged"]] == ["tiny-mean-r1", "tiny-mean-r2"]
+    assert [a["name"] for a in card["averaged"]] == ["tiny-mean-r1", "tiny-mean-r2"] and "metrics" not in card
     assert [m["name"] for m in card["loop_rounds"]["made"]] == ["tiny-mean-r0", "tiny-mean-r1", "tiny-mean-r2"]
     assert card["training"]["total_minutes_data_and_training"] == load_card(r2)["training"][
         "total_minutes_data_and_training"]
