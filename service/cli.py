@@ -71,20 +71,22 @@ def render(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
 
 @app.command()
 def evaluate(
-    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, model-based, 2f2f-vs-rms, 2f2f-vs-mask, "
+    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, td-modes, model-based, 2f2f-vs-rms, 2f2f-vs-mask, "
                                              "2f2f-variants, ff-vs-rms, first-step")],
     trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
     photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
     iterations: Annotated[Optional[int], typer.Option(help="closed-loop iterations per trial (default: the campaign's)")] = None,
-    model: Annotated[Optional[str], typer.Option(help="td, td-robust, model-based: TD model directory")] = None,
+    model: Annotated[Optional[str], typer.Option(help="td, td-robust, td-modes, model-based: TD model directory (the campaign runs its instrument)")] = None,
     algorithm: Annotated[Optional[str], typer.Option(
         help="algorithms, comma-separated: td, td-robust, model-based: td,2f2f,model,hybrid; 2f2f-vs-rms: 2f2f,model; "
              "ff-vs-rms: ff,model")] = None,
-    higher_order: Annotated[Optional[float], typer.Option(help="td, td-robust: static Noll 22-45 rms (rad)")] = None,
-    bandwidth: Annotated[Optional[float], typer.Option(help="td, td-robust: fractional bandwidth")] = None,
-    lyot_shift: Annotated[Optional[float], typer.Option(help="td, td-robust: Lyot-stop shift, fraction of D")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="td, td-robust: override an instrument field")] = None,
+    higher_order: Annotated[Optional[float], typer.Option(
+        help="td, td-robust, td-modes, model-based: rms (rad) of static higher orders, the 24 Noll modes after the "
+             "corrected ones (22-45 for 20 modes)")] = None,
+    bandwidth: Annotated[Optional[float], typer.Option(help="td, td-robust, td-modes, model-based: fractional bandwidth")] = None,
+    lyot_shift: Annotated[Optional[float], typer.Option(help="td, td-robust, td-modes, model-based: Lyot-stop shift, fraction of D")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="td, td-robust, td-modes, model-based: override an instrument field")] = None,
     record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,
     out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
 ):
@@ -114,7 +116,7 @@ def evaluate(
             if k not in accepted:
                 flag = {"algorithms": "algorithm", "overrides": "set"}.get(k, k).replace("_", "-")
                 _fail(f"campaign {name} does not take --{flag}")
-    if record and name not in ("td", "td-robust", "model-based"):
+    if record and name not in ("td", "td-robust", "model-based"):  # td-modes rows are per mode, not per bin
         _fail("--record writes a Tokyo Drift model card: td, td-robust and model-based only")
     try:
         with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
@@ -426,7 +428,8 @@ LoopStepsOpt = Annotated[int, typer.Option(help="with --policy: pairs per loop (
 LoopGainOpt = Annotated[str, typer.Option(help="with --policy: LOW,HIGH range of the loop gain")]
 
 
-RecipeOpt = Annotated[str, typer.Option(help="'ideal', 'randomised', 'mixed' (randomised, a quarter ideal) or a JSON file of recipe fields")]
+RecipeOpt = Annotated[str, typer.Option(help="'ideal', 'randomised', 'mixed' (randomised, a quarter ideal) or a JSON file of recipe "
+                                             "fields, with a 'base' recipe name that they change")]
 
 
 @data_app.command("generate")

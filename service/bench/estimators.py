@@ -4,7 +4,8 @@ Frames are rendered by the Instrument (0.5 rad rms over the corrected modes, a p
 0.1 rad rms of DM change before, so that the sign equation runs as in a closed loop); each
 estimate is timed on its own and the median and 99th percentile reported.
 
-``model`` and ``hybrid`` rows run on the NIRC2 vortex (64 x 64, 20 modes) two ways: in a closed
+``model`` and ``hybrid`` rows run on the instrument of the TD model ``--model`` (the NIRC2 vortex,
+64 x 64, 20 modes, for the default model) two ways: in a closed
 loop (the frames of converging loops from 0.5 rad, where the estimator carries its estimate and
 the previous frame's Jacobian from frame to frame, as in the service), and on independent pairs
 (0.5 rad, 0.1 rad of DM change: a cold start every frame, both Jacobians). The hybrid uses the
@@ -74,17 +75,17 @@ def time_algorithm(algorithm: str, frame_px: int, modes: int = 20, repeats: int 
 
 def time_model_based(algorithm: str, model_dir: str, repeats: int = 200, seed: int = 0,
                      shared: dict | None = None) -> list[dict]:
-    """The model-based fit (or the hybrid) in a closed loop and on independent pairs, on the NIRC2 vortex.
+    """The model-based fit (or the hybrid) in a closed loop and on independent pairs, on the instrument
+    ``model_dir`` was trained for (the NIRC2 vortex for the default model).
 
     ``shared`` keeps the built 'model' estimator for the hybrid's rows (one build, seconds).
     """
     from ..estimators import Hybrid
-    from ..evaluation.campaigns import TD_PRESET
     from ..evaluation.closed_loop import LoopSettings, run_trials
-    from ..learning.model_dir import load_td_estimator
+    from ..learning.model_dir import load_card, load_td_estimator, trained_instrument
 
     shared = {} if shared is None else shared
-    inst = Instrument(get_preset(TD_PRESET), seed=seed)
+    inst = Instrument(trained_instrument(load_card(model_dir)), seed=seed)
     iterations = 20
     trials = max(1, int(np.ceil(repeats / iterations)))
     if "model" not in shared:
@@ -100,7 +101,7 @@ def time_model_based(algorithm: str, model_dir: str, repeats: int = 200, seed: i
     initial = np.array([inst.random_aberration(0.5, rng) for _ in range(trials)])
     t_loop = run_trials(inst, est, initial, LoopSettings(iterations=iterations, gain=0.6)).estimate_ms
     t_cold = _timed(est.estimate, _pairs(inst, seed, 0.5, 0.1), repeats)
-    base = {"algorithm": algorithm, "frame_px": inst.frame_shape[0], "modes": inst.num_modes, "preset": TD_PRESET,
+    base = {"algorithm": algorithm, "frame_px": inst.frame_shape[0], "modes": inst.num_modes, "preset": inst.config.name,
             "model_build_s": round(shared["build_s"], 1)}
     if td is not None:
         base["model"] = td.model_name
@@ -112,11 +113,10 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     """ONNX Runtime (the loop's path) and torch, batch 1, one thread each."""
     import torch
 
-    from ..learning.model_dir import WEIGHTS, load_network, load_td_estimator
-    from ..optics.presets import InstrumentConfig
+    from ..learning.model_dir import WEIGHTS, load_network, load_td_estimator, trained_instrument
 
     card, net = load_network(model_dir)
-    inst = Instrument(InstrumentConfig.model_validate(card["instrument"]), seed=seed)
+    inst = Instrument(trained_instrument(card), seed=seed)
     est = load_td_estimator(model_dir, inst)
     pairs = _pairs(inst, seed, 1.0, 0.3)
     base = {"algorithm": "td", "model": card["name"], "frame_px": inst.frame_shape[0], "modes": inst.num_modes,

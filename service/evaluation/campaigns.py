@@ -10,18 +10,23 @@
   FastAndFurious run from the same initial states on the same instrument beside it.
 * ``first-step``: the two rules for the unresolved even signs of the first frame, for F&F
   and 2F2F, from 0.9 to 1.5 rad.
-* ``td``: Tokyo Drift on the NIRC2 L' vortex (the paper's section 3): 1000 random initial states
-  over 0.1-3.5 rad, 16 iterations, gain 0.6, rows per 0.1 rad bin. ``algorithms=("td", "2f2f")``
-  adds 2F2F from the same initial states; it is not defined on the vortex (a phase mask), so it
-  runs on the same Keck pupil and modes behind NIRC2's corona100 Lyot mask in K (labelled so).
+* ``td``: Tokyo Drift (the paper's section 3) on the instrument the model was trained for (its
+  card's; the NIRC2 L' vortex for the default model): 1000 random initial states over 0.1-3.5
+  rad, 16 iterations, gain 0.6, rows per 0.1 rad bin. ``algorithms=("td", "2f2f")`` adds 2F2F
+  from the same initial states; it is not defined on a vortex (a phase mask), so it runs on the
+  same pupil and modes behind the TD preset's classical Lyot sibling (``LINEAR_SIBLINGS``:
+  NIRC2's corona100 in K for the L' vortex; labelled so).
 * ``td-robust``: the same loop (0.1-3.0 rad) with what an instrument adds: ``higher_order``
-  (static Noll 22-45, rad rms), ``photons``, ``bandwidth`` (fraction, 5 wavelengths),
-  ``lyot_shift`` (fraction of D along x); converged still means the corrected modes <= 0.1 rad.
+  (static, rad rms, over the 24 Noll modes after the corrected ones: 22-45 for 20 modes),
+  ``photons``, ``bandwidth`` (fraction, 5 wavelengths), ``lyot_shift`` (fraction of D along x);
+  converged still means the corrected modes <= 0.1 rad.
+* ``td-modes``: single loop steps, rows per corrected mode (x its Noll index): the slope of TD's
+  estimate on the truth, their correlation and the sign accuracy (which modes a model sees).
 * ``model-based``: the ``td`` campaign with the model-based fit (``model``) and the TD + model
   hybrid beside TD. In ``td`` and ``td-robust`` these run on the vortex too; their optical model is
   the nominal instrument (it is not told the bandwidth or the stop shift of the frames), and
-  with ``higher_order`` it fits Noll 22-45 as extra modes. ``2f2f-vs-rms`` and ``ff-vs-rms``
-  take ``algorithms`` with ``model`` beside 2F2F or F&F.
+  with ``higher_order`` it fits the higher orders' modes as extra modes. ``2f2f-vs-rms`` and
+  ``ff-vs-rms`` take ``algorithms`` with ``model`` beside 2F2F or F&F.
 
 Where a campaign runs several algorithms each row has an ``algorithm`` field.
 Every campaign is seeded; a row is ``{"x", "trials", "converged_fraction", "final_rms_mean",
@@ -41,7 +46,7 @@ from ..estimators import make_estimator
 from ..files import apply_overrides
 from ..optics.instrument import Instrument
 from ..optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS, InstrumentConfig, get_preset
-from .closed_loop import CONVERGED_RMS_RAD, LoopSettings, run_trials, summarise
+from .closed_loop import CONVERGED_RMS_RAD, LoopSettings, render_frames, run_trials, summarise
 
 MODEL_BASED = ("model", "hybrid")
 
@@ -210,8 +215,14 @@ def campaign_first_step(trials=60, seed=0, photons=None, iterations=20, progress
 
 
 DEFAULT_TD_MODEL = "models/nirc2-vortex-20"
-TD_PRESET = "keck-nirc2-lp-vortex"
-LINEAR_SIBLING = "keck-nirc2-k"
+# F&F and 2F2F are not defined on a vortex (a phase mask): beside TD they run on the same pupil,
+# modes (the TD instrument's number), initial states and effects behind a classical Lyot mask,
+# this one for each TD preset (the preset, its overrides, the label of its rows).
+LINEAR_SIBLINGS = {
+    "keck-nirc2-lp-vortex": ("keck-nirc2-k", (), "K, corona100"),
+    "subaru-vampires-vvc-35": ("subaru-vampires-lyot", ("band.name=F750",), "F750, Lyot 3 lambda/D"),
+}
+HIGHER_ORDER_MODES = 24  # the static higher orders (--higher-order): this many Noll modes after the corrected ones
 
 
 def _binned_rows(result, bins: np.ndarray, algorithm: str) -> list[dict]:
@@ -242,14 +253,26 @@ def _effects(photons=None, bandwidth=None, lyot_shift=None, overrides=()) -> lis
     return over
 
 
-def td_config(photons=None, bandwidth=None, lyot_shift=None, overrides=()) -> InstrumentConfig:
-    return apply_overrides(get_preset(TD_PRESET), _effects(photons, bandwidth, lyot_shift, overrides))
+def td_config(photons=None, bandwidth=None, lyot_shift=None, overrides=(), model=DEFAULT_TD_MODEL) -> InstrumentConfig:
+    """The instrument ``model`` was trained for (its card), with the effects of a campaign."""
+    from ..learning.model_dir import load_card, trained_instrument
+
+    return apply_overrides(trained_instrument(load_card(model)), _effects(photons, bandwidth, lyot_shift, overrides))
 
 
-def _higher_order_phases(inst: Instrument, rms: float, trials: int, seed: int, noll=(22, 45)) -> np.ndarray:
-    """Static phases over Noll 22-45 (orthonormal to the corrected modes), ``rms`` rad each trial."""
+def higher_order_noll(inst: Instrument) -> tuple[int, int]:
+    """The Noll range of the campaigns' static higher orders: the 24 modes after the corrected
+    ones (22-45 for 20)."""
+    lo = inst.first_noll + inst.num_modes
+    return lo, lo + HIGHER_ORDER_MODES - 1
+
+
+def _higher_order_phases(inst: Instrument, rms: float, trials: int, seed: int, noll=None) -> np.ndarray:
+    """Static phases over ``noll`` (default ``higher_order_noll``: orthonormal to the corrected
+    modes), ``rms`` rad each trial."""
     from ..optics.zernike import make_zernike_modes
 
+    noll = noll or higher_order_noll(inst)
     first = inst.first_noll
     modes = make_zernike_modes(noll[1] - first + 1, inst.system.pupil_grid, first)[noll[0] - first:]
     c = np.random.default_rng([seed, 22]).normal(size=(trials, modes.shape[0]))
@@ -260,11 +283,12 @@ def _higher_order_phases(inst: Instrument, rms: float, trials: int, seed: int, n
 def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                 algorithms=("td",), higher_order=None, bandwidth=None, lyot_shift=None, rms_range=(0.1, 3.5),
                 overrides=()):
-    """The paper's TD campaign on the NIRC2 vortex: random initial states over 0.1-3.5 rad, 16
-    iterations, gain 0.6, rows per 0.1 rad bin of the initial rms; other algorithms on the same states."""
+    """The paper's TD campaign on the instrument ``model`` was trained for (the NIRC2 vortex by
+    default): random initial states over 0.1-3.5 rad, 16 iterations, gain 0.6, rows per 0.1 rad
+    bin of the initial rms; other algorithms on the same states."""
     from ..learning.model_dir import load_td_estimator
 
-    config = td_config(photons, bandwidth, lyot_shift, overrides)
+    config = td_config(photons, bandwidth, lyot_shift, overrides, model)
     settings = LoopSettings(iterations=iterations, gain=0.6, noise=photons is not None)
     inst = Instrument(config, seed=seed)
     rng = np.random.default_rng(seed)
@@ -272,22 +296,28 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     initial = np.array([inst.random_aberration(r, rng) for r in rms])
     extra = None if not higher_order else _higher_order_phases(inst, higher_order, trials, seed)
     bins = np.round(np.arange(rms_range[0], rms_range[1] + 1e-9, 0.1), 3)
+    linear = [a for a in algorithms if a not in ("td", *MODEL_BASED)]
+    if linear and config.name not in LINEAR_SIBLINGS:  # refused before any trial runs
+        raise ValueError(f"{', '.join(linear)} beside TD needs a classical Lyot sibling of {config.name!r}; there is "
+                         f"one for {', '.join(LINEAR_SIBLINGS)}")
     rows, times = [], {}
     for alg in algorithms:
         run_inst, label = inst, alg
-        if alg not in ("td", *MODEL_BASED):
+        if alg in linear:
             # F&F and 2F2F are not defined on the vortex (a phase mask): they run on the same pupil,
-            # modes, initial states, noise, bandwidth, stop shift and higher orders behind NIRC2's
-            # smallest classical Lyot mask in K instead.
-            sibling = apply_overrides(get_preset(LINEAR_SIBLING), _effects(photons, bandwidth, lyot_shift, overrides))
-            run_inst, label = Instrument(sibling, seed=seed), f"{alg} (K, corona100)"
+            # modes, initial states, noise, bandwidth, stop shift and higher orders behind the
+            # TD preset's classical Lyot sibling (NIRC2's smallest mask, in K, for the L' vortex).
+            preset, over, where = LINEAR_SIBLINGS[config.name]
+            sibling = apply_overrides(get_preset(preset), [*over, f"dm.num_modes={config.dm.num_modes}",
+                                                           *_effects(photons, bandwidth, lyot_shift, overrides)])
+            run_inst, label = Instrument(sibling, seed=seed), f"{alg} ({where})"
         if alg == "td":
             est = load_td_estimator(model, run_inst)
         elif alg in MODEL_BASED:
             # The estimator's model is the nominal instrument (what it is told, not the bandwidth or the
-            # stop shift the frames have); with higher orders present it fits Noll 22-45 as extra modes.
-            opts = _estimator_options(alg, trials, config=td_config(photons, overrides=overrides),
-                                      extra_noll=(22, 45) if higher_order else None)
+            # stop shift the frames have); with higher orders present it fits their modes as extra modes.
+            opts = _estimator_options(alg, trials, config=td_config(photons, overrides=overrides, model=model),
+                                      extra_noll=higher_order_noll(inst) if higher_order else None)
             td = load_td_estimator(model, run_inst) if alg == "hybrid" else None
             est = make_estimator(alg, run_inst, td=td, **opts)
         else:
@@ -298,6 +328,7 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
         times[label] = float(np.median(res.estimate_ms))
     extra_h = {"model": model, "x": "initial rms (rad), 0.1 rad bins", "estimate_ms_median": times,
                "higher_order_rms_rad": higher_order or 0.0, "lyot_shift_fraction_of_d": lyot_shift or 0.0,
+               **({"higher_order_noll": list(higher_order_noll(inst))} if higher_order else {}),
                "algorithms": list(algorithms)}
     return _header(config, settings, "+".join(algorithms), extra_h), rows
 
@@ -314,13 +345,62 @@ def campaign_td_robust(trials=500, seed=0, photons=None, iterations=16, progress
 def campaign_model_based(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                          algorithms=("td", "model", "hybrid"), higher_order=None, bandwidth=None, lyot_shift=None,
                          overrides=()):
-    """The TD campaign on the NIRC2 vortex with the model-based fit and the hybrid beside TD."""
+    """The TD campaign (the model's instrument) with the model-based fit and the hybrid beside TD."""
     return campaign_td(trials, seed, photons, iterations, progress, model, algorithms, higher_order, bandwidth,
                        lyot_shift, overrides=overrides)
 
 
+def mode_response(estimate: np.ndarray, truth: np.ndarray) -> list[dict]:
+    """Per mode (columns of (pairs, modes) arrays): the least-squares ``slope`` of the estimate on
+    the truth, their ``correlation`` and the ``sign_accuracy``."""
+    out = []
+    for e, t in zip(np.asarray(estimate, float).T, np.asarray(truth, float).T):
+        out.append({"slope": float(e @ t / (t @ t)), "correlation": float(np.corrcoef(e, t)[0, 1]),
+                    "sign_accuracy": float(np.mean(np.sign(e) == np.sign(t)))})
+    return out
+
+
+def campaign_td_modes(trials=300, seed=0, photons=None, progress=None, model=DEFAULT_TD_MODEL, higher_order=None,
+                      bandwidth=None, lyot_shift=None, overrides=(), rms_levels=(0.3, 1.0)):
+    """Which modes a TD model sees: one estimate per pair, rows per corrected mode (x its Noll index).
+
+    For each rms R of ``rms_levels``: the previous frame at a random error of rms R, the DM change
+    -0.6 times that error plus an independent error of 0.3 R rms (a loop step at gain 0.6), the
+    current frame after it. Per mode, over the pairs: the ``slope`` of the estimate on the true
+    coefficient (1: unbiased; below: shrunk), their ``correlation``, and the ``sign_accuracy``
+    (the fraction of pairs whose estimated sign is the true one). The frames go to the network
+    as they are (with ``photons``, saturated pixels are not masked as the loop would).
+    """
+    from ..learning.model_dir import load_td_estimator
+
+    config = td_config(photons, bandwidth, lyot_shift, overrides, model)
+    inst = Instrument(config, seed=seed)
+    est = load_td_estimator(model, inst)
+    inst.detector.rng = np.random.default_rng([seed, 1])
+    rng = np.random.default_rng(seed)
+    noll = np.arange(inst.first_noll, inst.first_noll + inst.num_modes)
+    extra = None if not higher_order else _higher_order_phases(inst, higher_order, trials, seed)
+    rows = []
+    for level in rms_levels:
+        before = np.array([inst.random_aberration(level, rng) for _ in range(trials)])
+        change = -0.6 * before + np.array([inst.random_aberration(0.3 * level, rng) for _ in range(trials)])
+        after = before + change
+        frames = [render_frames(inst, c, photons is not None, extra)[0] for c in (before, after)]
+        coeff, _ = est.predict(frames[1], frames[0], change)
+        if progress is not None:
+            progress()
+        rows += [{"variant": f"rms {level:g} rad", "x": int(n), "trials": trials, **r}
+                 for n, r in zip(noll, mode_response(coeff, after))]
+    settings = LoopSettings(iterations=1, gain=0.6, noise=photons is not None)
+    extra_h = {"model": model, "x": "Noll index of the corrected mode", "rms_levels_rad": list(rms_levels),
+               "higher_order_rms_rad": higher_order or 0.0, "lyot_shift_fraction_of_d": lyot_shift or 0.0,
+               **({"higher_order_noll": list(higher_order_noll(inst))} if higher_order else {})}
+    return _header(config, settings, "td", extra_h), rows
+
+
 CAMPAIGNS = {
     "td": campaign_td,
+    "td-modes": campaign_td_modes,
     "model-based": campaign_model_based,
     "td-robust": campaign_td_robust,
     "2f2f-vs-rms": campaign_2f2f_vs_rms,
@@ -337,6 +417,8 @@ def _plot(name: str, header: dict, rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if name == "td-modes":
+        return _plot_modes(header, rows, path, plt)
     fig, (ax, axc) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     groups = {}
     for r in rows:
@@ -363,6 +445,29 @@ def _plot(name: str, header: dict, rows: list[dict], path: Path) -> None:
     noise = header["noise"] if isinstance(header["noise"], str) else f"{header['noise']['photons_per_frame']:.0e} photons"
     fig.suptitle(f"lowfc evaluate {name}: {header['preset']}, {header['band']} band, {noise}, "
                  f"{rows[0]['trials']} trials a point", fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_modes(header: dict, rows: list[dict], path: Path, plt) -> None:
+    fig, (ax, axs) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    groups = {}
+    for r in rows:
+        groups.setdefault(r["variant"], []).append(r)
+    for label, g in groups.items():
+        x = [r["x"] for r in g]
+        ax.plot(x, [r["correlation"] for r in g], marker="o", label=f"{label}: correlation")
+        ax.plot(x, [r["slope"] for r in g], ls="--", marker=".", label=f"{label}: slope")
+        axs.plot(x, [r["sign_accuracy"] for r in g], marker="o", label=label)
+    ax.set_ylabel("estimate against truth, per mode")
+    axs.set_ylabel("sign accuracy")
+    axs.set_ylim(0.4, 1.02)
+    for a in (ax, axs):
+        a.set_xlabel(header["x"])
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle(f"lowfc evaluate td-modes: {header['model']} on {header['preset']}, {rows[0]['trials']} pairs a level",
+                 fontsize=10)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

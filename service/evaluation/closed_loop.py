@@ -16,7 +16,7 @@ import numpy as np
 from ..control import IntegratorController
 from ..estimators import FrameCalibration, FrameError
 
-__all__ = ["LoopSettings", "TrialResult", "run_trials", "summarise", "CONVERGED_RMS_RAD"]
+__all__ = ["LoopSettings", "TrialResult", "render_frames", "run_trials", "summarise", "CONVERGED_RMS_RAD"]
 
 CONVERGED_RMS_RAD = 0.1
 
@@ -42,6 +42,26 @@ class TrialResult:
     final_residual_rad: np.ndarray | None = None  # (T, modes): the residual coefficients after the last step
 
 
+def render_frames(instrument, coefficients_rad: np.ndarray, noise: bool, extra_phase_rad=None, calib=None):
+    """(frames in calibrated pixel power (T, ny, nx), saturation masks or None per frame) of modal
+    errors (T, modes), with a static phase (T, pupil samples) outside the corrected modes, and the
+    detector's noise and ADC when ``noise``."""
+    c = np.atleast_2d(coefficients_rad)
+    if extra_phase_rad is None:
+        images = instrument.images(c)
+    else:
+        import torch
+
+        extra = torch.as_tensor(extra_phase_rad, dtype=torch.float32).reshape(len(c), -1)  # no copy if float32 already
+        images = instrument.propagator.images(instrument.phases(c, include_extra=False) + extra).numpy()
+    if not noise:
+        return images.astype(np.float64), [None] * len(c)
+    if calib is None:
+        calib = FrameCalibration.from_detector_config(instrument.config.detector)
+    adu = instrument.detector.expose(images)
+    return calib.to_power(adu), calib.saturated(adu)
+
+
 def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSettings,
                progress=None, extra_phase_rad: np.ndarray | None = None) -> TrialResult:
     """Run the closed loop from each initial aberration (rows of ``initial_rad``).
@@ -51,12 +71,11 @@ def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSet
     """
     ab = np.atleast_2d(np.asarray(initial_rad, dtype=np.float64))
     T, n = ab.shape
-    extra = None
-    if extra_phase_rad is not None:
+    calib = FrameCalibration.from_detector_config(instrument.config.detector)
+    if extra_phase_rad is not None:  # converted once, not every iteration
         import torch
 
-        extra = torch.as_tensor(np.asarray(extra_phase_rad).reshape(T, -1), dtype=torch.float32)
-    calib = FrameCalibration.from_detector_config(instrument.config.detector)
+        extra_phase_rad = torch.as_tensor(np.asarray(extra_phase_rad).reshape(T, -1), dtype=torch.float32)
     controllers = [IntegratorController(instrument.dm, settings.gain, settings.leak, settings.first_step_gain)
                    for _ in range(T)]
     commands = np.zeros((T, n))
@@ -67,15 +86,7 @@ def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSet
     rejected = 0
     for it in range(settings.iterations):
         history[:, it] = np.linalg.norm(ab + commands, axis=1)
-        if extra is None:
-            images = instrument.images(ab + commands)
-        else:
-            images = instrument.propagator.images(instrument.phases(ab + commands, include_extra=False) + extra).numpy()
-        if settings.noise:
-            adu = instrument.detector.expose(images)
-            frames, masks = calib.to_power(adu), calib.saturated(adu)
-        else:
-            frames, masks = images.astype(np.float64), [None] * T
+        frames, masks = render_frames(instrument, ab + commands, settings.noise, extra_phase_rad, calib)
         new = commands.copy()
         for t in range(T):
             change = None if prev_frames[t] is None else commands[t] - prev_commands[t]

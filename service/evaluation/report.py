@@ -15,6 +15,7 @@ _LABELS = {
     "final_rms_mean": "final rms mean (rad)", "final_rms_sem": "s.e.", "final_rms_median": "final rms median (rad)",
     "pripy_converged_fraction": "pripy converged", "pripy_final_rms_median": "pripy median (rad)",
     "pripy_final_rms_mean": "pripy mean (rad)",
+    "slope": "slope", "correlation": "correlation", "sign_accuracy": "sign accuracy",
 }
 
 
@@ -24,20 +25,21 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def _pivot(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
-    """Rows of several algorithms side by side: x, then trials, converged, median per algorithm."""
-    algs = list(dict.fromkeys(r["algorithm"] for r in rows))
-    by = {(r["algorithm"], r["x"]): r for r in rows}
+def _pivot(rows: list[dict], key: str = "algorithm",
+           columns: tuple[str, ...] = ("trials", "converged_fraction", "final_rms_median")) -> tuple[list[str], list[list[str]]]:
+    """Rows of several algorithms (or variants: ``key``) side by side: x, then ``columns`` of each."""
+    algs = list(dict.fromkeys(r[key] for r in rows))
+    by = {(r[key], r["x"]): r for r in rows}
     xs = sorted({r["x"] for r in rows})
     head = ["x"]
     for a in algs:
-        head += [f"{a}: trials", f"{a}: converged", f"{a}: final rms median (rad)"]
+        head += [f"{a}: {_LABELS[k]}" for k in columns]
     body = []
     for x in xs:
         line = [_fmt(x)]
         for a in algs:
             r = by.get((a, x))
-            line += ["" if r is None else _fmt(r[k]) for k in ("trials", "converged_fraction", "final_rms_median")]
+            line += ["" if r is None else _fmt(r[k]) for k in columns]
         body.append(line)
     return head, body
 
@@ -47,12 +49,15 @@ def markdown_table(doc: dict) -> str:
     cols = [c for c in _LABELS if c in rows[0]]
     h = doc["header"]
     noise = h["noise"] if isinstance(h["noise"], str) else f"{h['noise']['photons_per_frame']:.0e} photons per frame"
+    loop = (f"one loop step, gain {h['gain']}" if "sign_accuracy" in rows[0]  # td-modes
+            else f"{h['iterations']} iterations, gain {h['gain']}, first step {h['first_step_gain']}")
     lines = [f"`{h['campaign']}` ({h['algorithm']}; {h['preset']}; {h['band']} band, {h['num_wavelengths']} "
-             f"wavelength(s); {noise}; {h['iterations']} iterations, gain {h['gain']}, first step "
-             f"{h['first_step_gain']}; seed {h['seed']}; x = {h['x']}; {h['elapsed_s']} s)", "",
+             f"wavelength(s); {noise}; {loop}; seed {h['seed']}; x = {h['x']}; {h['elapsed_s']} s)", "",
              ]
     if "algorithm" in rows[0]:
         head, body = _pivot(rows)
+    elif "sign_accuracy" in rows[0]:  # td-modes: per mode, the rms levels side by side
+        head, body = _pivot(rows, "variant", ("slope", "correlation", "sign_accuracy"))
     else:
         head, body = [_LABELS[c] for c in cols], [[_fmt(r[c]) for c in cols] for r in rows]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -67,7 +72,8 @@ def report(directory: str | Path) -> str:
     return "\n\n".join(markdown_table(json.loads(p.read_text())) for p in docs)
 
 
-_BLOCK = re.compile(r"(<!-- table:(?P<name>[\w.-]+) -->\n).*?(\n<!-- /table -->)", re.S)
+# NAME may name a sub-folder (``vampires-vvc-35/td``: another model's campaigns beside the default's).
+_BLOCK = re.compile(r"(<!-- table:(?P<name>[\w-][\w./-]*) -->\n).*?(\n<!-- /table -->)", re.S)
 
 
 def update_markdown(markdown_path: str | Path, directory: str | Path) -> int:
@@ -78,6 +84,8 @@ def update_markdown(markdown_path: str | Path, directory: str | Path) -> int:
 
     def fill(m):
         nonlocal count
+        if ".." in Path(m.group("name")).parts:
+            raise ValueError(f"{path}: the table block {m.group('name')!r} points outside {directory}")
         src = Path(directory) / f"{m.group('name')}.json"
         if not src.is_file():
             raise ValueError(f"{path}: no {src} for the table block {m.group('name')!r}")

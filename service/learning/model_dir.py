@@ -131,6 +131,23 @@ def load_network(directory) -> tuple[dict, TokyoDriftNet]:
     return card, net.eval()
 
 
+def trained_instrument(card: dict):
+    """The InstrumentConfig a model was trained for: its card's ``instrument``, or, for a card
+    that records none, its ``preset``."""
+    from ..optics.presets import InstrumentConfig, get_preset
+
+    if not isinstance(card.get("instrument"), dict):
+        try:
+            return get_preset(card.get("preset"))
+        except ValueError as e:
+            raise ModelDirectoryError(f"model {card.get('name')!r}: the card records no instrument, and its preset "
+                                      f"is not known here: {e}") from None
+    try:
+        return InstrumentConfig.model_validate(card["instrument"])
+    except ValueError as e:
+        raise ModelDirectoryError(f"model {card.get('name')!r}: the card's instrument is not valid: {e}") from None
+
+
 def check_matches(card: dict, instrument) -> None:
     """Raise ModelDirectoryError naming the first field where the card and the instrument differ."""
     want = {"preset": instrument.config.name, "modes.num_modes": instrument.num_modes,

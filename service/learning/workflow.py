@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import DatasetSpec, generate, read_spec, shard_path
-from .network import NetworkConfig
+from .network import InputNormalisation, NetworkConfig
 from .recipe import DataRecipe
 
 __all__ = ["RECIPES", "load_recipe", "make_dataset", "train_model"]
@@ -31,13 +31,27 @@ RECIPES = {"ideal": DataRecipe, "randomised": DataRecipe.randomised, "mixed": Da
 
 
 def load_recipe(name_or_file: str) -> DataRecipe:
-    """A named recipe ('ideal', 'randomised', 'mixed') or a JSON file of DataRecipe fields."""
+    """A named recipe ('ideal', 'randomised', 'mixed') or a JSON file of DataRecipe fields.
+
+    The file may name a ``base`` recipe; its other fields then override that recipe's (a file
+    without one gives every field that differs from DataRecipe's defaults)."""
     if name_or_file in RECIPES:
         return RECIPES[name_or_file]()
     p = Path(name_or_file)
     if not p.exists():
         raise ValueError(f"recipe {name_or_file!r} is neither {' nor '.join(RECIPES)} nor a JSON file")
-    return DataRecipe.model_validate(json.loads(p.read_text()))
+    try:
+        doc = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"recipe file {p}: not JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"recipe file {p}: a JSON object of recipe fields, not {type(doc).__name__}")
+    base = doc.pop("base", None)
+    if base is None:
+        return DataRecipe.model_validate(doc)
+    if base not in RECIPES:
+        raise ValueError(f"recipe file {p}: base {base!r} is not one of {', '.join(RECIPES)}")
+    return RECIPES[base](**doc)
 
 
 def _worker(directory: str, spec_doc: dict, shards: list[int], queue) -> None:
@@ -174,7 +188,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                                 in_channels=norm.channels, **(net_kwargs or {}))
         init, init_card = None, None
         if init_model is not None:
-            init_card, init_net, net_cfg = _initial_network(init_model, inst, norm)
+            init_card, init_net, net_cfg, norm = _initial_network(init_model, inst, norm)
             init = (f"{init_card.get('name')} {init_card['files'][WEIGHTS]['sha256']}", init_net.state_dict())
         symmetries = training_symmetries(inst, settings)
         task = bar.add_task("training", total=settings.epochs)
@@ -355,16 +369,22 @@ def rounds_summary(data_dir, out_dir, rounds: int, averaged: bool = False) -> li
 
 
 def _initial_network(directory, instrument, norm):
-    """(card, network, its config) of a model to fine-tune, checked against the data's instrument
-    and the normalisation the settings make."""
+    """(card, network, its config, its normalisation) of a model to fine-tune, checked against the
+    data's instrument and the normalisation the settings make. The instrument's peak is a float32
+    sum whose last digits depend on the thread count: float fields within 1e-5 (relative) agree,
+    and the model's own normalisation is kept."""
     from .model_dir import check_matches, load_network
 
     card, net = load_network(directory)
     check_matches(card, instrument)
-    if card["normalisation"] != norm.to_dict():
-        raise ValueError(f"{directory} normalises its inputs as {card['normalisation']}, these settings as "
-                         f"{norm.to_dict()}: give the same --soft-floor and --difference-scale")
-    return card, net, net.config
+    have, want = card["normalisation"], norm.to_dict()
+    same = set(have) == set(want) and all(
+        np.isclose(have[k], want[k], rtol=1e-5, atol=0)
+        if isinstance(want[k], float) and isinstance(have[k], (int, float)) else have[k] == want[k] for k in want)
+    if not same:
+        raise ValueError(f"{directory} normalises its inputs as {have}, these settings as {want}: give the same "
+                         f"--soft-floor and --difference-scale")
+    return card, net, net.config, InputNormalisation(**have)
 
 
 def campaign_metrics_into_card(out_dir, name: str, rows: list[dict]) -> None:

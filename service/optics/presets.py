@@ -285,6 +285,14 @@ PRESETS["subaru-vampires-vvc"] = _variant(
                  "lyot_stop": {"kind": "circular", "outer_diameter_fraction": 0.9, "inner_diameter_fraction": 0.35}},
 )
 
+# The instrument of Tokyo Drift's second model (vampires-vvc-35, docs/results.md): the paper's
+# VAMPIRES vector vortex with 35 modes in F750.
+PRESETS["subaru-vampires-vvc-35"] = _variant(
+    PRESETS["subaru-vampires-vvc"], name="subaru-vampires-vvc-35",
+    description="Subaru / SCExAO VAMPIRES, F750, vector vortex of charge 4 (0.5 % leakage), 35 Zernike modes",
+    band={"name": "F750", "num_wavelengths": 1}, dm={**PRESETS["subaru-vampires-vvc"].dm.model_dump(), "num_modes": 35},
+)
+
 
 def list_presets() -> list[str]:
     return sorted(PRESETS)

@@ -48,6 +48,14 @@ def test_report_refreshes_the_table_blocks_of_a_document(tmp_path):
     md.write_text("<!-- table:nope -->\nx\n<!-- /table -->\n")
     with pytest.raises(ValueError, match="no .*nope.json"):
         update_markdown(md, tmp_path)
+    # A block may name a sub-folder: another model's campaigns, beside the default model's.
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "2f2f-variants.json").write_text((tmp_path / "2f2f-variants.json").read_text())
+    md.write_text("<!-- table:other/2f2f-variants -->\nstale\n<!-- /table -->\n")
+    assert update_markdown(md, tmp_path) == 1 and "| literal |" in md.read_text()
+    md.write_text("<!-- table:other/../../x -->\nstale\n<!-- /table -->\n")
+    with pytest.raises(ValueError, match="points outside"):
+        update_markdown(md, tmp_path)
 
 
 def test_2f2f_vs_rms_with_photons_states_the_noise(tmp_path):
@@ -88,3 +96,39 @@ def test_unknown_campaign_and_bad_trials_are_refused(tmp_path):
         run_campaign("nope", tmp_path)
     with pytest.raises(ValueError, match="--trials must be at least 2"):
         run_campaign("2f2f-vs-rms", tmp_path, trials=1)
+
+
+def test_the_higher_orders_follow_the_corrected_modes_and_every_sibling_builds():
+    """td-robust's static higher orders are the 24 Noll modes after the corrected ones, and each TD
+    preset's classical Lyot sibling (F&F and 2F2F beside TD) matches its modes and band."""
+    from types import SimpleNamespace
+
+    from service.files.instrument_files import apply_overrides
+    from service.evaluation.campaigns import LINEAR_SIBLINGS, higher_order_noll
+    from service.optics.instrument import Instrument
+    from service.optics.presets import get_preset
+
+    assert higher_order_noll(SimpleNamespace(first_noll=2, num_modes=20)) == (22, 45)
+    assert higher_order_noll(SimpleNamespace(first_noll=2, num_modes=35)) == (37, 60)
+    for td_preset, (preset, overrides, _) in LINEAR_SIBLINGS.items():
+        td = get_preset(td_preset)
+        lyot = apply_overrides(get_preset(preset), [*overrides, f"dm.num_modes={td.dm.num_modes}"])
+        assert lyot.coronagraph.kind == "lyot" and lyot.pupil.kind == td.pupil.kind
+        inst = Instrument(lyot, seed=0)
+        assert inst.num_modes == td.dm.num_modes and inst.images(np.zeros((1, inst.num_modes))).shape[1:] == inst.frame_shape
+    vamp = apply_overrides(get_preset("subaru-vampires-lyot"), list(LINEAR_SIBLINGS["subaru-vampires-vvc-35"][1]))
+    assert vamp.band.name == get_preset("subaru-vampires-vvc-35").band.name
+
+
+def test_mode_response_measures_slope_correlation_and_sign():
+    from service.evaluation.campaigns import mode_response
+
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(2000, 3))
+    est = np.column_stack([truth[:, 0], 0.5 * truth[:, 1], rng.normal(size=2000)])  # exact, shrunk, blind
+    exact, shrunk, blind = mode_response(est, truth)
+    assert exact == {"slope": pytest.approx(1.0), "correlation": pytest.approx(1.0), "sign_accuracy": 1.0}
+    assert shrunk["slope"] == pytest.approx(0.5) and shrunk["correlation"] == pytest.approx(1.0)
+    assert abs(blind["correlation"]) < 0.1 and 0.45 < blind["sign_accuracy"] < 0.55
+    flipped = mode_response(-truth, truth)[0]
+    assert flipped["slope"] == pytest.approx(-1.0) and flipped["sign_accuracy"] == 0.0

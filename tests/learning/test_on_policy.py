@@ -250,3 +250,18 @@ def test_a_policy_for_another_instrument_is_refused_before_any_shard(tiny_model,
     with pytest.raises(ModelDirectoryError, match="num_modes"):
         make_dataset(tmp_path / "d", spec, workers=1)
     assert not (tmp_path / "d").exists()  # nothing written
+
+
+def test_a_peak_that_differs_in_its_last_float32_digits_still_fine_tunes(tiny_model, tiny_instrument):
+    """The instrument's peak is a float32 sum whose last digits depend on the thread count: a
+    fine-tune on data made with other threads keeps the model's normalisation; a real change of
+    the input map is still refused."""
+    from service.learning.network import InputNormalisation
+    from service.learning.workflow import _initial_network
+
+    card = load_card(tiny_model)
+    have = InputNormalisation(**card["normalisation"])
+    near = dataclasses.replace(have, peak=have.peak * (1 + 3e-7))
+    assert _initial_network(tiny_model, tiny_instrument, near)[3] == have
+    with pytest.raises(ValueError, match="normalises its inputs"):
+        _initial_network(tiny_model, tiny_instrument, dataclasses.replace(have, peak=have.peak * 1.01))

@@ -1,5 +1,7 @@
 """The training-data recipe: the paper's statistics, the randomisation ranges, seeded shards."""
 
+import json
+
 import numpy as np
 import pytest
 from pydantic import ValidationError
@@ -115,3 +117,42 @@ def test_bad_recipes_are_refused_naming_the_field(fields, word):
 def test_higher_orders_must_stay_outside_the_corrected_modes(tiny_instrument):
     with pytest.raises(ValueError, match="inside the corrected modes"):
         Generator(tiny_instrument, DataRecipe(higher_order_rms_rad=(0, 0.1), higher_order_noll=(10, 30)))
+
+
+def test_a_recipe_file_overrides_a_named_base_and_bad_files_are_refused(tmp_path):
+    from service.learning.workflow import load_recipe
+
+    f = tmp_path / "r.json"
+    f.write_text(json.dumps({"base": "mixed", "higher_order_noll": [37, 60]}))
+    r = load_recipe(str(f))
+    assert r.higher_order_noll == (37, 60)
+    assert r.model_dump(exclude={"higher_order_noll"}) == DataRecipe.mixed().model_dump(exclude={"higher_order_noll"})
+    # The shipped vampires-vvc-35 recipe: the mixed one, its higher orders after the 35 corrected modes.
+    shipped = load_recipe("models/recipes/vampires-vvc-35.json")
+    assert shipped.higher_order_noll == (37, 60) and shipped.ideal_fraction == 0.25 and shipped.jitter_rms_rad > 0
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps({"jitter_rms_rad": 0.01}))
+    assert load_recipe(str(plain)) == DataRecipe(jitter_rms_rad=0.01)
+    for text, msg in (('{"base": "wild"}', "base 'wild' is not one of"), ("[1, 2]", "a JSON object"),
+                      ("{nope", "not JSON"), ('{"base": "mixed", "gain_range": [1.5, 0.5]}', "gain_range")):
+        f.write_text(text)
+        with pytest.raises(ValueError, match=msg):
+            load_recipe(str(f))
+
+
+def test_the_sign_prior_given_the_actuation(tiny_instrument):
+    """Where the frames cannot tell a mode's sign (an even mode behind a vector vortex, a faint
+    frame), a network falls back on how often the target's sign is the actuation's. The paper's
+    recipe (gains to 1.99 and random actuation flips) makes that 78 %: wrong in any loop that
+    corrects (gain below 1). No flips and gains to 1.5 make it about even."""
+    from service.learning.workflow import load_recipe
+
+    def agreement(recipe):
+        d = Generator(tiny_instrument, recipe).draw_errors(20000, np.random.default_rng(0))
+        a, t = d["actuation_rad"][~d["probe"]], d["target_rad"][~d["probe"]]
+        return np.mean(np.sign(a) == np.sign(t))
+
+    assert 0.74 < agreement(DataRecipe.mixed()) < 0.82
+    balanced = load_recipe("models/recipes/vampires-vvc-35.json")
+    assert (balanced.sign_flip_probability, balanced.gain_range) == (0.0, (0.01, 1.5))
+    assert 0.47 < agreement(balanced.model_copy(update={"higher_order_noll": (22, 45)})) < 0.57

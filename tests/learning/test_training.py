@@ -171,6 +171,24 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
     assert [r["x"] for r in metrics["td-robust-lyot0.02"]] == [r["x"] for r in
                                                               json.loads((out / "td-robust-lyot0.02.json").read_text())["rows"]]
     assert json.loads((out / "td-robust-lyot0.02.json").read_text())["header"]["lyot_shift_fraction_of_d"] == 0.02
+    # With no --set the campaign runs the instrument the model was trained for (its card's), and the
+    # static higher orders are the 24 Noll modes after the corrected ones.
+    res = lowfc("evaluate", "td-robust", "--model", str(model), "--trials", "3", "--iterations", "1",
+                "--higher-order", "0.1", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    head = json.loads((out / "td-robust-ho0.1.json").read_text())["header"]
+    assert head["higher_order_noll"] == [22, 45] and head["higher_order_rms_rad"] == 0.1
+    res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", "--iterations", "1", "--algorithm",
+                "2f2f", "--set", "name=some-vortex", "--out", str(out))
+    assert res.returncode == 2 and "needs a classical Lyot sibling of 'some-vortex'" in res.stderr
+    res = lowfc("evaluate", "td-modes", "--model", str(model), "--trials", "6", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((out / "td-modes.json").read_text())
+    assert [r["x"] for r in doc["rows"]] == list(range(2, 22)) * 2 and doc["header"]["rms_levels_rad"] == [0.3, 1.0]
+    assert all(-1 <= r["correlation"] <= 1 and 0 <= r["sign_accuracy"] <= 1 and r["trials"] == 6 for r in doc["rows"])
+    assert (out / "td-modes.png").exists()
+    res = lowfc("evaluate", "td-modes", "--model", str(model), "--iterations", "3", "--out", str(out))
+    assert res.returncode == 2 and "does not take --iterations" in res.stderr
     res = lowfc("evaluate", "2f2f-vs-rms", "--model", str(model), "--out", str(out))
     assert res.returncode == 2 and "does not take --model" in res.stderr
     res = lowfc("train", "--data", str(tmp_path / "nothing"), "--out", str(model))
@@ -315,3 +333,15 @@ def test_a_normalisation_and_a_network_that_disagree_on_the_channels_are_refused
               TrainSettings(epochs=1))
     with pytest.raises(ValueError, match="2 input channels, the normalisation makes 3"):
         train(arrays, sizes, tiny_net_config(tiny_instrument), diff, TrainSettings(epochs=1))
+
+
+def test_the_trained_instrument_is_the_cards_or_its_preset():
+    from service.learning.model_dir import trained_instrument
+    from service.optics.presets import get_preset
+
+    assert trained_instrument({"instrument": tiny_config().model_dump(mode="json")}) == tiny_config()
+    assert trained_instrument({"name": "old", "preset": "keck-nirc2-lp-vortex"}) == get_preset("keck-nirc2-lp-vortex")
+    with pytest.raises(ModelDirectoryError, match="records no instrument, and its preset is not known"):
+        trained_instrument({"name": "old", "preset": "nowhere"})
+    with pytest.raises(ModelDirectoryError, match="instrument is not valid"):
+        trained_instrument({"name": "bad", "instrument": {"pupil_px": "many"}})

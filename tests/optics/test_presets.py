@@ -36,6 +36,9 @@ def test_vampires_modes():
     assert vvc.kind == "vector-vortex" and vvc.charge == 4
     f750 = InstrumentConfig.model_validate({**get_preset("subaru-vampires").model_dump(), "band": {"name": "F750"}})
     assert f750.wavelength_um == pytest.approx(0.750)
+    v35 = get_preset("subaru-vampires-vvc-35")  # the instrument of Tokyo Drift's second model: 35 modes in F750
+    assert (v35.dm.num_modes, v35.band.name, v35.coronagraph.model_dump()) == (35, "F750", vvc.model_dump())
+    assert v35.wavelength_um == pytest.approx(0.750)
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
