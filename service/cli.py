@@ -484,6 +484,9 @@ def train(
     max_minutes: Annotated[Optional[float], typer.Option(help="stop after this much training time")] = None,
     augment: Annotated[bool, typer.Option(
         help="map each training pair by a random symmetry of the instrument (frame flips, mode signs)")] = False,
+    resolve_flip: Annotated[bool, typer.Option(
+        help="for a coronagraph whose frame hides a common sign flip (a vector vortex's even modes): score those "
+             "signs up to the flip, train on pairs both ways in time, set the flip from the reversed pair")] = False,
     soft_floor: Annotated[float, typer.Option(
         help="contrast added to the frames before the log: squeezes the dark pixels' detector noise")] = 0.0,
     difference_scale: Annotated[float, typer.Option(
@@ -522,7 +525,7 @@ def train(
         settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
                                  max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor,
                                  augment=augment, soft_floor=soft_floor,
-                                 difference_scale=difference_scale)
+                                 difference_scale=difference_scale, resolve_flip=resolve_flip)
     except ValueError as e:
         _fail(str(e))
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}

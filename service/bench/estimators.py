@@ -110,10 +110,12 @@ def time_model_based(algorithm: str, model_dir: str, repeats: int = 200, seed: i
 
 
 def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
-    """ONNX Runtime (the loop's path) and torch, batch 1, one thread each."""
+    """ONNX Runtime (the loop's path) and torch, batch 1, one thread each; a model with a sign flip
+    group runs its reversed pair too, in both."""
     import torch
 
     from ..learning.model_dir import WEIGHTS, load_network, load_td_estimator, trained_instrument
+    from ..learning.network import pair_estimate
 
     card, net = load_network(model_dir)
     inst = Instrument(trained_instrument(card), seed=seed)
@@ -125,11 +127,13 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        def torch_estimate(p, prev, change):
-            x = torch.as_tensor(est.norm.inputs(p[None], prev[None]))
-            with torch.no_grad():
-                mag, logit = net(x, torch.as_tensor(est.norm.actuation(change)[None], dtype=torch.float32))
-            return (mag * torch.where(logit >= 0, 1.0, -1.0)).numpy()[0]
+        @torch.no_grad()
+        def run(x, a):
+            return tuple(t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(a)))
+
+        def torch_estimate(p, prev, change):  # as the estimator: with the reversed pair when the card has a flip group
+            x = est.norm.inputs(p[None], prev[None])
+            return pair_estimate(run, x, change[None], est.norm.actuation_scale_rad, est.flip_group)[0][0]
 
         t_torch = _timed(torch_estimate, pairs, repeats)
     finally:

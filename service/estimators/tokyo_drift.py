@@ -12,6 +12,11 @@ the estimate asks for a small diversity move (``probe_rad``, a fixed random dire
 ``probe_rms_rad``) that the controller adds to the command, and the next frame pairs with this
 one. The quality of a TD estimate is the sign head's confidence, mean |2 P(positive) - 1|.
 
+A model whose card has a ``sign_flip_group`` (a vector vortex: one frame does not show the even
+modes' common sign) was trained to read those signs up to that flip. The network runs a second
+time on the pair reversed in time, which estimates the previous frame's error, and the flip is
+set from the two estimates and the DM change (``network.resolve_sign_flip``).
+
 The estimator is built from the card and the ONNX bytes (no file access here:
 ``service.learning.model_dir.read_model`` reads and verifies a model directory).
 """
@@ -20,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..learning.network import InputNormalisation
+from ..learning.network import InputNormalisation, pair_estimate, resolve_sign_flip
 from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["TokyoDrift"]
@@ -48,6 +53,10 @@ class TokyoDrift(Estimator):
         except Exception as e:  # ONNX Runtime raises its own types for a malformed graph
             raise ValueError(f"the model's ONNX graph cannot be loaded: {e}") from None
         self._check_graph(ny, nx)
+        self.flip_group = np.asarray((card.get("sign_flip_group") or {}).get("modes", []), dtype=int)
+        if self.flip_group.size and (self.flip_group.min() < 0 or self.flip_group.max() >= self.num_modes):
+            raise ValueError(f"the card's sign_flip_group modes {self.flip_group.tolist()} are not among the "
+                             f"{self.num_modes} corrected modes")
         self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
         self.min_diversity_rad = float(min_diversity_rad)
         self._last = None  # (the last current frame as given, the buffer holding its input)
@@ -61,15 +70,20 @@ class TokyoDrift(Estimator):
         self._act = np.empty((1, self.num_modes), np.float32)
         self._mag = np.empty((1, self.num_modes), np.float32)
         self._logit = np.empty((1, self.num_modes), np.float32)
-        self._bindings = []
-        for buf in self._inputs:
-            b = self.session.io_binding()
-            b.bind_cpu_input("frames", buf)
-            b.bind_cpu_input("actuation", self._act)
-            out_names = [o.name for o in self.session.get_outputs()]
-            for name, arr in zip(out_names, (self._mag, self._logit)):
-                b.bind_output(name, "cpu", 0, np.float32, arr.shape, arr.ctypes.data)
-            self._bindings.append(b)
+        self._bindings = [self._bind(buf, self._act, self._mag, self._logit) for buf in self._inputs]
+        if self.flip_group.size:  # the reversed pair: its own input, actuation and output buffers
+            self._rev = np.empty((1, c, ny, nx), np.float32)
+            self._act_rev, self._mag_rev, self._logit_rev = (np.empty_like(a) for a in (self._act, self._mag, self._logit))
+            self._rev_binding = self._bind(self._rev, self._act_rev, self._mag_rev, self._logit_rev)
+
+    def _bind(self, frames: np.ndarray, actuation: np.ndarray, magnitude: np.ndarray, logits: np.ndarray):
+        b = self.session.io_binding()
+        b.bind_cpu_input("frames", frames)
+        b.bind_cpu_input("actuation", actuation)
+        out_names = [o.name for o in self.session.get_outputs()]
+        for name, arr in zip(out_names, (magnitude, logits)):
+            b.bind_output(name, "cpu", 0, np.float32, arr.shape, arr.ctypes.data)
+        return b
 
     def _check_graph(self, ny: int, nx: int) -> None:
         """The graph must take what the card says (refused here, not on the first frame of a loop)."""
@@ -88,14 +102,12 @@ class TokyoDrift(Estimator):
             raise ValueError(f"the ONNX graph gives {mag.shape} and {logit.shape}, not (1, {self.num_modes}) twice")
 
     def predict(self, frames: np.ndarray, previous: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Batched inference: (B, ny, nx) power frames -> (coefficients (B, M), P(positive) (B, M))."""
-        return self._run(self.norm.inputs(frames, previous), dm_change_rad)
-
-    def _run(self, x: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        a = np.asarray(self.norm.actuation(np.asarray(dm_change_rad, dtype=np.float64)), dtype=np.float32)
-        mag, logit = self.session.run(None, {"frames": x, "actuation": a})
-        p = 1.0 / (1.0 + np.exp(-logit.astype(np.float64)))
-        return mag.astype(np.float64) * np.where(logit >= 0, 1.0, -1.0), p
+        """Batched inference: (B, ny, nx) power frames -> (coefficients (B, M), P(positive) (B, M));
+        with a sign flip group, its common sign set from the reversed pair."""
+        coeff, logit = pair_estimate(lambda x, a: self.session.run(None, {"frames": x, "actuation": a}),
+                                     self.norm.inputs(frames, previous), dm_change_rad,
+                                     self.norm.actuation_scale_rad, self.flip_group)
+        return coeff, 1.0 / (1.0 + np.exp(-logit))
 
     def first_step(self) -> ModalEstimate:
         return ModalEstimate(np.zeros(self.num_modes), 0.0, False, self.name, {"probe": True, "model": self.model_name},
@@ -129,5 +141,15 @@ class TokyoDrift(Estimator):
         self.session.run_with_iobinding(self._bindings[slot])
         logit = self._logit[0].astype(np.float64)
         c = self._mag[0].astype(np.float64) * np.where(logit >= 0, 1.0, -1.0)
+        if self.flip_group.size:
+            r = self._rev[0]
+            r[0], r[1] = x[0, 1], x[0, 0]
+            if self.norm.channels == 3:
+                np.negative(x[0, 2], out=r[2])
+            np.negative(self._act, out=self._act_rev)
+            self.session.run_with_iobinding(self._rev_binding)
+            lr = self._logit_rev[0].astype(np.float64)
+            previous_estimate = self._mag_rev[0].astype(np.float64) * np.where(lr >= 0, 1.0, -1.0)
+            c = resolve_sign_flip(c[None], previous_estimate[None], d[None], self.flip_group)[0]
         confidence = float(np.mean(np.tanh(0.5 * np.abs(logit))))  # mean |2 P(positive) - 1|, in [0, 1]
         return ModalEstimate(c, confidence, True, self.name, {"model": self.model_name})

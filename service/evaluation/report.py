@@ -73,7 +73,8 @@ def report(directory: str | Path) -> str:
 
 
 # NAME may name a sub-folder (``vampires-vvc-35/td``: another model's campaigns beside the default's).
-_BLOCK = re.compile(r"(<!-- table:(?P<name>[\w-][\w./-]*) -->\n).*?(\n<!-- /table -->)", re.S)
+# A block's opening line, what it holds (nothing, in a new block), its closing line.
+_BLOCK = re.compile(r"(<!-- table:(?P<name>[\w-][\w./-]*) -->\n)(?:.*?\n)??(<!-- /table -->)", re.S)
 
 
 def update_markdown(markdown_path: str | Path, directory: str | Path) -> int:
@@ -90,7 +91,7 @@ def update_markdown(markdown_path: str | Path, directory: str | Path) -> int:
         if not src.is_file():
             raise ValueError(f"{path}: no {src} for the table block {m.group('name')!r}")
         count += 1
-        return m.group(1) + markdown_table(json.loads(src.read_text())) + m.group(3)
+        return m.group(1) + markdown_table(json.loads(src.read_text())).rstrip("\n") + "\n" + m.group(3)
 
     path.write_text(_BLOCK.sub(fill, text))
     return count

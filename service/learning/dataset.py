@@ -63,7 +63,7 @@ class LoopPolicy(BaseModel):
         import torch
 
         from .model_dir import WEIGHTS, ModelDirectoryError, check_matches, load_network
-        from .network import InputNormalisation
+        from .network import InputNormalisation, pair_estimate
 
         card, net = load_network(self.model)
         if card["files"][WEIGHTS]["sha256"] != self.weights_sha256:
@@ -72,11 +72,15 @@ class LoopPolicy(BaseModel):
         check_matches(card, instrument)
         norm = InputNormalisation(**card["normalisation"])
 
+        group = (card.get("sign_flip_group") or {}).get("modes", [])
+
         @torch.no_grad()
+        def run(x, a):
+            return tuple(t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(a)))
+
         def policy(current, previous, change):
-            x = torch.from_numpy(norm.inputs(current.numpy(), previous.numpy()))
-            mag, logit = net(x, torch.as_tensor(norm.actuation(change), dtype=torch.float32))
-            return (mag * torch.where(logit >= 0, 1.0, -1.0)).numpy()
+            x = norm.inputs(current.numpy(), previous.numpy())
+            return pair_estimate(run, x, np.asarray(change), norm.actuation_scale_rad, group)[0]
 
         return policy
 

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["InputNormalisation", "NetworkConfig", "TokyoDriftNet", "magnitude_sign_loss"]
+__all__ = ["InputNormalisation", "NetworkConfig", "TokyoDriftNet", "magnitude_sign_loss", "reverse_pair",
+           "resolve_sign_flip", "pair_estimate"]
 
 
 @dataclass(frozen=True)
@@ -206,7 +207,8 @@ class TokyoDriftNet(nn.Module):
 
 
 def magnitude_sign_loss(magnitude: torch.Tensor, sign_logits: torch.Tensor, target_rad: torch.Tensor,
-                        sign_weight: float = 1.0, relative_floor_rad: float | None = None
+                        sign_weight: float = 1.0, relative_floor_rad: float | None = None,
+                        flip_group: torch.Tensor | None = None
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(total, MAE of the magnitudes in rad, BCE of the signs) for a batch of targets.
 
@@ -214,12 +216,78 @@ def magnitude_sign_loss(magnitude: torch.Tensor, sign_logits: torch.Tensor, targ
     1 / (its error rms + floor), so that the network is as precise, relative to the error, on
     small errors (where a loop converges or stalls) as on large ones; the MAE returned stays the
     plain one, in rad.
+
+    ``flip_group`` (bool (M,)): modes whose common sign a frame does not show
+    (``symmetry.invisible_sign_flip``). Their signs are scored up to that flip: each sample's BCE
+    over the group is the lower of the target's and the flipped target's, so the network learns
+    the signs within the group and ``resolve_sign_flip`` sets the common one from the pair.
     """
     dev = (magnitude - target_rad.abs()).abs()
     mae = dev.mean()
-    bce = nn.functional.binary_cross_entropy_with_logits(sign_logits, (target_rad > 0).to(sign_logits.dtype))
+    positive = (target_rad > 0).to(sign_logits.dtype)
+    if flip_group is None or not bool(flip_group.any()):
+        bce = nn.functional.binary_cross_entropy_with_logits(sign_logits, positive)
+    else:
+        each = nn.functional.binary_cross_entropy_with_logits(sign_logits, positive, reduction="none")
+        flipped = nn.functional.binary_cross_entropy_with_logits(sign_logits, 1.0 - positive, reduction="none")
+        g = flip_group.to(each.dtype)
+        group = torch.minimum((each * g).sum(dim=1), (flipped * g).sum(dim=1))
+        bce = ((each * (1.0 - g)).sum(dim=1) + group).mean() / target_rad.shape[1]
     if relative_floor_rad is None:
         return mae + sign_weight * bce, mae, bce
     w = 1.0 / (target_rad.norm(dim=1) + relative_floor_rad)
     weighted = (dev.mean(dim=1) * w).sum() / w.sum() * (relative_floor_rad * 10)  # ~ rad scale at 0.1 rad rms
     return weighted + sign_weight * bce, mae, bce
+
+
+def reverse_pair(frames):
+    """Network inputs (B, C, ny, nx), numpy or torch -> the same pairs in reverse time: the current
+    and the previous frame swapped, the difference channel (odd in the pair) negated. With the
+    actuation negated, and the previous frame's error as the target, a valid sample again."""
+    if isinstance(frames, torch.Tensor):
+        out = frames[:, [1, 0] + list(range(2, frames.shape[1]))].clone()
+    else:
+        out = frames[:, [1, 0] + list(range(2, frames.shape[1]))].copy()
+    if frames.shape[1] == 3:
+        out[:, 2] = -out[:, 2]
+    return out
+
+
+def resolve_sign_flip(current: np.ndarray, previous: np.ndarray, change_rad: np.ndarray, group) -> np.ndarray:
+    """The common sign of ``group``'s modes from a pair (the Fast and Furious argument, on estimates).
+
+    ``current`` (B, M): the estimate of the current frame's error from the pair; ``previous``: the
+    estimate of the previous frame's error from the reversed pair; both are known up to a flip of
+    the group's signs. The DM change is known with its sign: of the four choices of the two
+    flips, the one whose difference current - previous over the group is nearest the change
+    gives the current sign. Returns ``current`` with the group's sign so set (a copy).
+    """
+    current = np.array(current, dtype=np.float64, copy=True)
+    g = np.asarray(group, dtype=int)
+    if g.size == 0:
+        return current
+    c, p, d = current[:, g], np.asarray(previous, dtype=np.float64)[:, g], np.asarray(change_rad, dtype=np.float64)[:, g]
+    miss = np.stack([np.linalg.norm(s1 * c - s0 * p - d, axis=1) for s1 in (1, -1) for s0 in (1, -1)])
+    s1 = np.where(miss.argmin(axis=0) < 2, 1.0, -1.0)
+    current[:, g] = c * s1[:, None]
+    return current
+
+
+def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_scale_rad: float, flip_group=()):
+    """(coefficients (B, M) rad, sign logits (B, M)) of a batch of normalised pairs.
+
+    ``run(inputs, actuation)`` is the network (torch or ONNX Runtime) on float32 numpy arrays,
+    returning numpy (magnitude, logits). With a ``flip_group`` the batch runs with its reversed
+    pairs beside it and the group's sign is set by ``resolve_sign_flip``.
+    """
+    d = np.asarray(change_rad, dtype=np.float64)
+    x, a = inputs, d / actuation_scale_rad
+    group = np.asarray(flip_group, dtype=int)
+    if group.size:
+        x, a = np.concatenate([x, reverse_pair(x)]), np.concatenate([a, -a])
+    mag, logit = run(np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(a, dtype=np.float32))
+    coeff = np.asarray(mag, dtype=np.float64) * np.where(np.asarray(logit) >= 0, 1.0, -1.0)
+    n = inputs.shape[0]
+    if group.size:
+        coeff = resolve_sign_flip(coeff[:n], coeff[n:], d, group)
+    return coeff[:n], np.asarray(logit, dtype=np.float64)[:n]

@@ -44,7 +44,7 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
     from ..optics.instrument import Instrument
     from .dataset import load_arrays, read_spec, shard_path
     from .network import NetworkConfig
-    from .symmetry import training_symmetries
+    from .symmetry import training_flip_group, training_symmetries
     from .train import train
     from .workflow import make_dataset
 
@@ -54,10 +54,11 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
         make_dataset(data_dir, spec, workers)
     spec = read_spec(data_dir)
     shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
-    arrays = load_arrays(data_dir, shards)
+    arrays = load_arrays(data_dir, shards, settings.data_keys())
     inst = Instrument(spec.instrument_config, seed=0)
     norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
     symmetries = training_symmetries(inst, settings)
+    flip_group = training_flip_group(inst, settings, symmetries)
     Path(storage_file).parent.mkdir(parents=True, exist_ok=True)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = f"sqlite:///{Path(storage_file).resolve()}"
@@ -79,7 +80,7 @@ def run_search(data_dir, spec, settings, n_trials: int, storage_file, workers: i
                 raise optuna.TrialPruned()
 
         res = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, replace(settings, **train_fields),
-                    epoch_callback=report, symmetries=symmetries)
+                    epoch_callback=report, symmetries=symmetries, flip_group=flip_group)
         best = min(objective_value(h) for h in res.history)
         trial.set_user_attr("parameters", res.network.num_parameters())
         trial.set_user_attr("val_sign_accuracy", max(h["val_sign_accuracy"] for h in res.history))

@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries"]
+__all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries", "invisible_sign_flip",
+           "training_flip_group"]
 
 # Pupil transforms on the (y, x) pupil array, and the camera flips they may show up as.
 _PUPIL = {
@@ -130,3 +131,36 @@ def training_symmetries(instrument, settings) -> list[FrameSymmetry]:
     if not found:
         raise ValueError(f"--augment: the instrument {instrument.config.name} has no frame symmetry to use")
     return found
+
+
+def invisible_sign_flip(symmetries) -> tuple[int, ...]:
+    """The corrected modes (0-based positions) whose common sign flip leaves every frame as it is.
+
+    Two symmetries with the same frame flip map a phase onto two phases with one frame; their
+    mode signs' product is then a flip of the modes that a single frame cannot see. A vector
+    vortex (charges +l and -l in its two polarisations) has the conjugate and the half turn
+    both showing as the frame's half turn: the even modes' common sign is invisible, as for
+    Fast and Furious without a coronagraph, and only the pair of frames and the DM change
+    between them can tell it. Empty when no two symmetries share a frame flip.
+    """
+    by_axes: dict[tuple[int, ...], np.ndarray] = {}
+    flipped: set[int] = set()
+    for s in symmetries:
+        signs = np.asarray(s.mode_signs)
+        other = by_axes.setdefault(tuple(s.frame_axes), signs)
+        if other is not signs:
+            flipped |= {int(j) for j in np.flatnonzero(other * signs < 0)}
+    return tuple(sorted(flipped))
+
+
+def training_flip_group(instrument, settings, symmetries=()) -> tuple[int, ...]:
+    """What ``train`` scores up to a flip under ``settings``: with ``resolve_flip``, the hidden flip
+    of the instrument's frames (``symmetries``, or found here); none without. An instrument whose
+    frames show every sign is refused."""
+    if not settings.resolve_flip:
+        return ()
+    group = invisible_sign_flip(list(symmetries) or find_symmetries(instrument))
+    if not group:
+        raise ValueError(f"--resolve-flip: every sign of {instrument.config.name}'s corrected modes shows in one "
+                         f"frame (no two frame symmetries share a flip); train without it")
+    return group

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss
+from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss, reverse_pair
 from .symmetry import apply_symmetries
 
 __all__ = ["Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step", "evaluate_loss",
@@ -58,6 +58,9 @@ class TrainSettings:
     sign_weight: float = 1.0
     relative_floor_rad: float | None = None  # see network.magnitude_sign_loss
     augment: bool = False  # each training sample mapped by a random symmetry of the instrument (symmetry.py)
+    # The signs a frame cannot show (symmetry.invisible_sign_flip) scored up to their common flip, half of
+    # each batch's pairs in reverse time; the estimator sets that flip from the pair (network.resolve_sign_flip).
+    resolve_flip: bool = False
     soft_floor: float = 0.0  # contrast added before the log of the frames (network.InputNormalisation)
     difference_scale: float = 0.0  # > 0: the frame difference as a third input channel (the same)
     patience: int = 4
@@ -80,6 +83,10 @@ class TrainSettings:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def data_keys(self) -> tuple[str, ...]:
+        """The arrays of a dataset that training reads (the previous frame's error for reversed pairs)."""
+        return ("log_contrast", "actuation_rad", "target_rad") + (("initial_rad",) if self.resolve_flip else ())
 
     def normalisation(self, peak: float, log_floor: float) -> InputNormalisation:
         """The network's input map for an instrument's peak and a dataset's floor, with these settings'."""
@@ -153,6 +160,8 @@ class _Data:
                     self.difference[i:i + 4096] = norm.difference_from_log(chunk)
         self.act = torch.from_numpy(np.ascontiguousarray(arrays["actuation_rad"], dtype=np.float32))
         self.target = torch.from_numpy(np.ascontiguousarray(arrays["target_rad"], dtype=np.float32))
+        self.initial = (None if "initial_rad" not in arrays
+                        else torch.from_numpy(np.ascontiguousarray(arrays["initial_rad"], dtype=np.float32)))
         self.norm = norm
 
     def __len__(self) -> int:
@@ -164,13 +173,25 @@ class _Data:
             f = torch.cat([f, self.difference[idx].float()], dim=1)
         return f, self.norm.actuation(self.act[idx]), self.target[idx]
 
+    def reversed_in_part(self, idx: torch.Tensor, f, a, t, generator: torch.Generator):
+        """A random half of a batch's pairs in reverse time (``network.reverse_pair``): the previous
+        frame's error, ``initial_rad``, is their target."""
+        if self.initial is None:
+            raise ValueError("reversed pairs need the data's initial_rad (the previous frame's error)")
+        sel = torch.rand(len(idx), generator=generator) < 0.5
+        f, a, t = f.clone(), a.clone(), t.clone()
+        f[sel], a[sel], t[sel] = reverse_pair(f[sel]), -a[sel], self.initial[idx[sel]]
+        return f, a, t
 
-def training_step(model, opt, frames, actuation, target, settings: TrainSettings, channels_last: bool = True):
+
+def training_step(model, opt, frames, actuation, target, settings: TrainSettings, channels_last: bool = True,
+                  flip_group: torch.Tensor | None = None):
     """One optimiser step on a batch; returns (loss, MAE, BCE). The frames go in channels-last when
     the network's weights are (``train`` puts them so; ``lowfc bench train`` times both layouts)."""
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     mag, logit = model(frames.contiguous(memory_format=fmt), actuation)
-    loss, mae, bce = magnitude_sign_loss(mag, logit, target, settings.sign_weight, settings.relative_floor_rad)
+    loss, mae, bce = magnitude_sign_loss(mag, logit, target, settings.sign_weight, settings.relative_floor_rad,
+                                         flip_group)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
@@ -208,18 +229,27 @@ def _split(num_samples_per_shard: list[int], fraction: float) -> tuple[np.ndarra
 
 @torch.no_grad()
 def evaluate_loss(net: TokyoDriftNet, data: _Data, idx: np.ndarray, settings: TrainSettings,
-                  batch: int = 1024) -> dict:
+                  batch: int = 1024, flip_group: torch.Tensor | None = None) -> dict:
+    """Validation losses and sign accuracy (with ``flip_group``, its signs up to their common flip,
+    the better of the two per sample, as the loss scores them)."""
     net.eval()
     tot = {"loss": 0.0, "mae": 0.0, "bce": 0.0, "correct": 0, "counted": 0}
     for i in range(0, len(idx), batch):
         f, a, t = data.batch(torch.as_tensor(idx[i:i + batch]))
         mag, logit = net(f.contiguous(memory_format=torch.channels_last), a)
-        loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad)
+        loss, mae, bce = magnitude_sign_loss(mag, logit, t, settings.sign_weight, settings.relative_floor_rad,
+                                             flip_group)
         tot["loss"] += float(loss) * len(t)
         tot["mae"] += float(mae) * len(t)
         tot["bce"] += float(bce) * len(t)
         sel = t.abs() > settings.sign_accuracy_min_rad
-        tot["correct"] += int(((logit > 0) == (t > 0))[sel].sum())
+        right = ((logit > 0) == (t > 0)) & sel
+        if flip_group is None:
+            tot["correct"] += int(right.sum())
+        else:
+            g = flip_group[None, :]
+            in_g, counted_g = (right & g).sum(dim=1), (sel & g).sum(dim=1)
+            tot["correct"] += int((right & ~g).sum() + torch.maximum(in_g, counted_g - in_g).sum())
         tot["counted"] += int(sel.sum())
     n = max(len(idx), 1)
     return {"val_mae_rad": tot["mae"] / n, "val_bce": tot["bce"] / n,
@@ -275,13 +305,16 @@ def _load_checkpoint(directory: Path, net, opt, sched, expect: dict):
 def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm: InputNormalisation,
           settings: TrainSettings, checkpoint_dir=None, resume: bool = False, progress=None,
           epoch_callback=None, symmetries=(), rank_shards: RankShards | None = None,
-          init: tuple[str, dict] | None = None) -> TrainResult:
+          init: tuple[str, dict] | None = None, flip_group=()) -> TrainResult:
     """Train a network on in-memory arrays (``dataset.load_arrays``); see the module docstring.
 
     ``symmetries`` (``symmetry.find_symmetries`` of the data's instrument): with
     ``settings.augment``, each training sample of each batch is mapped by a random one of them
     or left as it is (validation samples never are). ``rank_shards``: the arrays are this rank's
-    shards (see the module docstring); ``shard_sizes`` is then unused.
+    shards (see the module docstring); ``shard_sizes`` is then unused. ``flip_group`` (mode
+    positions, ``symmetry.invisible_sign_flip``): with ``settings.resolve_flip``, its signs are
+    scored up to their common flip and half of each training batch is in reverse time (the
+    arrays then need ``initial_rad``).
 
     ``progress(fraction_of_epoch)`` is called during an epoch, ``epoch_callback(epoch, row)``
     after each one (an Optuna pruner hooks in there and may raise to stop the run).
@@ -294,6 +327,13 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     if settings.augment and not symmetries:
         raise ValueError("augment is set but no symmetry of the instrument was given (symmetry.find_symmetries)")
     symmetries = list(symmetries) if settings.augment else []
+    if settings.resolve_flip and not len(flip_group):
+        raise ValueError("resolve_flip is set but no sign flip is invisible in this instrument's frames "
+                         "(symmetry.invisible_sign_flip found none)")
+    group = None
+    if settings.resolve_flip:
+        group = torch.zeros(net_config.num_modes, dtype=torch.bool)
+        group[list(flip_group)] = True
     ranks = Ranks.from_env()
     torch.manual_seed(settings.seed)
     data = _Data(arrays, norm)
@@ -334,6 +374,8 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
         run_id["rank_shards"] = [rank_shards.local_train, rank_shards.validation, rank_shards.global_train]
     if symmetries:
         run_id["symmetries"] = [sym.to_dict() for sym in symmetries]
+    if group is not None:
+        run_id["flip_group"] = [int(j) for j in flip_group]
     if init is not None:
         run_id["init"] = init[0]
     stopped = "epochs"
@@ -365,9 +407,11 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
             else:
                 idx = order[s * settings.batch_size:(s + 1) * settings.batch_size][ranks.rank::ranks.world]
             f, a, t = data.batch(idx)
+            if group is not None:
+                f, a, t = data.reversed_in_part(idx, f, a, t, aug_gen)
             if symmetries:
                 f, a, t = apply_symmetries(f, a, t, symmetries, aug_gen)
-            loss, mae, bce = training_step(model, opt, f, a, t, settings)
+            loss, mae, bce = training_step(model, opt, f, a, t, settings, flip_group=group)
             sched.step()
             sums += (loss.item(), mae.item(), bce.item())
             seen += len(idx)
@@ -375,7 +419,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
                 progress(epoch + s / steps_per_epoch)
         sums = ranks.mean(sums)
         row = {"epoch": epoch, "train_loss": sums[0] / steps_per_epoch, "train_mae_rad": sums[1] / steps_per_epoch,
-               "train_bce": sums[2] / steps_per_epoch, **evaluate_loss(net, data, va, settings),
+               "train_bce": sums[2] / steps_per_epoch, **evaluate_loss(net, data, va, settings, flip_group=group),
                "lr": float(opt.param_groups[0]["lr"]), "seconds": time.perf_counter() - t_start}
         history.append(row)
         if row["val_loss"] < best_loss:

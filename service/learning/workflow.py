@@ -131,8 +131,9 @@ def _rank_part(data_dir, spec: DatasetSpec, shards: list[int], settings, ranks, 
     from .dataset import load_arrays
     from .train import RankShards, validation_shards
 
+    keys = settings.data_keys()
     if ranks.world == 1 or rank_data == "all":
-        return load_arrays(data_dir, shards), None, shards
+        return load_arrays(data_dir, shards, keys), None, shards
     n_val = validation_shards(len(shards), settings.validation_fraction)
     train_sh, val_sh = shards[:len(shards) - n_val], shards[len(shards) - n_val:]
     if settings.batch_size < ranks.world:
@@ -142,7 +143,7 @@ def _rank_part(data_dir, spec: DatasetSpec, shards: list[int], settings, ranks, 
                          f"{len(train_sh)} (+ {len(val_sh)} validating): make more shards or use --rank-data all")
     mine = train_sh[ranks.rank::ranks.world]
     part = RankShards(len(mine) * spec.shard_size, len(val_sh) * spec.shard_size, len(train_sh) * spec.shard_size)
-    return load_arrays(data_dir, mine + val_sh), part, mine
+    return load_arrays(data_dir, mine + val_sh, keys), part, mine
 
 
 def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwargs: dict | None = None,
@@ -160,7 +161,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     from ..optics.instrument import Instrument
     from .dataset import generation_record
     from .model_dir import WEIGHTS, save_model
-    from .symmetry import training_symmetries
+    from .symmetry import training_flip_group, training_symmetries
     from .train import Ranks, train
 
     if rank_data not in RANK_DATA:
@@ -190,7 +191,12 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         if init_model is not None:
             init_card, init_net, net_cfg, norm = _initial_network(init_model, inst, norm)
             init = (f"{init_card.get('name')} {init_card['files'][WEIGHTS]['sha256']}", init_net.state_dict())
+            if bool(init_card.get("sign_flip_group")) != settings.resolve_flip:
+                raise ValueError(f"{init_model} {'resolves' if init_card.get('sign_flip_group') else 'does not resolve'}"
+                                 f" the invisible sign flip: fine-tune it {'with' if init_card.get('sign_flip_group') else 'without'}"
+                                 f" --resolve-flip")
         symmetries = training_symmetries(inst, settings)
+        flip_group = training_flip_group(inst, settings, symmetries)
         task = bar.add_task("training", total=settings.epochs)
         result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
                        resume, progress=lambda e: bar.update(task, completed=e),
@@ -199,7 +205,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                            f"(MAE {row['val_mae_rad']:.4f} rad, BCE {row['val_bce']:.4f}), "
                            f"sign accuracy {row['val_sign_accuracy']:.3f}, {row['seconds'] / 60:.1f} min")
                        if console is not None else None, symmetries=symmetries, rank_shards=rank_shards,
-                       init=init)
+                       init=init, flip_group=flip_group)
     cfg = spec.instrument_config
     card = {
         "name": out_dir.name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
@@ -209,7 +215,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "inputs": {"frames": f"(B, {norm.channels}, ny, nx): channel 0 the current frame, 1 the previous, normalised"
                              + (", 2 their difference" if norm.channels == 3 else ""),
                    "actuation": "(B, modes): DM command change previous -> current, / actuation_scale_rad"},
-        "outputs": {"magnitude": "(B, modes) rad", "sign_logits": "(B, modes): P(coefficient > 0) = sigmoid"},
+        "outputs": {"magnitude": "(B, modes) rad", "sign_logits": "(B, modes): P(coefficient > 0) = sigmoid"
+                    + ("; the sign_flip_group's common sign is set from the reversed pair" if flip_group else "")},
         "data": {"directory": str(data_dir), "recipe": spec.recipe.model_dump(mode="json"), "seed": spec.seed,
                  "pairs": len(shards) * spec.shard_size, "shard_size": spec.shard_size,
                  "generation_seconds_this_run": gen["seconds"], "generation_pairs_per_s": gen["pairs_per_s"],
@@ -223,6 +230,11 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
         "metrics": {},
     }
+    if flip_group:
+        card["sign_flip_group"] = {
+            "modes": [int(j) for j in flip_group], "noll": [inst.first_noll + int(j) for j in flip_group],
+            "resolution": "reverse pair: the network on the pair reversed in time estimates the previous error; of "
+                          "the flips of both, the one whose difference is nearest the DM change is kept"}
     if init_card is not None:
         before = float(init_card.get("training", {}).get("total_minutes_data_and_training", 0.0))
         card["init"] = {"model": str(init_model), "name": init_card.get("name"),

@@ -45,6 +45,12 @@ def test_report_refreshes_the_table_blocks_of_a_document(tmp_path):
     assert update_markdown(md, tmp_path) == 1
     text = md.read_text()
     assert "stale" not in text and "| literal |" in text and text.endswith("text after\n")
+    refreshed = md.read_text()
+    assert update_markdown(md, tmp_path) == 1 and md.read_text() == refreshed  # a second refresh changes nothing
+    md.write_text("new block:\n<!-- table:2f2f-variants -->\n<!-- /table -->\nafter\n")  # an empty block is filled
+    assert update_markdown(md, tmp_path) == 1
+    text = md.read_text()
+    assert "| literal |" in text and text.endswith("\n<!-- /table -->\nafter\n")
     md.write_text("<!-- table:nope -->\nx\n<!-- /table -->\n")
     with pytest.raises(ValueError, match="no .*nope.json"):
         update_markdown(md, tmp_path)
