@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..learning.network import InputNormalisation, pair_estimate, resolve_sign_flip
+from ..learning.network import InputNormalisation, card_flip_group, pair_estimate, resolve_sign_flip
 from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["TokyoDrift"]
@@ -53,10 +53,7 @@ class TokyoDrift(Estimator):
         except Exception as e:  # ONNX Runtime raises its own types for a malformed graph
             raise ValueError(f"the model's ONNX graph cannot be loaded: {e}") from None
         self._check_graph(ny, nx)
-        self.flip_group = np.asarray((card.get("sign_flip_group") or {}).get("modes", []), dtype=int)
-        if self.flip_group.size and (self.flip_group.min() < 0 or self.flip_group.max() >= self.num_modes):
-            raise ValueError(f"the card's sign_flip_group modes {self.flip_group.tolist()} are not among the "
-                             f"{self.num_modes} corrected modes")
+        self.flip_group = card_flip_group(card, self.num_modes)
         self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
         self.min_diversity_rad = float(min_diversity_rad)
         self._last = None  # (the last current frame as given, the buffer holding its input)

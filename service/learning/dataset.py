@@ -63,7 +63,7 @@ class LoopPolicy(BaseModel):
         import torch
 
         from .model_dir import WEIGHTS, ModelDirectoryError, check_matches, load_network
-        from .network import InputNormalisation, pair_estimate
+        from .network import InputNormalisation, card_flip_group, pair_estimate
 
         card, net = load_network(self.model)
         if card["files"][WEIGHTS]["sha256"] != self.weights_sha256:
@@ -72,7 +72,7 @@ class LoopPolicy(BaseModel):
         check_matches(card, instrument)
         norm = InputNormalisation(**card["normalisation"])
 
-        group = (card.get("sign_flip_group") or {}).get("modes", [])
+        group = card_flip_group(card, card["modes"]["num_modes"])
 
         @torch.no_grad()
         def run(x, a):

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 __all__ = ["InputNormalisation", "NetworkConfig", "TokyoDriftNet", "magnitude_sign_loss", "reverse_pair",
-           "resolve_sign_flip", "pair_estimate"]
+           "resolve_sign_flip", "pair_estimate", "card_flip_group"]
 
 
 @dataclass(frozen=True)
@@ -291,3 +291,16 @@ def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_sca
     if group.size:
         coeff = resolve_sign_flip(coeff[:n], coeff[n:], d, group)
     return coeff[:n], np.asarray(logit, dtype=np.float64)[:n]
+
+
+def card_flip_group(card: dict, num_modes: int) -> np.ndarray:
+    """The mode positions of a model card's ``sign_flip_group`` (empty without one), checked."""
+    group = card.get("sign_flip_group")
+    if group is None:
+        return np.zeros(0, dtype=int)
+    modes = group.get("modes") if isinstance(group, dict) else None
+    if (not isinstance(modes, list) or not all(isinstance(j, int) and not isinstance(j, bool) for j in modes)
+            or len(set(modes)) != len(modes) or any(not 0 <= j < num_modes for j in modes)):
+        raise ValueError(f"the card's sign_flip_group must be {{'modes': [distinct positions among the {num_modes} "
+                         f"corrected modes], ...}}, got {group!r}")
+    return np.asarray(modes, dtype=int)

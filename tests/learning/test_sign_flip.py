@@ -183,3 +183,34 @@ def test_resolve_flip_is_refused_where_every_sign_shows_and_on_a_model_trained_w
     with pytest.raises(ValueError, match="does not resolve the invisible sign flip: fine-tune it without"):
         train_model(tiny_dataset, tmp_path / "m", None, settings, TINY_NET, command=["lowfc", "train"],
                     init_model=tiny_model)
+
+
+
+@pytest.fixture(scope="module")
+def tiny_vvc_model(tmp_path_factory, tiny_vvc_data):
+    from service.learning.workflow import train_model
+
+    out = tmp_path_factory.mktemp("vvc-model") / "tiny-vvc"
+    train_model(tiny_vvc_data, out, None, TrainSettings(epochs=1, batch_size=50, seed=0, resolve_flip=True), TINY_NET,
+                command=["lowfc", "train"])
+    return out
+
+
+@pytest.mark.parametrize("group", [{"modes": [2, 99]}, {"modes": [2, 2]}, [2, 3], {"modes": "even"}])
+def test_a_card_with_a_bad_sign_flip_group_is_refused_and_loses_nothing(tiny_vvc_model, tiny_vvc, tmp_path, group):
+    import json
+    import shutil
+
+    from service.learning.model_dir import ModelDirectoryError
+
+    good = load_td_estimator(tiny_vvc_model, tiny_vvc)
+    bad = tmp_path / "bad-vvc"
+    shutil.copytree(tiny_vvc_model, bad)
+    card = json.loads((bad / "card.json").read_text())
+    card["sign_flip_group"] = group
+    (bad / "card.json").write_text(json.dumps(card))
+    with pytest.raises(ModelDirectoryError, match="sign_flip_group must be"):
+        load_td_estimator(bad, tiny_vvc)
+    with pytest.raises(ValueError, match="sign_flip_group must be"):
+        LoopPolicy.of_model(bad).load(tiny_vvc)
+    assert good.flip_group.tolist() == np.flatnonzero(_even(tiny_vvc)).tolist()  # the loaded one is untouched
