@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 __all__ = ["InputNormalisation", "NetworkConfig", "TokyoDriftNet", "magnitude_sign_loss", "reverse_pair",
-           "resolve_sign_flip", "pair_estimate", "card_flip_group"]
+           "resolve_sign_flip", "group_flip", "pair_estimate", "card_flip_group"]
 
 
 @dataclass(frozen=True)
@@ -264,13 +264,18 @@ def resolve_sign_flip(current: np.ndarray, previous: np.ndarray, change_rad: np.
     """
     current = np.array(current, dtype=np.float64, copy=True)
     g = np.asarray(group, dtype=int)
-    if g.size == 0:
-        return current
-    c, p, d = current[:, g], np.asarray(previous, dtype=np.float64)[:, g], np.asarray(change_rad, dtype=np.float64)[:, g]
-    miss = np.stack([np.linalg.norm(s1 * c - s0 * p - d, axis=1) for s1 in (1, -1) for s0 in (1, -1)])
-    s1 = np.where(miss.argmin(axis=0) < 2, 1.0, -1.0)
-    current[:, g] = c * s1[:, None]
+    if g.size:
+        current[:, g] *= group_flip(current, previous, change_rad, g)[:, None]
     return current
+
+
+def group_flip(current: np.ndarray, previous: np.ndarray, change_rad: np.ndarray, group) -> np.ndarray:
+    """``resolve_sign_flip``'s choice: +1 or -1 per sample, the factor on ``current``'s group."""
+    g = np.asarray(group, dtype=int)
+    c, p = np.asarray(current, dtype=np.float64)[:, g], np.asarray(previous, dtype=np.float64)[:, g]
+    d = np.asarray(change_rad, dtype=np.float64)[:, g]
+    miss = np.stack([np.linalg.norm(s1 * c - s0 * p - d, axis=1) for s1 in (1, -1) for s0 in (1, -1)])
+    return np.where(miss.argmin(axis=0) < 2, 1.0, -1.0)
 
 
 def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_scale_rad: float, flip_group=()):
@@ -286,11 +291,17 @@ def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_sca
     if group.size:
         x, a = np.concatenate([x, reverse_pair(x)]), np.concatenate([a, -a])
     mag, logit = run(np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(a, dtype=np.float32))
-    coeff = np.asarray(mag, dtype=np.float64) * np.where(np.asarray(logit) >= 0, 1.0, -1.0)
+    logit = np.asarray(logit, dtype=np.float64)
+    coeff = np.asarray(mag, dtype=np.float64) * np.where(logit >= 0, 1.0, -1.0)
     n = inputs.shape[0]
-    if group.size:
-        coeff = resolve_sign_flip(coeff[:n], coeff[n:], d, group)
-    return coeff[:n], np.asarray(logit, dtype=np.float64)[:n]
+    if not group.size:
+        return coeff, logit
+    # the group's sign set, and its logits with it, so that P(positive) agrees with the coefficients
+    s = group_flip(coeff[:n], coeff[n:], d, group)[:, None]
+    coeff, logit = coeff[:n].copy(), logit[:n].copy()
+    coeff[:, group] *= s
+    logit[:, group] *= s
+    return coeff, logit
 
 
 def card_flip_group(card: dict, num_modes: int) -> np.ndarray:

@@ -141,16 +141,19 @@ def invisible_sign_flip(symmetries) -> tuple[int, ...]:
     vortex (charges +l and -l in its two polarisations) has the conjugate and the half turn
     both showing as the frame's half turn: the even modes' common sign is invisible, as for
     Fast and Furious without a coronagraph, and only the pair of frames and the DM change
-    between them can tell it. Empty when no two symmetries share a frame flip.
+    between them can tell it. Empty when no two symmetries share a frame flip; more than one
+    independent hidden flip is refused.
     """
     by_axes: dict[tuple[int, ...], np.ndarray] = {}
-    flipped: set[int] = set()
+    found: set[tuple[int, ...]] = set()
     for s in symmetries:
         signs = np.asarray(s.mode_signs)
         other = by_axes.setdefault(tuple(s.frame_axes), signs)
-        if other is not signs:
-            flipped |= {int(j) for j in np.flatnonzero(other * signs < 0)}
-    return tuple(sorted(flipped))
+        if other is not signs and np.any(other * signs < 0):
+            found.add(tuple(int(j) for j in np.flatnonzero(other * signs < 0)))
+    if len(found) > 1:
+        raise ValueError(f"the frames hide more than one sign flip ({sorted(found)}); one common flip is handled")
+    return found.pop() if found else ()
 
 
 def training_flip_group(instrument, settings, symmetries=()) -> tuple[int, ...]:

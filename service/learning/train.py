@@ -44,7 +44,7 @@ from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude
 from .symmetry import apply_symmetries
 
 __all__ = ["Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step", "evaluate_loss",
-           "validation_shards"]
+           "validation_shards", "sign_hits"]
 
 CHECKPOINT = "checkpoint.safetensors"
 
@@ -227,6 +227,20 @@ def _split(num_samples_per_shard: list[int], fraction: float) -> tuple[np.ndarra
     return np.arange(cut), np.arange(cut, bounds[-1])
 
 
+def sign_hits(logits: torch.Tensor, target: torch.Tensor, min_rad: float, flip_group: torch.Tensor | None = None):
+    """(right signs, signs counted) over the targets above ``min_rad``. With ``flip_group``, each
+    sample's group counts with the better of its two flips, as the loss scores it: this measures
+    the signs within the group, not the common one (which the estimator sets from the pair), and
+    is above a coin toss's 0.5 for a network that reads nothing there."""
+    sel = target.abs() > min_rad
+    right = ((logits > 0) == (target > 0)) & sel
+    if flip_group is None:
+        return int(right.sum()), int(sel.sum())
+    g = flip_group[None, :]
+    in_g, counted_g = (right & g).sum(dim=1), (sel & g).sum(dim=1)
+    return int((right & ~g).sum() + torch.maximum(in_g, counted_g - in_g).sum()), int(sel.sum())
+
+
 @torch.no_grad()
 def evaluate_loss(net: TokyoDriftNet, data: _Data, idx: np.ndarray, settings: TrainSettings,
                   batch: int = 1024, flip_group: torch.Tensor | None = None) -> dict:
@@ -242,15 +256,9 @@ def evaluate_loss(net: TokyoDriftNet, data: _Data, idx: np.ndarray, settings: Tr
         tot["loss"] += float(loss) * len(t)
         tot["mae"] += float(mae) * len(t)
         tot["bce"] += float(bce) * len(t)
-        sel = t.abs() > settings.sign_accuracy_min_rad
-        right = ((logit > 0) == (t > 0)) & sel
-        if flip_group is None:
-            tot["correct"] += int(right.sum())
-        else:
-            g = flip_group[None, :]
-            in_g, counted_g = (right & g).sum(dim=1), (sel & g).sum(dim=1)
-            tot["correct"] += int((right & ~g).sum() + torch.maximum(in_g, counted_g - in_g).sum())
-        tot["counted"] += int(sel.sum())
+        correct, counted = sign_hits(logit, t, settings.sign_accuracy_min_rad, flip_group)
+        tot["correct"] += correct
+        tot["counted"] += counted
     n = max(len(idx), 1)
     return {"val_mae_rad": tot["mae"] / n, "val_bce": tot["bce"] / n,
             "val_loss": tot["loss"] / n,
@@ -368,7 +376,9 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     history, start_epoch, best_loss, best_epoch, spent = [], 0, float("inf"), -1, 0.0
     best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
-    run_id = {"settings": {k: v for k, v in settings.to_dict().items() if k not in ("max_minutes", "threads")},
+    # (resolve_flip only when set: checkpoints written before the option existed still resume)
+    run_id = {"settings": {k: v for k, v in settings.to_dict().items()
+                           if k not in ("max_minutes", "threads") and not (k == "resolve_flip" and not v)},
               "network": net_config.to_dict(), "normalisation": norm.to_dict(), "samples": len(data)}
     if rank_shards is not None:
         run_id["rank_shards"] = [rank_shards.local_train, rank_shards.validation, rank_shards.global_train]

@@ -161,6 +161,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     from ..optics.instrument import Instrument
     from .dataset import generation_record
     from .model_dir import WEIGHTS, save_model
+    from .network import card_flip_group
     from .symmetry import training_flip_group, training_symmetries
     from .train import Ranks, train
 
@@ -191,10 +192,10 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         if init_model is not None:
             init_card, init_net, net_cfg, norm = _initial_network(init_model, inst, norm)
             init = (f"{init_card.get('name')} {init_card['files'][WEIGHTS]['sha256']}", init_net.state_dict())
-            if bool(init_card.get("sign_flip_group")) != settings.resolve_flip:
-                raise ValueError(f"{init_model} {'resolves' if init_card.get('sign_flip_group') else 'does not resolve'}"
-                                 f" the invisible sign flip: fine-tune it {'with' if init_card.get('sign_flip_group') else 'without'}"
-                                 f" --resolve-flip")
+            resolves = card_flip_group(init_card, inst.num_modes).size > 0
+            if resolves != settings.resolve_flip:
+                raise ValueError(f"{init_model} {'resolves' if resolves else 'does not resolve'} the invisible sign "
+                                 f"flip: fine-tune it {'with' if resolves else 'without'} --resolve-flip")
         symmetries = training_symmetries(inst, settings)
         flip_group = training_flip_group(inst, settings, symmetries)
         task = bar.add_task("training", total=settings.epochs)

@@ -10,7 +10,7 @@ from service.learning.model_dir import load_network, load_td_estimator
 from service.learning.network import magnitude_sign_loss, pair_estimate, resolve_sign_flip, reverse_pair
 from service.learning.recipe import DataRecipe
 from service.learning.symmetry import FrameSymmetry, find_symmetries, invisible_sign_flip
-from service.learning.train import TrainSettings, _Data
+from service.learning.train import TrainSettings, _Data, sign_hits
 from service.optics.instrument import Instrument
 from service.optics.presets import get_preset
 from service.optics.zernike import noll_parity
@@ -53,6 +53,21 @@ def test_invisible_sign_flip_is_the_product_of_two_symmetries_with_one_frame_fli
     c = FrameSymmetry("conjugate, x flip", (0,), (1.0, -1.0, 1.0, -1.0))
     assert invisible_sign_flip([a, b, c]) == (1, 2)
     assert invisible_sign_flip([a, c]) == ()
+    d = FrameSymmetry("y flip", (0,), (1.0, -1.0, 1.0, 1.0))  # with c: another flip, of mode 3 alone
+    with pytest.raises(ValueError, match="more than one sign flip"):
+        invisible_sign_flip([a, b, c, d])
+
+
+def test_validation_counts_the_group_with_its_better_flip():
+    target = torch.tensor([[0.3, -0.2, 0.4, 0.0], [0.3, 0.2, -0.4, -0.5]])
+    group = torch.tensor([False, True, True, True])
+    logits = torch.where(target > 0, 1.0, -1.0)
+    logits[0, 1:] *= -1  # sample 0: the whole group flipped
+    logits[1, 3] *= -1  # sample 1: one mode of the group wrong
+    # counted: |target| > 0.1 (7 of 8); plain: 0.3 of sample 0 and 3 of sample 1 right
+    assert sign_hits(logits, target, 0.1) == (4, 7)
+    # up to the flip: sample 0's group is right as a whole (2), sample 1's better flip keeps 2 of 3
+    assert sign_hits(logits, target, 0.1, group) == (1 + 2 + 1 + 2, 7)
 
 
 def test_the_loss_scores_the_group_up_to_its_common_sign():
@@ -155,8 +170,9 @@ def test_a_model_trained_up_to_the_flip_records_its_group_and_every_path_sets_it
                     torch.as_tensor(np.stack([change, -change]), dtype=torch.float32))
     both = (m * torch.where(lg >= 0, 1.0, -1.0)).numpy().astype(np.float64)
     want = resolve_sign_flip(both[:1], both[1:], change[None], card["sign_flip_group"]["modes"])
-    batch, _ = td.predict(powers[1:2], powers[0:1], change[None])
+    batch, p_positive = td.predict(powers[1:2], powers[0:1], change[None])
     np.testing.assert_allclose(batch, want, atol=1e-5)
+    assert np.all((p_positive > 0.5) == (batch > 0))  # the group's probabilities follow the flip set
     # the loop path (bound buffers, the previous frame reused) gives the batch's estimate
     p0, p1, p2 = powers
     td.estimate(p0)
@@ -167,10 +183,13 @@ def test_a_model_trained_up_to_the_flip_records_its_group_and_every_path_sets_it
     policy = LoopPolicy.of_model(tmp_path / "tiny-vvc").load(tiny_vvc)
     np.testing.assert_allclose(policy(torch.as_tensor(powers[1:2]), torch.as_tensor(powers[0:1]), change[None]),
                                batch, atol=1e-5)
-    # an estimator without the group would have left the flip as the network guessed it
+    # without the group: the network's own signs, the odd modes the same, the even ones as resolved
+    # up to one common factor
     plain, _ = pair_estimate(lambda f, a: tuple(t.detach().numpy() for t in net(torch.as_tensor(f), torch.as_tensor(a))),
                              x, change[None], td.norm.actuation_scale_rad)
     np.testing.assert_allclose(plain[0, ~even], batch[0, ~even], atol=1e-5)
+    factor = np.sign(batch[0, even] * plain[0, even])
+    assert np.all(factor == factor[0])
 
 
 def test_resolve_flip_is_refused_where_every_sign_shows_and_on_a_model_trained_without(tiny_dataset, tiny_model,
@@ -197,13 +216,12 @@ def tiny_vvc_model(tmp_path_factory, tiny_vvc_data):
 
 
 @pytest.mark.parametrize("group", [{"modes": [2, 99]}, {"modes": [2, 2]}, [2, 3], {"modes": "even"}])
-def test_a_card_with_a_bad_sign_flip_group_is_refused_and_loses_nothing(tiny_vvc_model, tiny_vvc, tmp_path, group):
+def test_a_card_with_a_bad_sign_flip_group_is_refused_naming_it(tiny_vvc_model, tiny_vvc, tmp_path, group):
     import json
     import shutil
 
     from service.learning.model_dir import ModelDirectoryError
 
-    good = load_td_estimator(tiny_vvc_model, tiny_vvc)
     bad = tmp_path / "bad-vvc"
     shutil.copytree(tiny_vvc_model, bad)
     card = json.loads((bad / "card.json").read_text())
@@ -213,4 +231,4 @@ def test_a_card_with_a_bad_sign_flip_group_is_refused_and_loses_nothing(tiny_vvc
         load_td_estimator(bad, tiny_vvc)
     with pytest.raises(ValueError, match="sign_flip_group must be"):
         LoopPolicy.of_model(bad).load(tiny_vvc)
-    assert good.flip_group.tolist() == np.flatnonzero(_even(tiny_vvc)).tolist()  # the loaded one is untouched
+    assert load_td_estimator(tiny_vvc_model, tiny_vvc).flip_group.tolist() == np.flatnonzero(_even(tiny_vvc)).tolist()
