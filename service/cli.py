@@ -87,6 +87,9 @@ def evaluate(
     bandwidth: Annotated[Optional[float], typer.Option(help="td, td-robust, td-modes, model-based: fractional bandwidth")] = None,
     lyot_shift: Annotated[Optional[float], typer.Option(help="td, td-robust, td-modes, model-based: Lyot-stop shift, fraction of D")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="td, td-robust, td-modes, model-based: override an instrument field")] = None,
+    td_precision: Annotated[Optional[str], typer.Option(
+        help="td, td-robust, td-modes, model-based: TD's dense layers, fp32 (the export) or int8 (quantised at load; "
+             "the files get an -int8 suffix)")] = None,
     record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,
     out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
 ):
@@ -95,6 +98,7 @@ def evaluate(
 
     from threadpoolctl import threadpool_limits
 
+    from .estimators.tokyo_drift import PRECISIONS
     from .evaluation import run_campaign
     from .evaluation.campaigns import CAMPAIGNS
 
@@ -105,7 +109,12 @@ def evaluate(
         if v is not None and v < 0 or (flag == "--photons" and v is not None and v <= 0):
             _fail(f"{flag} must be positive, got {v}")
     options = {k: v for k, v in (("iterations", iterations), ("model", model), ("higher_order", higher_order),
-                                 ("bandwidth", bandwidth), ("lyot_shift", lyot_shift)) if v is not None}
+                                 ("bandwidth", bandwidth), ("lyot_shift", lyot_shift), ("td_precision", td_precision))
+               if v is not None}
+    if td_precision is not None and td_precision not in PRECISIONS:
+        _fail(f"--td-precision must be one of {', '.join(PRECISIONS)}, got {td_precision!r}")
+    if record and td_precision not in (None, "fp32"):
+        _fail("--record writes the model card's metrics, which are of its float32 graph: run without --td-precision")
     if algorithm is not None:
         options["algorithms"] = tuple(a.strip() for a in algorithm.split(",") if a.strip())
     if set_:
@@ -144,6 +153,8 @@ def serve(
     port: Annotated[Optional[int], typer.Option(help="REST port (LOWFC_API_PORT)")] = None,
     model: Annotated[Optional[str], typer.Option(help="Tokyo Drift model to load, in the models directory (LOWFC_MODEL)")] = None,
     models_dir: Annotated[Optional[str], typer.Option(help="models directory (LOWFC_MODELS_DIR)")] = None,
+    td_precision: Annotated[Optional[str], typer.Option(
+        help="Tokyo Drift's dense layers: fp32 or int8 (LOWFC_TD_PRECISION)")] = None,
 ):
     """Run the correction daemon and its REST control plane (settings from LOWFC_* variables)."""
     import uvicorn
@@ -152,7 +163,8 @@ def serve(
     from .config import Settings
 
     given = {k: v for k, v in dict(preset=preset, overrides=set_, instrument=instrument, api_host=host,
-                                   api_port=port, model=model, models_dir=models_dir).items() if v}
+                                   api_port=port, model=model, models_dir=models_dir,
+                                   td_precision=td_precision).items() if v}
     try:
         settings = Settings(**given)
         app_ = create_app(settings)

@@ -8,6 +8,7 @@ constructor. Lists are comma-separated in the environment.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -40,6 +41,8 @@ class Settings(BaseSettings):
     state_file: Path = Path("lowfc-state.json")
     algorithm: str | None = None
     model: str | None = Field(None, description="Tokyo Drift model to load at start (a directory in models_dir)")
+    td_precision: Literal["fp32", "int8"] = Field(
+        "fp32", description="Tokyo Drift's dense layers: fp32 (the exported graph) or int8 (quantised at load, faster)")
     gain: float = Field(0.5, gt=0, le=1)
     leak: float = Field(1.0, gt=0, le=1)
 

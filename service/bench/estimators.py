@@ -13,8 +13,10 @@ TD model ``--model``.
 
 ``td`` rows time a trained model (``--model``, default ``models/nirc2-vortex-20``) on its own
 instrument at batch 1 (frames of 1.0 rad rms, 0.3 rad of DM change): the estimator the loop runs
-(ONNX Runtime, one thread) and the same
-network in torch (one thread) beside it, with the weights' size.
+(ONNX Runtime, one thread), the same with its dense layers in int8 (``--td-precision int8``;
+the row gives how far its estimates are from the float32 graph's on the timed pairs), and the
+same network in torch (one thread), with the weights' size. The three take turns, a half of the
+repeats at a time, so that a shared machine's slow spell is not one row's.
 """
 
 from __future__ import annotations
@@ -114,16 +116,21 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     group runs its reversed pair too, in both."""
     import torch
 
-    from ..learning.model_dir import WEIGHTS, load_network, load_td_estimator, trained_instrument
+    from ..learning.model_dir import (WEIGHTS, load_network, load_td_estimator, quantize_dense_int8, read_model,
+                                      trained_instrument)
     from ..learning.network import pair_estimate
 
     card, net = load_network(model_dir)
     inst = Instrument(trained_instrument(card), seed=seed)
     est = load_td_estimator(model_dir, inst)
+    est8 = load_td_estimator(model_dir, inst, precision="int8")
     pairs = _pairs(inst, seed, 1.0, 0.3)
     base = {"algorithm": "td", "model": card["name"], "frame_px": inst.frame_shape[0], "modes": inst.num_modes,
             "parameters": card["parameters"], "weights_mb": card["files"][WEIGHTS]["bytes"] / 1e6}
-    t_onnx = _timed(est.estimate, pairs, repeats)
+    # one pair at a time, as the loop runs (int8's activations are quantised per call, a batch at once)
+    c32 = np.array([est.estimate(*x).coefficients_rad for x in pairs])
+    c8 = np.array([est8.estimate(*x).coefficients_rad for x in pairs])
+    dev = np.abs(c8 - c32)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -135,11 +142,25 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
             x = est.norm.inputs(p[None], prev[None])
             return pair_estimate(run, x, change[None], est.norm.actuation_scale_rad, est.flip_group)[0][0]
 
-        t_torch = _timed(torch_estimate, pairs, repeats)
+        timed = {"fp32": [], "int8": [], "torch": []}
+        for _ in range(2):  # in turns
+            for key, fn in (("fp32", est.estimate), ("int8", est8.estimate), ("torch", torch_estimate)):
+                timed[key].append(_timed(fn, pairs, max(1, repeats // 2)))
     finally:
         torch.set_num_threads(threads)
-    return [{**base, "runtime": rt, "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
-            for rt, t in (("onnxruntime", t_onnx), ("torch", t_torch))]
+    deviation = {"max_abs_dev_from_fp32_rad": float(dev.max()), "median_abs_dev_from_fp32_rad": float(np.median(dev)),
+                 "sign_flips_from_fp32": int(np.sum(np.sign(c8) != np.sign(c32))), "coefficients_compared": int(dev.size)}
+    onnx_bytes = read_model(model_dir)[1]
+    graph_mb = {"fp32": len(onnx_bytes) / 1e6, "int8": len(quantize_dense_int8(onnx_bytes)) / 1e6}
+    rows = []
+    for key, runtime, precision in (("fp32", "onnxruntime", "fp32"), ("int8", "onnxruntime", "int8"),
+                                    ("torch", "torch", "fp32")):
+        t = np.concatenate(timed[key])
+        rows.append({**base, "runtime": runtime, "precision": precision, "case": precision,
+                     **({"graph_mb": graph_mb[key]} if runtime == "onnxruntime" else {}),
+                     "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
+                     **(deviation if key == "int8" else {})})
+    return rows
 
 
 def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128), modes: int = 20,
@@ -173,5 +194,10 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
         table.add_row(r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}",
                       r.get("runtime", "numpy"), r.get("case", ""), f"{r['weights_mb']:.1f}" if "weights_mb" in r else "")
     console.print(table)
+    for r in rows:
+        if "max_abs_dev_from_fp32_rad" in r:
+            console.print(f"td int8: estimates within {r['max_abs_dev_from_fp32_rad']:.2g} rad of the float32 graph's "
+                          f"(median {r['median_abs_dev_from_fp32_rad']:.2g} rad, {r['sign_flips_from_fp32']} sign(s) "
+                          f"flipped of {r['coefficients_compared']})")
     write_json(result, json_path, console)
     return result

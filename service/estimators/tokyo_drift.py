@@ -17,6 +17,11 @@ modes' common sign) was trained to read those signs up to that flip. The network
 time on the pair reversed in time, which estimates the previous frame's error, and the flip is
 set from the two estimates and the DM change (``network.resolve_sign_flip``).
 
+``precision`` says what the graph is: "fp32", the export (the one the parity test holds to
+torch), or "int8", its dense layers quantised (``model_dir.quantize_dense_int8``; at batch 1
+they are most of the network's time, bound by reading their weights).
+``model_dir.load_td_estimator(..., precision=...)`` makes the graph and the estimator together.
+
 The estimator is built from the card and the ONNX bytes (no file access here:
 ``service.learning.model_dir.read_model`` reads and verifies a model directory).
 """
@@ -28,14 +33,16 @@ import numpy as np
 from ..learning.network import InputNormalisation, card_flip_group, pair_estimate, resolve_sign_flip
 from .base import Estimator, ModalEstimate, diversity_probe
 
-__all__ = ["TokyoDrift"]
+__all__ = ["PRECISIONS", "TokyoDrift"]
+
+PRECISIONS = ("fp32", "int8")  # of the dense layers (see the module docstring)
 
 
 class TokyoDrift(Estimator):
     name = "td"
 
     def __init__(self, card: dict, onnx_bytes: bytes, probe_rms_rad: float = 0.1, threads: int = 1,
-                 probe_seed: int = 0, min_diversity_rad: float = 1e-6):
+                 probe_seed: int = 0, min_diversity_rad: float = 1e-6, precision: str = "fp32"):
         import onnxruntime as ort
 
         ny, nx = card["frame_shape"]
@@ -44,6 +51,9 @@ class TokyoDrift(Estimator):
         self.card = card
         self.model_name = card.get("name")
         self.norm = InputNormalisation(**card["normalisation"])
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        self.precision = precision  # what the graph given is: made by model_dir.load_td_estimator
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
@@ -101,8 +111,14 @@ class TokyoDrift(Estimator):
     def predict(self, frames: np.ndarray, previous: np.ndarray, dm_change_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Batched inference: (B, ny, nx) power frames -> (coefficients (B, M), P(positive) (B, M));
         with a sign flip group, its common sign set from the reversed pair."""
-        coeff, logit = pair_estimate(lambda x, a: self.session.run(None, {"frames": x, "actuation": a}),
-                                     self.norm.inputs(frames, previous), dm_change_rad,
+        def run(x, a):
+            if self.precision == "fp32":
+                return self.session.run(None, {"frames": x, "actuation": a})
+            # int8 quantises its activations per call over the batch: one pair a call, as in the loop
+            outs = [self.session.run(None, {"frames": x[i:i + 1], "actuation": a[i:i + 1]}) for i in range(len(x))]
+            return tuple(np.concatenate(o) for o in zip(*outs))
+
+        coeff, logit = pair_estimate(run, self.norm.inputs(frames, previous), dm_change_rad,
                                      self.norm.actuation_scale_rad, self.flip_group)
         return coeff, 1.0 / (1.0 + np.exp(-logit))
 
@@ -149,4 +165,4 @@ class TokyoDrift(Estimator):
             previous_estimate = self._mag_rev[0].astype(np.float64) * np.where(lr >= 0, 1.0, -1.0)
             c = resolve_sign_flip(c[None], previous_estimate[None], d[None], self.flip_group)[0]
         confidence = float(np.mean(np.tanh(0.5 * np.abs(logit))))  # mean |2 P(positive) - 1|, in [0, 1]
-        return ModalEstimate(c, confidence, True, self.name, {"model": self.model_name})
+        return ModalEstimate(c, confidence, True, self.name, {"model": self.model_name, "precision": self.precision})

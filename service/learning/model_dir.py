@@ -21,7 +21,7 @@ import torch
 from .network import NetworkConfig, TokyoDriftNet
 
 __all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network",
-           "load_td_estimator", "read_model", "save_model", "list_models", "write_card"]
+           "load_td_estimator", "quantize_dense_int8", "read_model", "save_model", "list_models", "write_card"]
 
 CARD, WEIGHTS, ONNX = "card.json", "weights.safetensors", "model.onnx"
 CARD_FORMAT = "lowfc-td-model/1"
@@ -54,6 +54,38 @@ def export_onnx(net: TokyoDriftNet) -> bytes:
                           output_names=["magnitude", "sign_logits"], dynamic_axes=axes, dynamo=False,
                           opset_version=17)
     return buf.getvalue()
+
+
+def quantize_dense_int8(onnx_bytes: bytes) -> bytes:
+    """The graph with its dense layers (Gemm, MatMul) in int8: ONNX Runtime's dynamic quantisation,
+    the weights stored in int8 with one scale per layer and the activations quantised per call.
+
+    At batch 1 the dense layers are matrix-vector products bound by reading their weights (the
+    first one, 2068 x 512 floats for a 64 x 64 frame, is 4.2 MB: more than a core's L2 cache). The
+    convolutions stay float32. The estimates differ from the float32 graph's by about 1e-3 rad
+    (``lowfc bench estimators`` and ``tests/learning/test_training.py`` measure it); a sign whose
+    logit is near zero can flip. The activations are quantised per call, over the whole batch, so
+    ``TokyoDrift.predict`` runs this graph one pair a call, as the loop does.
+    """
+    import logging
+    import tempfile
+
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    def advice(record) -> bool:  # the quantiser's advice to pre-process (shape inference for static int8): not ours
+        return "pre-processing before quantization" not in record.getMessage()
+
+    root = logging.getLogger()
+    root.addFilter(advice)
+    try:
+        with tempfile.TemporaryDirectory(prefix="lowfc-int8-") as tmp:
+            out = Path(tmp) / "int8.onnx"
+            quantize_dynamic(onnx.load_from_string(onnx_bytes), out, op_types_to_quantize=["Gemm", "MatMul"],
+                             per_channel=False, weight_type=QuantType.QInt8)
+            return out.read_bytes()
+    finally:
+        root.removeFilter(advice)
 
 
 def save_model(directory, net: TokyoDriftNet, card: dict) -> dict:
@@ -189,13 +221,21 @@ def list_models(models_dir) -> list[dict]:
     return out
 
 
-def load_td_estimator(directory, instrument, **options):
-    """A ``TokyoDrift`` estimator from a verified model directory that fits ``instrument``."""
-    from ..estimators.tokyo_drift import TokyoDrift
+def load_td_estimator(directory, instrument, precision: str = "fp32", **options):
+    """A ``TokyoDrift`` estimator from a verified model directory that fits ``instrument``;
+    ``precision="int8"`` runs its graph with the dense layers in int8 (``quantize_dense_int8``)."""
+    from ..estimators.tokyo_drift import PRECISIONS, TokyoDrift
 
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     card, onnx_bytes = read_model(directory)
     check_matches(card, instrument)
+    if precision == "int8":
+        try:
+            onnx_bytes = quantize_dense_int8(onnx_bytes)
+        except Exception as e:  # the quantiser raises its own types (and onnx's) for a malformed graph
+            raise ModelDirectoryError(f"{directory}: the model's ONNX graph cannot be quantised to int8: {e}") from None
     try:
-        return TokyoDrift(card, onnx_bytes, **options)
+        return TokyoDrift(card, onnx_bytes, precision=precision, **options)
     except (KeyError, TypeError, ValueError) as e:
         raise ModelDirectoryError(f"{directory}: the model cannot be built from its card: {e}") from None

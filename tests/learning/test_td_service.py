@@ -58,12 +58,16 @@ def test_a_vortex_service_starts_on_the_model_that_fits_and_refuses_bad_ones(ser
     assert json.loads(settings.state_file.read_text())["model"] == "tiny-vortex"
 
 
-def test_td_runs_the_loop_over_zenoh(service_settings):
-    """Frames in, TD estimates and commands out through real Zenoh (the tiny model does not converge)."""
+@pytest.mark.parametrize("precision", ["fp32", "int8"])
+def test_td_runs_the_loop_over_zenoh(service_settings, precision):
+    """Frames in, TD estimates and commands out through real Zenoh (the tiny model does not converge), with the
+    graph of LOWFC_TD_PRECISION."""
     settings, endpoint = service_settings
+    settings = settings.model_copy(update={"td_precision": precision})
     inst = Instrument(tiny_config(), seed=3)
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(3)))
     with TestClient(create_app(settings)) as c:
+        assert c.get("/status").json()["td_precision"] == precision
         assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
         sim = Simulator(inst, "tdtest", make_config(listen=[], connect=[endpoint]), rate_hz=40.0)
         with sim:

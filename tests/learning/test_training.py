@@ -1,7 +1,9 @@
 """Training, checkpoints, model directories, ONNX parity and the TD estimator."""
 
+import hashlib
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,12 +14,14 @@ from service.estimators import FrameError
 from service.estimators.tokyo_drift import TokyoDrift
 from service.learning.dataset import load_arrays, read_spec
 from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
-                                        load_td_estimator, read_model)
+                                        load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
 from service.learning.network import NetworkConfig, TokyoDriftNet
 from service.learning.train import TrainSettings, _Data, evaluate_loss, train
 from service.optics.instrument import Instrument
 
 from .conftest import tiny_config, tiny_net_config, tiny_norm
+
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "nirc2-vortex-20"
 
 
 def _data(tiny_dataset):
@@ -187,6 +191,16 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
     assert [r["x"] for r in doc["rows"]] == list(range(2, 22)) * 2 and doc["header"]["rms_levels_rad"] == [0.3, 1.0]
     assert all(-1 <= r["correlation"] <= 1 and 0 <= r["sign_accuracy"] <= 1 and r["trials"] == 6 for r in doc["rows"])
     assert (out / "td-modes.png").exists()
+    # the int8 graph: its own files, its precision in the header; the card's metrics stay the float32 graph's
+    res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", "--iterations", "1", "--set", "pupil_px=64",
+                "--set", "detector.num_px=32", "--td-precision", "int8", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "td-int8.json").read_text())["header"]["td_precision"] == "int8"
+    assert json.loads((out / "td.json").read_text())["header"]["td_precision"] == "fp32"
+    for bad, says in ((["--td-precision", "fp16"], "--td-precision must be one of fp32, int8"),
+                      (["--td-precision", "int8", "--record"], "run without --td-precision")):
+        res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", *bad, "--out", str(out))
+        assert res.returncode == 2 and says in res.stderr
     res = lowfc("evaluate", "td-modes", "--model", str(model), "--iterations", "3", "--out", str(out))
     assert res.returncode == 2 and "does not take --iterations" in res.stderr
     res = lowfc("evaluate", "2f2f-vs-rms", "--model", str(model), "--out", str(out))
@@ -345,3 +359,61 @@ def test_the_trained_instrument_is_the_cards_or_its_preset():
         trained_instrument({"name": "old", "preset": "nowhere"})
     with pytest.raises(ModelDirectoryError, match="instrument is not valid"):
         trained_instrument({"name": "bad", "instrument": {"pupil_px": "many"}})
+
+
+def _shipped_pairs(count=40, seed=5):
+    """Pairs of the shipped model's instrument at 0.05-2 rad, a loop step's DM change of 0.6 of the error."""
+    card, _ = read_model(SHIPPED)
+    inst = Instrument(trained_instrument(card), seed=seed)
+    rng = np.random.default_rng(seed)
+    frames, previous, changes = [], [], []
+    for rms in np.geomspace(0.05, 2.0, count):
+        inst.set_aberration(inst.random_aberration(rms, rng))
+        change = rng.normal(size=inst.num_modes)
+        change *= 0.6 * rms / np.linalg.norm(change)
+        frames.append(inst.image(np.zeros(inst.num_modes)))
+        previous.append(inst.image(-change))
+        changes.append(change)
+    return inst, np.array(frames), np.array(previous), np.array(changes)
+
+
+def test_the_int8_graph_quantises_the_dense_layers_and_estimates_as_the_float32_one():
+    import onnx
+
+    _, onnx_bytes = read_model(SHIPPED)
+    ops = lambda b: {n.op_type for n in onnx.load_from_string(b).graph.node}  # noqa: E731
+    q = quantize_dense_int8(onnx_bytes)
+    assert "Gemm" in ops(onnx_bytes) and "Gemm" not in ops(q) and "Conv" in ops(q)  # the dense layers only
+    int8_weights = [t for t in onnx.load_from_string(q).graph.initializer if t.data_type == onnx.TensorProto.INT8]
+    assert sum(np.prod(t.dims) for t in int8_weights) > 1_000_000  # the dense weights: 2068 x 512 + 512 x 512 + heads
+    inst, frames, previous, changes = _shipped_pairs()
+    fp32, int8 = load_td_estimator(SHIPPED, inst), load_td_estimator(SHIPPED, inst, precision="int8")
+    assert (fp32.precision, int8.precision) == ("fp32", "int8")
+    c32 = fp32.predict(frames, previous, changes)[0]
+    c8 = np.array([int8.estimate(*x).coefficients_rad for x in zip(frames, previous, changes)])  # the loop's batch 1
+    dev = np.abs(c8 - c32)
+    assert np.median(dev) < 5e-3  # about 1e-3 rad
+    assert np.mean(dev < 0.02) > 0.97  # what is off is a sign whose logit is near zero
+    assert int8.estimate(frames[0], previous[0], changes[0]).info["precision"] == "int8"
+    # the activations are quantised per call: the batch path runs one pair a call, as the loop does
+    np.testing.assert_allclose(int8.predict(frames, previous, changes)[0], c8, atol=1e-5)
+
+
+def test_an_unknown_precision_is_refused(tiny_model, tiny_instrument, tmp_path):
+    with pytest.raises(ValueError, match="precision must be one of fp32, int8, got 'fp16'"):
+        load_td_estimator(tiny_model, tiny_instrument, precision="fp16")
+    card, onnx_bytes = read_model(tiny_model)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        TokyoDrift(card, onnx_bytes, precision="bf16")
+    with pytest.raises(ModelDirectoryError, match="cannot be quantised to int8"):
+        load_td_estimator(_broken_onnx_copy(tiny_model, tmp_path), tiny_instrument, precision="int8")
+
+
+def _broken_onnx_copy(model, tmp_path):
+    """A copy whose model.onnx is not a graph, its card's hash updated (so that it gets past the check)."""
+    d = _copy(model, tmp_path / "not-a-graph")
+    (d / "model.onnx").write_bytes(b"not an onnx graph")
+    card = json.loads((d / "card.json").read_text())
+    card["files"]["model.onnx"] = {"sha256": hashlib.sha256(b"not an onnx graph").hexdigest(), "bytes": 17}
+    (d / "card.json").write_text(json.dumps(card))
+    return d
