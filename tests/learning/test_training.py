@@ -417,3 +417,20 @@ def _broken_onnx_copy(model, tmp_path):
     card["files"]["model.onnx"] = {"sha256": hashlib.sha256(b"not an onnx graph").hexdigest(), "bytes": 17}
     (d / "card.json").write_text(json.dumps(card))
     return d
+
+
+@pytest.mark.parametrize("name", ["nirc2-vortex-20", "nirc2-vortex-20-long"])
+def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaigns(name):
+    """Each shipped directory: hashes verified, its card's instrument built and matched, the six campaigns
+    recorded, and its cost said (the long model's rounds are counted on top of the shipped one's)."""
+    directory = SHIPPED.parent / name
+    card, onnx_bytes = read_model(directory)
+    check_matches(card, Instrument(trained_instrument(card), seed=0))
+    assert set(card["metrics"]) >= {"td", "td-1e08", "td-robust-ho0.2", "td-robust-1e06", "td-robust-lyot0.02",
+                                    "td-robust-bw0.1"}
+    minutes = card["training"]["total_minutes_data_and_training"]
+    assert card["files"]["weights.safetensors"]["bytes"] <= 10e6 and len(card["averaged"]) == 5
+    if name == "nirc2-vortex-20":
+        assert minutes <= 45  # the issue's bar for the shipped model
+    else:  # 30 rounds after the shipped model, each adding its data and its fine-tuning
+        assert minutes > read_model(SHIPPED)[0]["training"]["total_minutes_data_and_training"] + 30
