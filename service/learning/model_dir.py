@@ -62,9 +62,9 @@ def quantize_dense_int8(onnx_bytes: bytes) -> bytes:
 
     At batch 1 the dense layers are matrix-vector products bound by reading their weights (the
     first one, 2068 x 512 floats for a 64 x 64 frame, is 4.2 MB: more than a core's L2 cache). The
-    convolutions stay float32. The estimates differ from the float32 graph's by about 1e-3 rad
-    (``lowfc bench estimators`` and ``tests/learning/test_training.py`` measure it); a sign whose
-    logit is near zero can flip. The activations are quantised per call, over the whole batch, so
+    convolutions stay float32. The estimates differ from the float32 graph's by a few 1e-3 rad
+    (``lowfc bench estimators`` gives the median and the largest on its pairs;
+    ``tests/learning/test_training.py`` bounds them); a sign whose logit is near zero can flip. The activations are quantised per call, over the whole batch, so
     ``TokyoDrift.predict`` runs this graph one pair a call, as the loop does.
     """
     import logging

@@ -361,20 +361,14 @@ def test_the_trained_instrument_is_the_cards_or_its_preset():
         trained_instrument({"name": "bad", "instrument": {"pupil_px": "many"}})
 
 
-def _shipped_pairs(count=40, seed=5):
-    """Pairs of the shipped model's instrument at 0.05-2 rad, a loop step's DM change of 0.6 of the error."""
-    card, _ = read_model(SHIPPED)
-    inst = Instrument(trained_instrument(card), seed=seed)
-    rng = np.random.default_rng(seed)
-    frames, previous, changes = [], [], []
-    for rms in np.geomspace(0.05, 2.0, count):
-        inst.set_aberration(inst.random_aberration(rms, rng))
-        change = rng.normal(size=inst.num_modes)
-        change *= 0.6 * rms / np.linalg.norm(change)
-        frames.append(inst.image(np.zeros(inst.num_modes)))
-        previous.append(inst.image(-change))
-        changes.append(change)
-    return inst, np.array(frames), np.array(previous), np.array(changes)
+def _shipped_pairs(seed=5):
+    """40 pairs of the shipped model's instrument, 8 at each of 0.05-2 rad (the bench's pairs,
+    ``bench.estimators._pairs``), the DM change 0.6 of the error's rms."""
+    from service.bench.estimators import _pairs
+
+    inst = Instrument(trained_instrument(read_model(SHIPPED)[0]), seed=seed)
+    pairs = [p for k, rms in enumerate(np.geomspace(0.05, 2.0, 5)) for p in _pairs(inst, seed + k, rms, 0.6 * rms)]
+    return (inst, *(np.array(x) for x in zip(*pairs)))
 
 
 def test_the_int8_graph_quantises_the_dense_layers_and_estimates_as_the_float32_one():
@@ -393,7 +387,9 @@ def test_the_int8_graph_quantises_the_dense_layers_and_estimates_as_the_float32_
     c8 = np.array([int8.estimate(*x).coefficients_rad for x in zip(frames, previous, changes)])  # the loop's batch 1
     dev = np.abs(c8 - c32)
     assert np.median(dev) < 5e-3  # about 1e-3 rad
-    assert np.mean(dev < 0.02) > 0.97  # what is off is a sign whose logit is near zero
+    # it grows with the estimate (about 1 % of it, median): 9 in 10 within 10 % of |c| + 0.05 rad
+    assert np.percentile(dev / (np.abs(c32) + 0.05), 90) < 0.1
+    assert np.mean(np.sign(c8) != np.sign(c32)) < 0.05  # a sign whose logit is near zero flips now and then
     assert int8.estimate(frames[0], previous[0], changes[0]).info["precision"] == "int8"
     # the activations are quantised per call: the batch path runs one pair a call, as the loop does
     np.testing.assert_allclose(int8.predict(frames, previous, changes)[0], c8, atol=1e-5)
