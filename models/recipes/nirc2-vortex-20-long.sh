@@ -1,29 +1,49 @@
 #!/usr/bin/env bash
-# models/nirc2-vortex-20-long: models/nirc2-vortex-20 and ROUNDS more on-policy rounds, each 30 000 pairs
-# along closed loops that the last round's model steers (the mixed recipe's instruments) and 3 epochs of
-# fine-tuning on them; the model is the mean of the last five rounds' weights. About 2.5 min a round on
-# 2 cores; every round's card adds its cost to the one before (training.total_minutes_data_and_training).
-# The shipped model was made with WORK=data/ext (its cards name those directories).
+# models/nirc2-vortex-20-long: models/nirc2-vortex-20 and two phases of on-policy rounds. Each round makes
+# 30 000 pairs along closed loops that the last model steers and fine-tunes it for 3 epochs on them. About
+# 2.5 min a round on 2 cores; every round's card adds its cost to the one before
+# (training.total_minutes_data_and_training).
+#  1. ROUNDS (30) rounds over the mixed recipe's instruments (seed 10 + k). The mean of the last five
+#     rounds' weights is the first phase's model, $WORK/phase1.
+#  2. LOW_FLUX_ROUNDS rounds from that mean over models/recipes/nirc2-low-flux.json (seed 100 + k): the
+#     same instruments at 3e5-3e7 photons a frame, with a tenth of the loops ideal and a tenth noise-free.
+#     The model is the mean of the last five of these rounds' weights.
+# The shipped model was made with WORK=data/ext and LOW_WORK=data/lf (its cards name those directories).
 #   bash models/recipes/nirc2-vortex-20-long.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${WORK:-data/nirc2-vortex-20-long}
+LOW_WORK=${LOW_WORK:-$WORK/low-flux}
 ROUNDS=${ROUNDS:-30}
+LOW_FLUX_ROUNDS=${LOW_FLUX_ROUNDS:-8}
 OUT=${OUT:-models/nirc2-vortex-20-long}
 export OMP_NUM_THREADS=1
-prev=models/nirc2-vortex-20
-for k in $(seq 1 "$ROUNDS"); do
-  [ -f "$WORK/r$k/card.json" ] || {
-    lowfc data generate "$WORK/loop$k" --preset keck-nirc2-lp-vortex --recipe mixed --pairs 30000 \
-        --policy "$prev" --seed $((10 + k))
-    lowfc train --init "$prev" --data "$WORK/loop$k" --out "$WORK/r$k" --epochs 3 --learning-rate 5e-4 --augment \
-        --soft-floor 1e-4 --difference-scale 3e-4
-  }
-  prev="$WORK/r$k"
-done
-python -c "
+
+# rounds DIR RECIPE SEED_BASE COUNT FROM: on-policy rounds DIR/rK from the model FROM
+rounds() {
+  local dir=$1 recipe=$2 seed=$3 count=$4 prev=$5 k
+  for k in $(seq 1 "$count"); do
+    [ -f "$dir/r$k/card.json" ] || {
+      lowfc data generate "$dir/loop$k" --preset keck-nirc2-lp-vortex --recipe "$recipe" --pairs 30000 \
+          --policy "$prev" --seed $((seed + k))
+      lowfc train --init "$prev" --data "$dir/loop$k" --out "$dir/r$k" --epochs 3 --learning-rate 5e-4 --augment \
+          --soft-floor 1e-4 --difference-scale 3e-4
+    }
+    prev="$dir/r$k"
+  done
+}
+
+# mean_of_last DIR COUNT OUT: the mean of the weights of the last five rounds DIR/rK
+mean_of_last() {
+  python -c "
 import sys
 from service.learning.workflow import average_models
 work, rounds, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 average_models([f'{work}/r{k}' for k in range(rounds - 4, rounds + 1)], out)
-" "$WORK" "$ROUNDS" "$OUT"
+" "$1" "$2" "$3"
+}
+
+rounds "$WORK" mixed 10 "$ROUNDS" models/nirc2-vortex-20
+[ -f "$WORK/phase1/card.json" ] || mean_of_last "$WORK" "$ROUNDS" "$WORK/phase1"
+rounds "$LOW_WORK" models/recipes/nirc2-low-flux.json 100 "$LOW_FLUX_ROUNDS" "$WORK/phase1"
+mean_of_last "$LOW_WORK" "$LOW_FLUX_ROUNDS" "$OUT"

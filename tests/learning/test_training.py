@@ -17,6 +17,7 @@ from service.learning.model_dir import (ModelDirectoryError, check_matches, list
                                         load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
 from service.learning.network import NetworkConfig, TokyoDriftNet
 from service.learning.train import TrainSettings, _Data, evaluate_loss, train
+from service.learning.workflow import load_recipe
 from service.optics.instrument import Instrument
 
 from .conftest import tiny_config, tiny_net_config, tiny_norm
@@ -428,5 +429,8 @@ def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaign
     assert card["files"]["weights.safetensors"]["bytes"] <= 10e6 and len(card["averaged"]) == 5
     if name == "nirc2-vortex-20":
         assert minutes <= 45  # the issue's bar for the shipped model
-    else:  # 30 rounds after the shipped model, each adding its data and its fine-tuning
-        assert minutes > read_model(SHIPPED)[0]["training"]["total_minutes_data_and_training"] + 30
+    else:  # 30 + 8 rounds after the shipped model, each adding its data and its fine-tuning
+        assert minutes > read_model(SHIPPED)[0]["training"]["total_minutes_data_and_training"] + 38
+        # its last rounds' data is the committed low-flux recipe's (models/recipes/nirc2-vortex-20-long.sh, phase 2)
+        recipe = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
+        assert card["data"]["recipe"] == recipe
