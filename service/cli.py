@@ -481,7 +481,9 @@ def data_generate(
 @app.command()
 def train(
     out: Annotated[str, typer.Option(help="model directory to write (models/NAME)")],
-    data: Annotated[str, typer.Option(help="dataset directory (made first when --pairs is given)")],
+    data: Annotated[str, typer.Option(
+        help="dataset directory (made first when --pairs is given); several made before, comma-separated, are "
+             "trained on together (one instrument and shard size: the loops of several rounds)")],
     preset: PresetOpt = "keck-nirc2-lp-vortex", set_: SetOpt = None, recipe: RecipeOpt = "randomised",
     pairs: Annotated[Optional[int], typer.Option(help="make this many pairs first (missing shards only)")] = None,
     shard_size: Annotated[int, typer.Option(help="pairs per shard file")] = 5000,
@@ -545,6 +547,9 @@ def train(
         _fail("--search trains new networks: it takes no --init or --loop-rounds")
     if loop_rounds and policy:
         _fail("--loop-rounds makes its own policies (the last model of each round): give no --policy")
+    data_dirs = [d for d in data.split(",") if d]
+    if len(data_dirs) > 1 and (pairs or search or loop_rounds):
+        _fail("several --data directories are trained on as they are: no --pairs, --search or --loop-rounds")
     try:
         loop = LoopRounds(loop_rounds, loop_pairs, loop_epochs, loop_learning_rate, loop_steps, _gain_range(loop_gain),
                           loop_average)
@@ -561,8 +566,8 @@ def train(
             card = train_with_loop_rounds(data, out, spec, settings, loop, net, workers, resume, console,
                                           init_model=init)
         else:
-            card = train_model(data, out, spec, settings, net, workers, resume, console, rank_data=rank_data,
-                               init_model=init)
+            card = train_model(data_dirs if len(data_dirs) > 1 else data, out, spec, settings, net, workers, resume,
+                               console, rank_data=rank_data, init_model=init)
     except (ValueError, RuntimeError, FileNotFoundError) as e:
         _fail(str(e))
     t = card["training"]

@@ -124,3 +124,10 @@ def test_bench_loop_writes_the_documented_json(tmp_path):
     (row,) = doc["rows"]
     assert {"algorithm", "frame_px", "p50_ms", "p99_ms", "frames_per_s", "dropped", "estimator_median_ms"} <= set(row)
     assert row["frames_per_s"] > 0 and row["p50_ms"] >= doc["zenoh_echo_p50_ms"] * 0.5 and row["latency_lost"] == 0
+
+
+def test_train_refuses_to_make_data_into_several_directories(tmp_path):
+    res = lowfc("train", "--out", str(tmp_path / "m"), "--data", f"{tmp_path / 'a'},{tmp_path / 'b'}",
+                "--pairs", "100")
+    assert res.returncode == 2 and "several --data directories" in res.stderr
+    assert not (tmp_path / "m").exists() and not (tmp_path / "a").exists()

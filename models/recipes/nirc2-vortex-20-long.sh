@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# models/nirc2-vortex-20-long: models/nirc2-vortex-20 and two phases of on-policy rounds. Each round makes
+# models/nirc2-vortex-20-long: models/nirc2-vortex-20, two phases of on-policy rounds, and a fine-tune on
+# their loops together. Each round makes
 # 30 000 pairs along closed loops that the last model steers and fine-tunes it for 3 epochs on them. About
 # 2.5 min a round on 2 cores; every round's card adds its cost to the one before
 # (training.total_minutes_data_and_training).
@@ -7,7 +8,10 @@
 #     rounds' weights is the first phase's model, $WORK/phase1.
 #  2. LOW_FLUX_ROUNDS rounds from that mean over models/recipes/nirc2-low-flux.json (seed 100 + k): the
 #     same instruments at 3e5-3e7 photons a frame, with a tenth of the loops ideal and a tenth noise-free.
-#     The model is the mean of the last five of these rounds' weights.
+#     The mean of the last five of these rounds' weights is the second phase's model, $LOW_WORK/phase2.
+#  3. That mean fine-tuned for 3 epochs on the loops of both phases' last five rounds together (300 000 pairs;
+#     lowfc train --data A,B,...): the model. Its card counts those loops' generation a second time (their
+#     rounds' cards count it already), about 20 min.
 # The shipped model was made with WORK=data/ext and LOW_WORK=data/lf (its cards name those directories).
 #   bash models/recipes/nirc2-vortex-20-long.sh
 set -euo pipefail
@@ -46,4 +50,9 @@ average_models([f'{work}/r{k}' for k in range(rounds - 4, rounds + 1)], out)
 rounds "$WORK" mixed 10 "$ROUNDS" models/nirc2-vortex-20
 [ -f "$WORK/phase1/card.json" ] || mean_of_last "$WORK" "$ROUNDS" "$WORK/phase1"
 rounds "$LOW_WORK" models/recipes/nirc2-low-flux.json 100 "$LOW_FLUX_ROUNDS" "$WORK/phase1"
-mean_of_last "$LOW_WORK" "$LOW_FLUX_ROUNDS" "$OUT"
+[ -f "$LOW_WORK/phase2/card.json" ] || mean_of_last "$LOW_WORK" "$LOW_FLUX_ROUNDS" "$LOW_WORK/phase2"
+loops=()
+for k in $(seq $((LOW_FLUX_ROUNDS - 4)) "$LOW_FLUX_ROUNDS"); do loops+=("$LOW_WORK/loop$k"); done
+for k in $(seq $((ROUNDS - 4)) "$ROUNDS"); do loops+=("$WORK/loop$k"); done
+lowfc train --init "$LOW_WORK/phase2" --data "$(IFS=,; echo "${loops[*]}")" --out "$OUT" --epochs 3 \
+    --learning-rate 5e-4 --augment --soft-floor 1e-4 --difference-scale 3e-4

@@ -151,10 +151,14 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                 rank_data: str = "shards", init_model=None) -> dict:
     """Generate what is missing, train, and write the model directory; returns its card.
 
-    ``rank_data`` (under torchrun): ``shards`` splits the training shards across the ranks,
+    ``data_dir``: a dataset directory, or a list of them made before (``spec`` None), of one
+    instrument and shard size, trained on together: the on-policy loops of several rounds, say
+    (``datasets``). ``rank_data`` (under torchrun): ``shards`` splits the training shards across the ranks,
     ``all`` gives every rank all of them (see ``train``'s module docstring). ``init_model``: a
     model directory to fine-tune (its network, its normalisation, which the settings must
-    repeat, and its weights); the card then adds its cost to this run's.
+    repeat, and its weights); the card then adds its cost to this run's. The cost counts the
+    generation of every dataset trained on, as for one: data that an earlier model in the
+    lineage was trained on is counted again.
     """
     from rich.progress import Progress
 
@@ -167,8 +171,12 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
 
     if rank_data not in RANK_DATA:
         raise ValueError(f"rank_data must be one of {', '.join(RANK_DATA)}, got {rank_data!r}")
-    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    data_dirs = [Path(d) for d in data_dir] if isinstance(data_dir, (list, tuple)) else [Path(data_dir)]
+    data_dir, out_dir = data_dirs[0], Path(out_dir)
     ranks = Ranks.from_env()
+    if len(data_dirs) > 1 and (spec is not None or ranks.world > 1):
+        raise ValueError("several datasets are trained on as they are, on one rank: make them first (lowfc data "
+                         "generate), then give them to --data, comma-separated")
     if ranks.world > 1 and spec is not None:
         raise ValueError("training on several ranks reads an existing dataset: make it first (lowfc data generate, "
                          "one job per shard range), then run lowfc train --data under torchrun")
@@ -183,7 +191,11 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
             gen = {"shards_made": 0, "seconds": 0.0, "pairs_per_s": 0.0}
         spec = read_spec(data_dir)
         shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
-        arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
+        if len(data_dirs) > 1:
+            arrays, shards = datasets(data_dirs, settings.data_keys())
+            rank_shards, loaded = None, shards
+        else:
+            arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
         inst = Instrument(spec.instrument_config, seed=0)
         norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
         net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes,
@@ -218,14 +230,11 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                    "actuation": "(B, modes): DM command change previous -> current, / actuation_scale_rad"},
         "outputs": {"magnitude": "(B, modes) rad", "sign_logits": "(B, modes): P(coefficient > 0) = sigmoid"
                     + ("; the sign_flip_group's common sign is set from the reversed pair" if flip_group else "")},
-        "data": {"directory": str(data_dir), "recipe": spec.recipe.model_dump(mode="json"), "seed": spec.seed,
-                 "pairs": len(shards) * spec.shard_size, "shard_size": spec.shard_size,
-                 "generation_seconds_this_run": gen["seconds"], "generation_pairs_per_s": gen["pairs_per_s"],
-                 "generation_seconds": generation_record(data_dir)["seconds"], "workers": workers,
-                 **({} if spec.policy is None else {"policy": spec.policy.model_dump(mode="json")})},
+        "data": _data_record(data_dirs, gen, workers),
         "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
-                     "total_minutes_data_and_training": (generation_record(data_dir)["seconds"] + result.seconds) / 60,
+                     "total_minutes_data_and_training": (sum(generation_record(d)["seconds"] for d in data_dirs)
+                                                         + result.seconds) / 60,
                      "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine(),
                      "ranks": result.ranks, "augmentation": [sym.to_dict() for sym in symmetries]},
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
@@ -249,6 +258,51 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         return card  # rank 0 writes the model directory
     card = save_model(out_dir, result.network, card)
     return card
+
+
+def datasets(directories, keys) -> tuple[dict, list[int]]:
+    """(arrays, shard indices) of several dataset directories trained on as one, in the order given.
+    They must share the instrument and the shard size (the recipes and policies may differ)."""
+    from .dataset import load_arrays
+
+    specs = [read_spec(d) for d in directories]
+    first = specs[0].instrument_config.model_dump(mode="json")
+    for d, sp in zip(directories[1:], specs[1:]):
+        if sp.instrument_config.model_dump(mode="json") != first:
+            raise ValueError(f"{d} was made on another instrument than {directories[0]}: datasets trained on together "
+                             f"must share it")
+        if sp.shard_size != specs[0].shard_size:
+            raise ValueError(f"{d} holds shards of {sp.shard_size} pairs, {directories[0]} of {specs[0].shard_size}: "
+                             f"datasets trained on together must share the shard size")
+    parts, shards = [], []
+    for d, sp in zip(directories, specs):
+        have = [k for k in range(sp.num_shards) if shard_path(d, k).exists()]
+        if not have:
+            raise FileNotFoundError(f"{d} holds no shard yet: run lowfc data generate")
+        parts.append(load_arrays(d, have, keys))
+        shards += [len(shards) + i for i in range(len(have))]
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}, shards
+
+
+def _data_record(directories, gen: dict, workers: int) -> dict:
+    """The card's ``data``: the first dataset's fields as for one; with several, ``pairs`` and
+    ``generation_seconds`` are their sums and ``datasets`` lists each."""
+    from .dataset import generation_record
+
+    def one(d: Path) -> dict:
+        sp = read_spec(d)
+        pairs = sum(shard_path(d, k).exists() for k in range(sp.num_shards)) * sp.shard_size
+        return {"directory": str(d), "recipe": sp.recipe.model_dump(mode="json"), "seed": sp.seed, "pairs": pairs,
+                "shard_size": sp.shard_size, "generation_seconds": generation_record(d)["seconds"],
+                **({} if sp.policy is None else {"policy": sp.policy.model_dump(mode="json")})}
+
+    each = [one(d) for d in directories]
+    record = {**each[0], "generation_seconds_this_run": gen["seconds"], "generation_pairs_per_s": gen["pairs_per_s"],
+              "workers": workers}
+    if len(each) > 1:
+        record.update(pairs=sum(e["pairs"] for e in each),
+                      generation_seconds=sum(e["generation_seconds"] for e in each), datasets=each)
+    return record
 
 
 @dataclass(frozen=True)

@@ -265,3 +265,43 @@ def test_a_peak_that_differs_in_its_last_float32_digits_still_fine_tunes(tiny_mo
     assert _initial_network(tiny_model, tiny_instrument, near)[3] == have
     with pytest.raises(ValueError, match="normalises its inputs"):
         _initial_network(tiny_model, tiny_instrument, dataclasses.replace(have, peak=have.peak * 1.01))
+
+
+def test_several_datasets_train_together_and_their_data_is_counted(tiny_model, tiny_dataset, tmp_path):
+    """The loops of several rounds trained on as one dataset (``lowfc train --data A,B``): the arrays
+    are theirs in order, the card lists each and counts the generation of all; another instrument
+    or shard size is refused before any training."""
+    from service.files import apply_overrides
+    from service.learning.workflow import datasets, train_model
+
+    made = []
+    for seed, recipe in ((3, DataRecipe.randomised(bandwidth_wavelengths=2)), (4, DataRecipe.mixed(bandwidth_wavelengths=2))):
+        d = tmp_path / f"loops{seed}"
+        generate(d, DatasetSpec(tiny_config(), recipe, seed=seed, shard_size=40, num_shards=2,
+                                policy=LoopPolicy.of_model(tiny_model, steps=4)))
+        made.append(d)
+    keys = ("log_contrast", "actuation_rad", "target_rad")
+    arrays, shards = datasets(made, keys)
+    assert shards == [0, 1, 2, 3]
+    for k in keys:
+        np.testing.assert_array_equal(arrays[k], np.concatenate([load_arrays(d)[k] for d in made]))
+    settings = TrainSettings(epochs=1, batch_size=20, learning_rate=1e-3, seed=0)
+    card = train_model(made, tmp_path / "both", None, settings, init_model=tiny_model, command=["lowfc", "..."])
+    data = card["data"]
+    assert data["pairs"] == 160 and [e["directory"] for e in data["datasets"]] == [str(d) for d in made]
+    assert [e["seed"] for e in data["datasets"]] == [3, 4] and data["datasets"][1]["recipe"]["ideal_fraction"] == 0.25
+    assert data["generation_seconds"] == pytest.approx(sum(e["generation_seconds"] for e in data["datasets"]))
+    before = card["init"]["total_minutes_data_and_training"]
+    assert card["training"]["total_minutes_data_and_training"] == pytest.approx(
+        before + (data["generation_seconds"] + card["training"]["seconds"]) / 60)
+    with pytest.raises(ValueError, match="shard size"):
+        datasets([made[0], tiny_dataset], keys)
+    other = tmp_path / "other"
+    generate(other, DatasetSpec(apply_overrides(tiny_config(), ["detector.num_px=24"]), DataRecipe(), seed=5,
+                                shard_size=40, num_shards=1))
+    with pytest.raises(ValueError, match="another instrument"):
+        train_model([made[0], other], tmp_path / "bad", None, settings, init_model=tiny_model)
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="made first|several datasets"):
+        train_model(made, tmp_path / "bad", DatasetSpec(tiny_config(), DataRecipe(), seed=6, shard_size=40,
+                                                         num_shards=1), settings)

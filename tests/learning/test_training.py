@@ -426,11 +426,15 @@ def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaign
     assert set(card["metrics"]) >= {"td", "td-1e08", "td-robust-ho0.2", "td-robust-1e06", "td-robust-lyot0.02",
                                     "td-robust-bw0.1"}
     minutes = card["training"]["total_minutes_data_and_training"]
-    assert card["files"]["weights.safetensors"]["bytes"] <= 10e6 and len(card["averaged"]) == 5
+    assert card["files"]["weights.safetensors"]["bytes"] <= 10e6
     if name == "nirc2-vortex-20":
-        assert minutes <= 45  # the issue's bar for the shipped model
-    else:  # 30 + 8 rounds after the shipped model, each adding its data and its fine-tuning
+        assert minutes <= 45 and len(card["averaged"]) == 5  # the issue's bar; the mean of its five rounds
+    else:  # 30 + 8 rounds after the shipped model, each adding its data and its fine-tuning, then a fine-tune
         assert minutes > read_model(SHIPPED)[0]["training"]["total_minutes_data_and_training"] + 38
-        # its last rounds' data is the committed low-flux recipe's (models/recipes/nirc2-vortex-20-long.sh, phase 2)
-        recipe = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
-        assert card["data"]["recipe"] == recipe
+        # on the loops of both phases' last five rounds (models/recipes/nirc2-vortex-20-long.sh): five over the
+        # committed low-flux recipe, five over the mixed one
+        low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
+        mixed = load_recipe("mixed").model_dump(mode="json")
+        sets = card["data"]["datasets"]
+        assert [d["recipe"] for d in sets] == [low] * 5 + [mixed] * 5 and card["data"]["pairs"] == 300_000
+        assert [d["seed"] for d in sets] == [104, 105, 106, 107, 108, 36, 37, 38, 39, 40]
