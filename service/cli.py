@@ -483,7 +483,8 @@ def train(
     out: Annotated[str, typer.Option(help="model directory to write (models/NAME)")],
     data: Annotated[str, typer.Option(
         help="dataset directory (made first when --pairs is given); several made before, comma-separated, are "
-             "trained on together (one instrument and shard size: the loops of several rounds)")],
+             "trained on together (one instrument and shard size: the loops of several rounds; the last one's "
+             "last shards validate, the first one keeps the checkpoint)")],
     preset: PresetOpt = "keck-nirc2-lp-vortex", set_: SetOpt = None, recipe: RecipeOpt = "randomised",
     pairs: Annotated[Optional[int], typer.Option(help="make this many pairs first (missing shards only)")] = None,
     shard_size: Annotated[int, typer.Option(help="pairs per shard file")] = 5000,
@@ -548,8 +549,11 @@ def train(
     if loop_rounds and policy:
         _fail("--loop-rounds makes its own policies (the last model of each round): give no --policy")
     data_dirs = [d for d in data.split(",") if d]
+    if not data_dirs:
+        _fail("--data names no dataset directory")
     if len(data_dirs) > 1 and (pairs or search or loop_rounds):
         _fail("several --data directories are trained on as they are: no --pairs, --search or --loop-rounds")
+    data = data_dirs[0] if len(data_dirs) == 1 else data
     try:
         loop = LoopRounds(loop_rounds, loop_pairs, loop_epochs, loop_learning_rate, loop_steps, _gain_range(loop_gain),
                           loop_average)
@@ -566,8 +570,8 @@ def train(
             card = train_with_loop_rounds(data, out, spec, settings, loop, net, workers, resume, console,
                                           init_model=init)
         else:
-            card = train_model(data_dirs if len(data_dirs) > 1 else data, out, spec, settings, net, workers, resume,
-                               console, rank_data=rank_data, init_model=init)
+            card = train_model(data_dirs if len(data_dirs) > 1 else data, out, spec, settings, net, workers,
+                               resume, console, rank_data=rank_data, init_model=init)
     except (ValueError, RuntimeError, FileNotFoundError) as e:
         _fail(str(e))
     t = card["training"]

@@ -11,7 +11,7 @@
 #     The mean of the last five of these rounds' weights is the second phase's model, $LOW_WORK/phase2.
 #  3. That mean fine-tuned for 3 epochs on the loops of both phases' last five rounds together (300 000 pairs;
 #     lowfc train --data A,B,...): the model. Its card counts those loops' generation a second time (their
-#     rounds' cards count it already), about 20 min.
+#     rounds' cards count it already), 17 min for the shipped model. Unlike the rounds, a rerun trains it again.
 # The shipped model was made with WORK=data/ext and LOW_WORK=data/lf (its cards name those directories).
 #   bash models/recipes/nirc2-vortex-20-long.sh
 set -euo pipefail

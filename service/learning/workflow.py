@@ -175,8 +175,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     data_dir, out_dir = data_dirs[0], Path(out_dir)
     ranks = Ranks.from_env()
     if len(data_dirs) > 1 and (spec is not None or ranks.world > 1):
-        raise ValueError("several datasets are trained on as they are, on one rank: make them first (lowfc data "
-                         "generate), then give them to --data, comma-separated")
+        raise ValueError("several datasets are trained on as they are, on one rank: no data is made for them "
+                         "(lowfc data generate makes each) and they do not run under torchrun")
     if ranks.world > 1 and spec is not None:
         raise ValueError("training on several ranks reads an existing dataset: make it first (lowfc data generate, "
                          "one job per shard range), then run lowfc train --data under torchrun")
@@ -261,13 +261,20 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
 
 
 def datasets(directories, keys) -> tuple[dict, list[int]]:
-    """(arrays, shard indices) of several dataset directories trained on as one, in the order given.
-    They must share the instrument and the shard size (the recipes and policies may differ)."""
+    """(arrays, shard indices) of several dataset directories trained on as one, in the order given
+    (validation takes the last shards, so the last directory's). They must share the instrument,
+    the shard size and the stored contrast floor (the recipes and policies may differ)."""
     from .dataset import load_arrays
 
+    seen = [Path(d).resolve() for d in directories]
+    if len(set(seen)) < len(seen):
+        raise ValueError(f"a dataset is given twice among {', '.join(map(str, directories))}")
     specs = [read_spec(d) for d in directories]
     first = specs[0].instrument_config.model_dump(mode="json")
     for d, sp in zip(directories[1:], specs[1:]):
+        if sp.recipe.log_floor != specs[0].recipe.log_floor:
+            raise ValueError(f"{d} stores contrasts floored at {sp.recipe.log_floor}, {directories[0]} at "
+                             f"{specs[0].recipe.log_floor}: datasets trained on together must share the floor")
         if sp.instrument_config.model_dump(mode="json") != first:
             raise ValueError(f"{d} was made on another instrument than {directories[0]}: datasets trained on together "
                              f"must share it")

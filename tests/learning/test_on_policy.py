@@ -296,6 +296,8 @@ def test_several_datasets_train_together_and_their_data_is_counted(tiny_model, t
         before + (data["generation_seconds"] + card["training"]["seconds"]) / 60)
     with pytest.raises(ValueError, match="shard size"):
         datasets([made[0], tiny_dataset], keys)
+    with pytest.raises(ValueError, match="given twice"):
+        datasets([made[0], made[1], made[0]], keys)
     other = tmp_path / "other"
     generate(other, DatasetSpec(apply_overrides(tiny_config(), ["detector.num_px=24"]), DataRecipe(), seed=5,
                                 shard_size=40, num_shards=1))
