@@ -163,7 +163,6 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     from rich.progress import Progress
 
     from ..optics.instrument import Instrument
-    from .dataset import generation_record
     from .model_dir import WEIGHTS, save_model
     from .network import card_flip_group
     from .symmetry import training_flip_group, training_symmetries
@@ -220,6 +219,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                        if console is not None else None, symmetries=symmetries, rank_shards=rank_shards,
                        init=init, flip_group=flip_group)
     cfg = spec.instrument_config
+    data = _data_record(data_dirs, gen, workers)
     card = {
         "name": out_dir.name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
         "coronagraph": cfg.coronagraph.kind,
@@ -230,11 +230,10 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                    "actuation": "(B, modes): DM command change previous -> current, / actuation_scale_rad"},
         "outputs": {"magnitude": "(B, modes) rad", "sign_logits": "(B, modes): P(coefficient > 0) = sigmoid"
                     + ("; the sign_flip_group's common sign is set from the reversed pair" if flip_group else "")},
-        "data": _data_record(data_dirs, gen, workers),
+        "data": data,
         "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
-                     "total_minutes_data_and_training": (sum(generation_record(d)["seconds"] for d in data_dirs)
-                                                         + result.seconds) / 60,
+                     "total_minutes_data_and_training": (data["generation_seconds"] + result.seconds) / 60,
                      "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine(),
                      "ranks": result.ranks, "augmentation": [sym.to_dict() for sym in symmetries]},
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
