@@ -189,11 +189,11 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         else:
             gen = {"shards_made": 0, "seconds": 0.0, "pairs_per_s": 0.0}
         spec = read_spec(data_dir)
-        shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
         if len(data_dirs) > 1:
             arrays, shards = datasets(data_dirs, settings.data_keys())
             rank_shards, loaded = None, shards
         else:
+            shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
             arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
         inst = Instrument(spec.instrument_config, seed=0)
         norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
