@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# models/nirc2-vortex-20-long: models/nirc2-vortex-20, two phases of on-policy rounds, and a fine-tune on
+# models/nirc2-vortex-20-long: a nirc2-vortex-20 ($FROM), two phases of on-policy rounds, and a fine-tune on
 # their loops together. Each round makes
 # 30 000 pairs along closed loops that the last model steers and fine-tunes it for 3 epochs on them. About
 # 2.5 min a round on 2 cores; every round's card adds its cost to the one before
@@ -12,8 +12,12 @@
 #  3. That mean fine-tuned for 3 epochs on the loops of both phases' last five rounds together (300 000 pairs;
 #     lowfc train --data A,B,...): the model. Its card counts those loops' generation a second time (their
 #     rounds' cards count it already), 17 min for the shipped model. Unlike the rounds, a rerun trains it again.
-# The shipped model was made with WORK=data/ext and LOW_WORK=data/lf (its cards name those directories).
-#   bash models/recipes/nirc2-vortex-20-long.sh
+# The shipped model was made with WORK=data/ext and LOW_WORK=data/lf (its cards name those directories), from
+# the nirc2-vortex-20 of commit 7537ccd, the default model before the one shipped now (weights sha256 2921f7b8...).
+# FROM names the first model; to start where the shipped one did:
+#   mkdir -p data/nirc2-vortex-20-7537ccd && for f in card.json weights.safetensors model.onnx; do
+#     git show 7537ccd:models/nirc2-vortex-20/$f > data/nirc2-vortex-20-7537ccd/$f; done
+#   FROM=data/nirc2-vortex-20-7537ccd bash models/recipes/nirc2-vortex-20-long.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 WORK=${WORK:-data/nirc2-vortex-20-long}
@@ -21,6 +25,7 @@ LOW_WORK=${LOW_WORK:-$WORK/low-flux}
 ROUNDS=${ROUNDS:-30}
 LOW_FLUX_ROUNDS=${LOW_FLUX_ROUNDS:-8}
 OUT=${OUT:-models/nirc2-vortex-20-long}
+FROM=${FROM:-models/nirc2-vortex-20}
 export OMP_NUM_THREADS=1
 
 # rounds DIR RECIPE SEED_BASE COUNT FROM: on-policy rounds DIR/rK from the model FROM
@@ -47,7 +52,7 @@ average_models([f'{work}/r{k}' for k in range(rounds - 4, rounds + 1)], out)
 " "$1" "$2" "$3"
 }
 
-rounds "$WORK" mixed 10 "$ROUNDS" models/nirc2-vortex-20
+rounds "$WORK" mixed 10 "$ROUNDS" "$FROM"
 [ -f "$WORK/phase1/card.json" ] || mean_of_last "$WORK" "$ROUNDS" "$WORK/phase1"
 rounds "$LOW_WORK" models/recipes/nirc2-low-flux.json 100 "$LOW_FLUX_ROUNDS" "$WORK/phase1"
 [ -f "$LOW_WORK/phase2/card.json" ] || mean_of_last "$LOW_WORK" "$LOW_FLUX_ROUNDS" "$LOW_WORK/phase2"

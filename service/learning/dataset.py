@@ -107,6 +107,16 @@ class DatasetSpec:
             d["policy"] = self.policy.model_dump(mode="json")
         return d
 
+    def identity(self) -> str:
+        """sha256 of what determines the data (instrument, recipe, seed, shards, the policy's weight hash,
+        not where its model lay): the cost of a model's lineage counts each dataset's generation once by it."""
+        import hashlib
+
+        d = self.to_dict()
+        if "policy" in d:
+            d["policy"] = {k: v for k, v in d["policy"].items() if k != "model"}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
     @classmethod
     def from_dict(cls, d: dict) -> "DatasetSpec":
         from ..optics.presets import InstrumentConfig

@@ -157,8 +157,10 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     ``all`` gives every rank all of them (see ``train``'s module docstring). ``init_model``: a
     model directory to fine-tune (its network, its normalisation, which the settings must
     repeat, and its weights); the card then adds its cost to this run's. The cost counts the
-    generation of every dataset trained on, as for one: data that an earlier model in the
-    lineage was trained on is counted again.
+    generation of each dataset once in a lineage: ``training.datasets_counted`` lists the
+    identities (``DatasetSpec.identity``) of the datasets whose generation the card's cost
+    includes, and a dataset the initial model's list holds (the loops of earlier rounds) adds
+    only its training. A card from before the list counts none, so its datasets count again.
     """
     from rich.progress import Progress
 
@@ -234,6 +236,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
                      "total_minutes_data_and_training": (data["generation_seconds"] + result.seconds) / 60,
+                     "datasets_counted": [e["identity"] for e in data.get("datasets", [data])],
                      "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine(),
                      "ranks": result.ranks, "augmentation": [sym.to_dict() for sym in symmetries]},
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
@@ -248,8 +251,15 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         before = float(init_card.get("training", {}).get("total_minutes_data_and_training", 0.0))
         card["init"] = {"model": str(init_model), "name": init_card.get("name"),
                         "weights_sha256": init_card["files"][WEIGHTS]["sha256"], "command": init_card.get("command"),
-                        "total_minutes_data_and_training": before}
-        card["training"]["total_minutes_data_and_training"] += before
+                        "total_minutes_data_and_training": before,
+                        # how the initial model was made, so the card tells the whole chain
+                        **{k: init_card[k] for k in LINEAGE if k in init_card}}
+        counted = list(init_card.get("training", {}).get("datasets_counted", []))
+        again = [e for e in data.get("datasets", [data]) if e["identity"] in counted]
+        card["training"]["total_minutes_data_and_training"] += before - sum(e["generation_seconds"] for e in again) / 60
+        card["training"]["datasets_counted"] = counted + [i for i in card["training"]["datasets_counted"]
+                                                          if i not in counted]
+        card["training"]["generation_seconds_counted_before"] = sum(e["generation_seconds"] for e in again)
     if ranks.world > 1:
         card["training"]["rank_data"] = rank_data
         card["training"]["rank0_shards"] = loaded if rank_shards is not None else "all"
@@ -257,6 +267,9 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         return card  # rank 0 writes the model directory
     card = save_model(out_dir, result.network, card)
     return card
+
+
+LINEAGE = ("init", "loop_rounds", "averaged")  # what a card's ``init`` repeats of the initial model's card
 
 
 def datasets(directories, keys) -> tuple[dict, list[int]]:
@@ -298,7 +311,8 @@ def _data_record(directories, gen: dict, workers: int) -> dict:
     def one(d: Path) -> dict:
         sp = read_spec(d)
         pairs = sum(shard_path(d, k).exists() for k in range(sp.num_shards)) * sp.shard_size
-        return {"directory": str(d), "recipe": sp.recipe.model_dump(mode="json"), "seed": sp.seed, "pairs": pairs,
+        return {"directory": str(d), "identity": sp.identity(), "recipe": sp.recipe.model_dump(mode="json"),
+                "seed": sp.seed, "pairs": pairs,
                 "shard_size": sp.shard_size, "generation_seconds": generation_record(d)["seconds"],
                 **({} if sp.policy is None else {"policy": sp.policy.model_dump(mode="json")})}
 

@@ -95,6 +95,12 @@ def test_on_policy_shards_are_seeded_and_tied_to_the_policy_weights(tiny_model, 
         generate(tmp_path / "d", other)
     with pytest.raises(ValueError, match="not a multiple of the 3 steps"):
         DatasetSpec(tiny_config(), spec.recipe, 2, 20, 2, LoopPolicy.of_model(tiny_model, steps=3))
+    # the identity that counts a dataset's generation once: the data's, not where the policy's model lay
+    moved = DatasetSpec(tiny_config(), spec.recipe, 2, 20, 2, policy.model_copy(update={"model": "elsewhere"}))
+    assert moved.identity() == spec.identity()
+    for changed in (DatasetSpec(tiny_config(), spec.recipe, 3, 20, 2, policy),
+                    DatasetSpec(tiny_config(), spec.recipe, 2, 20, 2, policy.model_copy(update={"weights_sha256": "0" * 64}))):
+        assert changed.identity() != spec.identity()
     stale = policy.model_copy(update={"weights_sha256": "0" * 64})
     with pytest.raises(ModelDirectoryError, match="not the model this dataset was made with"):
         stale.load(tiny_instrument)
@@ -294,6 +300,17 @@ def test_several_datasets_train_together_and_their_data_is_counted(tiny_model, t
     before = card["init"]["total_minutes_data_and_training"]
     assert card["training"]["total_minutes_data_and_training"] == pytest.approx(
         before + (data["generation_seconds"] + card["training"]["seconds"]) / 60)
+    ids = [read_spec(d).identity() for d in made]
+    assert [e["identity"] for e in data["datasets"]] == ids and card["training"]["datasets_counted"][-2:] == ids
+    assert card["training"]["generation_seconds_counted_before"] == 0
+    # trained on again from that model (the aggregate step after rounds whose cards counted their loops):
+    # their generation is in the cost once, this run adds its training only
+    again = train_model(made[::-1], tmp_path / "again", None, settings, init_model=tmp_path / "both")
+    assert again["training"]["datasets_counted"] == card["training"]["datasets_counted"]
+    assert again["init"]["name"] == "both" and again["init"]["init"] == card["init"]  # the chain, whole
+    assert again["training"]["generation_seconds_counted_before"] == pytest.approx(data["generation_seconds"])
+    assert again["training"]["total_minutes_data_and_training"] == pytest.approx(
+        card["training"]["total_minutes_data_and_training"] + again["training"]["seconds"] / 60)
     with pytest.raises(ValueError, match="shard size"):
         datasets([made[0], tiny_dataset], keys)
     with pytest.raises(ValueError, match="given twice"):

@@ -416,6 +416,27 @@ def _broken_onnx_copy(model, tmp_path):
     return d
 
 
+def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
+    """models/recipes/nirc2-vortex-20.sh, run from nothing with a lowfc that only writes down its arguments,
+    issues the first training's command (the card's init) and then the last step's (the card's command)."""
+    import os
+    import stat
+    import subprocess
+
+    recipes = tmp_path / "models" / "recipes"
+    recipes.mkdir(parents=True)
+    shutil.copy(SHIPPED.parent / "recipes" / "nirc2-vortex-20.sh", recipes)  # it runs from its tree's root
+    fake = tmp_path / "bin" / "lowfc"
+    fake.parent.mkdir()
+    fake.write_text('#!/bin/sh\necho lowfc "$@" >> "$LOWFC_LOG"\n')
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    log = tmp_path / "commands.log"
+    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}", "LOWFC_LOG": str(log)}
+    subprocess.run(["bash", str(recipes / "nirc2-vortex-20.sh")], check=True, env=env, cwd=tmp_path)
+    card = read_model(SHIPPED)[0]
+    assert log.read_text().splitlines() == [card["init"]["command"], card["command"]]
+
+
 @pytest.mark.parametrize("name", ["nirc2-vortex-20", "nirc2-vortex-20-long"])
 def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaigns(name):
     """Each shipped directory: hashes verified, its card's instrument built and matched, the six campaigns
@@ -427,10 +448,20 @@ def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaign
                                     "td-robust-bw0.1"}
     minutes = card["training"]["total_minutes_data_and_training"]
     assert card["files"]["weights.safetensors"]["bytes"] <= 10e6
-    if name == "nirc2-vortex-20":
-        assert minutes <= 45 and len(card["averaged"]) == 5  # the issue's bar; the mean of its five rounds
-    else:  # 30 + 8 rounds after the shipped model, each adding its data and its fine-tuning, then a fine-tune
-        assert minutes > read_model(SHIPPED)[0]["training"]["total_minutes_data_and_training"] + 38
+    if name == "nirc2-vortex-20":  # models/recipes/nirc2-vortex-20.sh
+        assert minutes <= 45  # the issue's bar, every step counted
+        # the mean of five on-policy rounds after a first training, fine-tuned on the rounds' loops together
+        init, sets = card["init"], card["data"]["datasets"]
+        assert init["name"] == "nirc2-vortex-20-mean" and len(init["averaged"]) == 5
+        made = init["loop_rounds"]["made"]
+        assert init["loop_rounds"]["rounds"] == 5 and made[0]["pairs"] == 200_000
+        assert [d["seed"] for d in sets] == [1, 2, 3, 4, 5] and card["data"]["pairs"] == 150_000
+        assert [d["policy"]["weights_sha256"] for d in sets] == [m["weights_sha256"] for m in made[:5]]
+        # the loops' generation is in the rounds' cards, so in the initial model's cost: not counted twice
+        assert card["training"]["generation_seconds_counted_before"] == pytest.approx(card["data"]["generation_seconds"])
+        assert minutes == pytest.approx(init["total_minutes_data_and_training"] + card["training"]["seconds"] / 60)
+    else:  # 30 + 8 rounds after a 38.5-min model (that of commit 7537ccd), each over 2 min with its data, then a
+        assert minutes > 38 + 38 * 2  # fine-tune
         # on the loops of both phases' last five rounds (models/recipes/nirc2-vortex-20-long.sh): five over the
         # committed low-flux recipe, five over the mixed one
         low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
