@@ -10,8 +10,9 @@
 #     same instruments at 3e5-3e7 photons a frame, with a tenth of the loops ideal and a tenth noise-free.
 #     The mean of the last five of these rounds' weights is the second phase's model, $LOW_WORK/phase2.
 #  3. That mean fine-tuned for 3 epochs on the loops of both phases' last five rounds together (300 000 pairs;
-#     lowfc train --data A,B,...): the model. Its card counts those loops' generation a second time (their
-#     rounds' cards count it already), 17 min for the shipped model. Unlike the rounds, a rerun trains it again.
+#     lowfc train --data A,B,...): the model. The shipped model's card counts those loops' generation a second
+#     time, 17 min (its cards predate training.datasets_counted); a rerun counts it once. Unlike the rounds, a
+#     rerun trains this step again.
 # The shipped model was made with WORK=data/ext and LOW_WORK=data/lf (its cards name those directories), from
 # the nirc2-vortex-20 of commit 7537ccd, the default model before the one shipped now (weights sha256 2921f7b8...).
 # FROM names the first model; to start where the shipped one did:

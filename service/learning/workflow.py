@@ -222,6 +222,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                        init=init, flip_group=flip_group)
     cfg = spec.instrument_config
     data = _data_record(data_dirs, gen, workers)
+    sets = data.get("datasets", [data])  # one record per dataset trained on
     card = {
         "name": out_dir.name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
         "coronagraph": cfg.coronagraph.kind,
@@ -236,7 +237,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         "training": {"settings": settings.to_dict(), "seconds": result.seconds, "samples_per_s": result.samples_per_s,
                      "best_epoch": result.best_epoch, "stopped": result.stopped, "history": result.history,
                      "total_minutes_data_and_training": (data["generation_seconds"] + result.seconds) / 60,
-                     "datasets_counted": [e["identity"] for e in data.get("datasets", [data])],
+                     "datasets_counted": [e["identity"] for e in sets],
                      "minutes_this_run": (time.perf_counter() - t0) / 60, "hardware": machine(),
                      "ranks": result.ranks, "augmentation": [sym.to_dict() for sym in symmetries]},
         "command": shlex.join(command if command is not None else ["lowfc"] + sys.argv[1:]),
@@ -255,11 +256,10 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                         # how the initial model was made, so the card tells the whole chain
                         **{k: init_card[k] for k in LINEAGE if k in init_card}}
         counted = list(init_card.get("training", {}).get("datasets_counted", []))
-        again = [e for e in data.get("datasets", [data]) if e["identity"] in counted]
-        card["training"]["total_minutes_data_and_training"] += before - sum(e["generation_seconds"] for e in again) / 60
-        card["training"]["datasets_counted"] = counted + [i for i in card["training"]["datasets_counted"]
-                                                          if i not in counted]
-        card["training"]["generation_seconds_counted_before"] = sum(e["generation_seconds"] for e in again)
+        again = sum(e["generation_seconds"] for e in sets if e["identity"] in counted)
+        card["training"]["total_minutes_data_and_training"] += before - again / 60
+        card["training"]["datasets_counted"] = counted + [e["identity"] for e in sets if e["identity"] not in counted]
+        card["training"]["generation_seconds_counted_before"] = again
     if ranks.world > 1:
         card["training"]["rank_data"] = rank_data
         card["training"]["rank0_shards"] = loaded if rank_shards is not None else "all"
