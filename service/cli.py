@@ -497,6 +497,9 @@ def train(
     relative_floor: Annotated[Optional[float], typer.Option(
         help="weigh each sample's magnitude error by 1 / (its rms + this, rad): precision relative to the error")] = None,
     max_minutes: Annotated[Optional[float], typer.Option(help="stop after this much training time")] = None,
+    threads: Annotated[Optional[int], typer.Option(
+        help="torch threads while training (default: this machine's cores, shared among torchrun's ranks; "
+             "OMP_NUM_THREADS=1 for the data workers does not limit it)")] = None,
     augment: Annotated[bool, typer.Option(
         help="map each training pair by a random symmetry of the instrument (frame flips, mode signs)")] = False,
     resolve_flip: Annotated[bool, typer.Option(
@@ -540,7 +543,7 @@ def train(
         settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
                                  max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor,
                                  augment=augment, soft_floor=soft_floor,
-                                 difference_scale=difference_scale, resolve_flip=resolve_flip)
+                                 difference_scale=difference_scale, resolve_flip=resolve_flip, threads=threads)
     except ValueError as e:
         _fail(str(e))
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}

@@ -7,6 +7,8 @@
 #  2. That mean fine-tuned for 6 epochs on the five rounds' loops together (150 000 pairs; lowfc train
 #     --data A,B,...: DAgger's aggregate of what the rounds' loops met): the model. The loops' generation
 #     is counted once (training.datasets_counted), in the rounds' cards.
+# The card's run trained torch on one thread (OMP_NUM_THREADS=1 limited it then); lowfc train now takes both
+# cores whatever OMP_NUM_THREADS says, so a rerun trains faster (docs/results.md, Speed).
 #   bash models/recipes/nirc2-vortex-20.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."

@@ -68,12 +68,16 @@ class TrainSettings:
     validation_fraction: float = 0.05
     sign_accuracy_min_rad: float = 0.05
     seed: int = 0
+    # torch's threads while training (None: the cores this process may run on, shared among the ranks;
+    # not OMP_NUM_THREADS, which the loop and the data workers set to 1 for numpy's small matrices)
     threads: int | None = None
 
     def __post_init__(self):
         for name in ("epochs", "batch_size", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be at least 1 (or None: the machine's cores), got {self.threads}")
         if not self.soft_floor >= 0 or not self.difference_scale >= 0:
             raise ValueError(f"soft_floor and difference_scale are contrasts, >= 0, got {self.soft_floor} and "
                              f"{self.difference_scale}")
@@ -132,6 +136,17 @@ class Ranks:
         return bool(self.mean([float(flag)])[0] > 0)
 
 
+def training_threads(settings: TrainSettings, world: int = 1) -> int:
+    """torch's threads for a training run: ``settings.threads``, or the cores this process may run on
+    shared among ``world`` ranks. On the 2-core machine the shipped models train on, the shipped
+    network trains about 1.7 times faster on both cores than on one (docs/results.md, Speed), where
+    numpy's small matrices are fastest on one."""
+    if settings.threads:
+        return int(settings.threads)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(1, world))
+
+
 @dataclass
 class TrainResult:
     network: TokyoDriftNet
@@ -141,6 +156,7 @@ class TrainResult:
     samples_per_s: float = 0.0
     stopped: str = ""
     ranks: int = 1
+    threads: int = 1  # torch's, while training (``training_threads``)
 
 
 class _Data:
@@ -327,8 +343,20 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     ``progress(fraction_of_epoch)`` is called during an epoch, ``epoch_callback(epoch, row)``
     after each one (an Optuna pruner hooks in there and may raise to stop the run).
     """
-    if settings.threads:
-        torch.set_num_threads(settings.threads)
+    ranks = Ranks.from_env()
+    threads_before, threads = torch.get_num_threads(), training_threads(settings, ranks.world)
+    torch.set_num_threads(threads)
+    try:
+        result = _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resume, progress,
+                        epoch_callback, symmetries, rank_shards, init, flip_group, ranks)
+    finally:
+        torch.set_num_threads(threads_before)  # what the process ran with, for what it does next
+    result.threads = threads
+    return result
+
+
+def _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resume, progress, epoch_callback,
+           symmetries, rank_shards, init, flip_group, ranks) -> TrainResult:
     if net_config.in_channels != norm.channels:
         raise ValueError(f"the network takes {net_config.in_channels} input channels, the normalisation makes "
                          f"{norm.channels}")
@@ -342,7 +370,6 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     if settings.resolve_flip:
         group = torch.zeros(net_config.num_modes, dtype=torch.bool)
         group[list(flip_group)] = True
-    ranks = Ranks.from_env()
     torch.manual_seed(settings.seed)
     data = _Data(arrays, norm)
     if rank_shards is None:

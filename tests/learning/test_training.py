@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from service.learning.dataset import load_arrays, read_spec
 from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
                                         load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
 from service.learning.network import NetworkConfig, TokyoDriftNet
-from service.learning.train import TrainSettings, _Data, evaluate_loss, train
+from service.learning.train import TrainSettings, _Data, evaluate_loss, train, training_threads
 from service.learning.workflow import load_recipe
 from service.optics.instrument import Instrument
 
@@ -243,8 +244,37 @@ def test_the_previous_frame_input_is_reused_exactly(tiny_model, tiny_instrument)
         cached.estimate(f1, f2, None)
 
 
+def test_training_runs_torch_on_the_cores_whatever_the_process_ran_with_and_gives_its_threads_back(
+        tiny_dataset, tiny_instrument, tiny_model):
+    """OMP_NUM_THREADS=1 (numpy's fastest for the loop and the data workers) leaves torch one thread:
+    training takes the machine's cores, shared among the ranks, unless told, and the card says so."""
+    arrays, sizes, spec = _data(tiny_dataset)
+    cores = len(os.sched_getaffinity(0))
+    assert training_threads(TrainSettings()) == cores
+    assert training_threads(TrainSettings(), world=2) == max(1, cores // 2)
+    assert training_threads(TrainSettings(threads=3)) == 3
+    before = torch.get_num_threads()
+    seen = []
+    try:
+        torch.set_num_threads(1)
+        res = train(arrays, sizes, tiny_net_config(tiny_instrument), tiny_norm(tiny_instrument, spec.recipe),
+                    TrainSettings(epochs=1, batch_size=100, seed=2),
+                    epoch_callback=lambda e, row: seen.append(torch.get_num_threads()))
+        assert seen == [cores] and res.threads == cores
+        assert torch.get_num_threads() == 1  # the process's own again
+        res = train(arrays, sizes, tiny_net_config(tiny_instrument), tiny_norm(tiny_instrument, spec.recipe),
+                    TrainSettings(epochs=1, batch_size=100, seed=2, threads=1),
+                    epoch_callback=lambda e, row: seen.append(torch.get_num_threads()))
+        assert seen == [cores, 1] and res.threads == 1
+    finally:
+        torch.set_num_threads(before)
+    card = json.loads((tiny_model / "card.json").read_text())
+    assert card["training"]["hardware"]["torch_threads"] == cores
+
+
 def test_bad_training_settings_are_refused_naming_the_field():
-    for fields, word in (({"epochs": 0}, "epochs"), ({"batch_size": 0}, "batch_size"), ({"learning_rate": 0}, "learning_rate")):
+    for fields, word in (({"epochs": 0}, "epochs"), ({"batch_size": 0}, "batch_size"), ({"learning_rate": 0}, "learning_rate"),
+                         ({"threads": 0}, "threads")):
         with pytest.raises(ValueError, match=word):
             TrainSettings(**fields)
 
