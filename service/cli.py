@@ -77,7 +77,7 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
     photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
     iterations: Annotated[Optional[int], typer.Option(help="closed-loop iterations per trial (default: the campaign's)")] = None,
-    model: Annotated[Optional[str], typer.Option(help="td, td-robust, td-modes, model-based: TD model directory (the campaign runs its instrument)")] = None,
+    model: Annotated[Optional[str], typer.Option(help="td, td-robust, td-modes, model-based: TD model directory (the campaign runs its instrument); several comma-separated: the mean of their estimates (an ensemble)")] = None,
     algorithm: Annotated[Optional[str], typer.Option(
         help="algorithms, comma-separated: td, td-robust, model-based: td,2f2f,model,hybrid; 2f2f-vs-rms: 2f2f,model; "
              "ff-vs-rms: ff,model")] = None,
@@ -115,6 +115,8 @@ def evaluate(
         _fail(f"--td-precision must be one of {', '.join(PRECISIONS)}, got {td_precision!r}")
     if record and td_precision not in (None, "fp32"):
         _fail("--record writes the model card's metrics, which are of its float32 graph: run without --td-precision")
+    if record and model is not None and "," in model:
+        _fail("--record writes one model card's metrics: an ensemble (--model A,B) is not one model")
     if algorithm is not None:
         options["algorithms"] = tuple(a.strip() for a in algorithm.split(",") if a.strip())
     if set_:
@@ -351,7 +353,8 @@ def bench_estimators(
     algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f,td,model,hybrid")] = "ff,2f2f,td,model,hybrid",
     modes: Annotated[int, typer.Option(help="corrected modes")] = 20,
     repeats: Annotated[int, typer.Option(help="timed estimates per case")] = 200,
-    model: Annotated[str, typer.Option(help="td: the model directory (its own instrument and frame size)")] =
+    model: Annotated[str, typer.Option(help="td: the model directory (its own instrument and frame size); several "
+                                         "comma-separated: their ensemble")] =
         "models/nirc2-vortex-20",
 ):
     """Per-frame estimate time (median, p99) of each algorithm, one BLAS thread."""

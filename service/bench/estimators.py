@@ -111,15 +111,39 @@ def time_model_based(algorithm: str, model_dir: str, repeats: int = 200, seed: i
             for case, t in (("closed loop", t_loop), ("independent pairs", t_cold))]
 
 
+def time_td_ensemble(dirs: list[str], repeats: int = 200, seed: int = 0) -> list[dict]:
+    """An ensemble of TD models (the mean of their estimates), ONNX Runtime fp32 and int8, batch 1."""
+    from ..estimators.tokyo_drift import PRECISIONS
+    from ..learning.model_dir import WEIGHTS, load_card, load_td, trained_instrument
+
+    cards = [load_card(d) for d in dirs]
+    inst = Instrument(trained_instrument(cards[0]), seed=seed)
+    ests = {p: load_td(dirs, inst, precision=p) for p in PRECISIONS}
+    pairs = _pairs(inst, seed, 1.0, 0.3)
+    base = {"algorithm": "td", "model": ests["fp32"].model_name, "members": len(dirs), "frame_px": inst.frame_shape[0],
+            "modes": inst.num_modes, "parameters": sum(c["parameters"] for c in cards),
+            "weights_mb": sum(c["files"][WEIGHTS]["bytes"] for c in cards) / 1e6}
+    timed = {p: [] for p in PRECISIONS}
+    for _ in range(2):  # in turns
+        for p in PRECISIONS:
+            timed[p].append(_timed(ests[p].estimate, pairs, max(1, repeats // 2)))
+    return [{**base, "runtime": "onnxruntime", "precision": p, "case": f"{p}, ensemble of {len(dirs)}",
+             "median_ms": float(np.median(np.concatenate(timed[p]))),
+             "p99_ms": float(np.percentile(np.concatenate(timed[p]), 99))} for p in PRECISIONS]
+
+
 def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     """ONNX Runtime (the loop's path) and torch, batch 1, one thread each; a model with a sign flip
-    group runs its reversed pair too, in both."""
+    group runs its reversed pair too, in both. Several directories, comma-separated: their ensemble
+    (``time_td_ensemble``)."""
     import torch
 
     from ..learning.model_dir import (WEIGHTS, load_network, load_td_estimator, quantize_dense_int8, read_model,
-                                      trained_instrument)
+                                      td_model_list, trained_instrument)
     from ..learning.network import pair_estimate
 
+    if len(td_model_list(model_dir)) > 1:
+        return time_td_ensemble(td_model_list(model_dir), repeats, seed)
     card, net = load_network(model_dir)
     inst = Instrument(trained_instrument(card), seed=seed)
     est = load_td_estimator(model_dir, inst)

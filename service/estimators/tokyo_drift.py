@@ -33,7 +33,7 @@ import numpy as np
 from ..learning.network import InputNormalisation, card_flip_group, pair_estimate, resolve_sign_flip
 from .base import Estimator, ModalEstimate, diversity_probe
 
-__all__ = ["PRECISIONS", "TokyoDrift"]
+__all__ = ["PRECISIONS", "TokyoDrift", "TokyoDriftEnsemble"]
 
 PRECISIONS = ("fp32", "int8")  # of the dense layers (see the module docstring)
 
@@ -166,3 +166,50 @@ class TokyoDrift(Estimator):
             c = resolve_sign_flip(c[None], previous_estimate[None], d[None], self.flip_group)[0]
         confidence = float(np.mean(np.tanh(0.5 * np.abs(logit))))  # mean |2 P(positive) - 1|, in [0, 1]
         return ModalEstimate(c, confidence, True, self.name, {"model": self.model_name, "precision": self.precision})
+
+
+class TokyoDriftEnsemble(Estimator):
+    """The mean of several Tokyo Drift models' estimates of the same frames (an ensemble).
+
+    Networks trained apart err apart: the mean of their estimates has the errors each model makes
+    on its own, averaged. Every member sees the same frames and DM change; a member that cannot
+    measure (the first frame, a DM that did not move) asks for the same probe as the others, and
+    the first member's probe is the ensemble's. The quality is the members' mean confidence.
+    Each member costs its own inference: K members, K times one model's time.
+    """
+
+    name = "td"
+
+    def __init__(self, members: list[TokyoDrift]):
+        if len(members) < 2:
+            raise ValueError(f"an ensemble takes at least two models, got {len(members)}")
+        first = members[0]
+        for m in members[1:]:
+            if (tuple(m.frame_shape), m.num_modes, m.first_noll) != (tuple(first.frame_shape), first.num_modes,
+                                                                     first.first_noll):
+                raise ValueError(f"model {m.model_name!r} reads {tuple(m.frame_shape)} frames for {m.num_modes} modes "
+                                 f"from Noll {m.first_noll}, {first.model_name!r} {tuple(first.frame_shape)} for "
+                                 f"{first.num_modes} from Noll {first.first_noll}: an ensemble's models share them")
+        super().__init__(first.frame_shape, first.num_modes, first.first_noll)
+        self.members = list(members)
+        self.model_name = "+".join(str(m.model_name) for m in members)
+        self.precision = first.precision
+        self.norm = first.norm  # the first member's map, for callers that show what TD reads
+
+    def predict(self, frames: np.ndarray, previous: np.ndarray, dm_change_rad: np.ndarray):
+        outs = [m.predict(frames, previous, dm_change_rad) for m in self.members]
+        return np.mean([c for c, _ in outs], axis=0), np.mean([p for _, p in outs], axis=0)
+
+    def first_step(self) -> ModalEstimate:
+        e = self.members[0].first_step()
+        return ModalEstimate(e.coefficients_rad, 0.0, False, self.name, {"probe": True, "model": self.model_name},
+                             probe_rad=e.probe_rad)
+
+    def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
+        # The first member checks the inputs (a bad frame raises before any member's state changes).
+        outs = [m.estimate(frame, previous, dm_change_rad, mask) for m in self.members]
+        if any(o.probe_rad is not None for o in outs):
+            return self.first_step()
+        return ModalEstimate(np.mean([o.coefficients_rad for o in outs], axis=0),
+                             float(np.mean([o.quality for o in outs])), all(o.sign_resolved for o in outs),
+                             self.name, {"model": self.model_name, "members": len(outs), "precision": self.precision})

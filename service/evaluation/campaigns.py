@@ -257,7 +257,10 @@ def td_config(photons=None, bandwidth=None, lyot_shift=None, overrides=(), model
     """The instrument ``model`` was trained for (its card), with the effects of a campaign."""
     from ..learning.model_dir import load_card, trained_instrument
 
-    return apply_overrides(trained_instrument(load_card(model)), _effects(photons, bandwidth, lyot_shift, overrides))
+    from ..learning.model_dir import td_model_list
+
+    first = td_model_list(model)[0]  # an ensemble's models share the instrument (load_td checks each)
+    return apply_overrides(trained_instrument(load_card(first)), _effects(photons, bandwidth, lyot_shift, overrides))
 
 
 def higher_order_noll(inst: Instrument) -> tuple[int, int]:
@@ -286,8 +289,9 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     """The paper's TD campaign on the instrument ``model`` was trained for (the NIRC2 vortex by
     default): random initial states over 0.1-3.5 rad, 16 iterations, gain 0.6, rows per 0.1 rad
     bin of the initial rms; other algorithms on the same states. ``td_precision``: TD's graph
-    (and the hybrid's TD), "fp32" or "int8" (``model_dir.load_td_estimator``)."""
-    from ..learning.model_dir import load_td_estimator
+    (and the hybrid's TD), "fp32" or "int8" (``model_dir.load_td_estimator``). ``model``: a model
+    directory, or several comma-separated, whose estimates TD averages (``model_dir.load_td``)."""
+    from ..learning.model_dir import load_td
 
     config = td_config(photons, bandwidth, lyot_shift, overrides, model)
     settings = LoopSettings(iterations=iterations, gain=0.6, noise=photons is not None)
@@ -313,13 +317,13 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
                                                            *_effects(photons, bandwidth, lyot_shift, overrides)])
             run_inst, label = Instrument(sibling, seed=seed), f"{alg} ({where})"
         if alg == "td":
-            est = load_td_estimator(model, run_inst, precision=td_precision)
+            est = load_td(model, run_inst, precision=td_precision)
         elif alg in MODEL_BASED:
             # The estimator's model is the nominal instrument (what it is told, not the bandwidth or the
             # stop shift the frames have); with higher orders present it fits their modes as extra modes.
             opts = _estimator_options(alg, trials, config=td_config(photons, overrides=overrides, model=model),
                                       extra_noll=higher_order_noll(inst) if higher_order else None)
-            td = load_td_estimator(model, run_inst, precision=td_precision) if alg == "hybrid" else None
+            td = load_td(model, run_inst, precision=td_precision) if alg == "hybrid" else None
             est = make_estimator(alg, run_inst, td=td, **opts)
         else:
             est = make_estimator(alg, run_inst)
@@ -373,11 +377,11 @@ def campaign_td_modes(trials=300, seed=0, photons=None, progress=None, model=DEF
     (the fraction of pairs whose estimated sign is the true one). The frames go to the network
     as they are (with ``photons``, saturated pixels are not masked as the loop would).
     """
-    from ..learning.model_dir import load_td_estimator
+    from ..learning.model_dir import load_td
 
     config = td_config(photons, bandwidth, lyot_shift, overrides, model)
     inst = Instrument(config, seed=seed)
-    est = load_td_estimator(model, inst, precision=td_precision)
+    est = load_td(model, inst, precision=td_precision)
     inst.detector.rng = np.random.default_rng([seed, 1])
     rng = np.random.default_rng(seed)
     noll = np.arange(inst.first_noll, inst.first_noll + inst.num_modes)

@@ -21,7 +21,7 @@ import torch
 from .network import NetworkConfig, TokyoDriftNet
 
 __all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network",
-           "load_td_estimator", "quantize_dense_int8", "read_model", "save_model", "list_models", "write_card"]
+           "load_td", "load_td_estimator", "quantize_dense_int8", "td_model_list", "read_model", "save_model", "list_models", "write_card"]
 
 CARD, WEIGHTS, ONNX = "card.json", "weights.safetensors", "model.onnx"
 CARD_FORMAT = "lowfc-td-model/1"
@@ -239,3 +239,21 @@ def load_td_estimator(directory, instrument, precision: str = "fp32", **options)
         return TokyoDrift(card, onnx_bytes, precision=precision, **options)
     except (KeyError, TypeError, ValueError) as e:
         raise ModelDirectoryError(f"{directory}: the model cannot be built from its card: {e}") from None
+
+
+def td_model_list(models) -> list[str]:
+    """Model directories of a ``--model`` value: one, or several comma-separated (an ensemble)."""
+    dirs = [m.strip() for m in (models.split(",") if isinstance(models, str) else [str(m) for m in models])]
+    if not dirs or not all(dirs):
+        raise ValueError(f"no model directory in {models!r}")
+    return dirs
+
+
+def load_td(models, instrument, precision: str = "fp32", **options):
+    """TD on ``instrument`` from one model directory, or the ensemble of several (comma-separated or a
+    list: ``TokyoDriftEnsemble``, the mean of their estimates), each verified and matched."""
+    from ..estimators.tokyo_drift import TokyoDriftEnsemble
+
+    dirs = td_model_list(models)
+    members = [load_td_estimator(d, instrument, precision, **options) for d in dirs]
+    return members[0] if len(members) == 1 else TokyoDriftEnsemble(members)
