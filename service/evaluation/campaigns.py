@@ -255,9 +255,7 @@ def _effects(photons=None, bandwidth=None, lyot_shift=None, overrides=()) -> lis
 
 def td_config(photons=None, bandwidth=None, lyot_shift=None, overrides=(), model=DEFAULT_TD_MODEL) -> InstrumentConfig:
     """The instrument ``model`` was trained for (its card), with the effects of a campaign."""
-    from ..learning.model_dir import load_card, trained_instrument
-
-    from ..learning.model_dir import td_model_list
+    from ..learning.model_dir import load_card, td_model_list, trained_instrument
 
     first = td_model_list(model)[0]  # an ensemble's models share the instrument (load_td checks each)
     return apply_overrides(trained_instrument(load_card(first)), _effects(photons, bandwidth, lyot_shift, overrides))

@@ -20,8 +20,9 @@ import torch
 
 from .network import NetworkConfig, TokyoDriftNet
 
-__all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network",
-           "load_td", "load_td_estimator", "quantize_dense_int8", "td_model_list", "read_model", "save_model", "list_models", "write_card"]
+__all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network", "load_td",
+           "load_td_estimator", "quantize_dense_int8", "read_model", "save_model", "list_models", "td_model_list",
+           "write_card"]
 
 CARD, WEIGHTS, ONNX = "card.json", "weights.safetensors", "model.onnx"
 CARD_FORMAT = "lowfc-td-model/1"
