@@ -142,8 +142,9 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
                                       td_model_list, trained_instrument)
     from ..learning.network import pair_estimate
 
-    if len(td_model_list(model_dir)) > 1:
-        return time_td_ensemble(td_model_list(model_dir), repeats, seed)
+    dirs = td_model_list(model_dir)
+    if len(dirs) > 1:
+        return time_td_ensemble(dirs, repeats, seed)
     card, net = load_network(model_dir)
     inst = Instrument(trained_instrument(card), seed=seed)
     est = load_td_estimator(model_dir, inst)
