@@ -381,7 +381,8 @@ def bench_train(
     repeats: Annotated[int, typer.Option(help="timed runs; the best is kept")] = 3,
     threads: Annotated[Optional[int], typer.Option(help="torch threads (default: all cores)")] = None,
 ):
-    """Training throughput of a TD network (samples/s), default and channels-last conv layouts."""
+    """Training throughput of a TD network (samples/s): the default and channels-last conv layouts, and
+    channels-last under bfloat16 autocast (lowfc train --precision bf16)."""
     from .bench import train as bench
 
     try:
@@ -503,6 +504,9 @@ def train(
     threads: Annotated[Optional[int], typer.Option(
         help="torch threads while training (default: this machine's cores, shared among torchrun's ranks; "
              "OMP_NUM_THREADS=1 for the data workers does not limit it)")] = None,
+    precision: Annotated[str, typer.Option(
+        help="fp32, or bf16: the forward pass under bfloat16 autocast (for CPUs with AMX or AVX512-BF16; "
+             "weights, optimiser and the exported graphs stay float32)")] = "fp32",
     augment: Annotated[bool, typer.Option(
         help="map each training pair by a random symmetry of the instrument (frame flips, mode signs)")] = False,
     resolve_flip: Annotated[bool, typer.Option(
@@ -546,7 +550,8 @@ def train(
         settings = TrainSettings(epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, patience=patience,
                                  max_minutes=max_minutes, seed=seed, relative_floor_rad=relative_floor,
                                  augment=augment, soft_floor=soft_floor,
-                                 difference_scale=difference_scale, resolve_flip=resolve_flip, threads=threads)
+                                 difference_scale=difference_scale, resolve_flip=resolve_flip, threads=threads,
+                                 precision=precision)
     except ValueError as e:
         _fail(str(e))
     net = {"channels": tuple(int(c) for c in channels.split(",")), "dense": tuple(int(c) for c in dense.split(","))}

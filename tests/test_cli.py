@@ -87,7 +87,7 @@ def test_bench_estimators_writes_the_documented_json(tmp_path):
     assert res.returncode == 2 and "not a model directory" in res.stderr
 
 
-def test_bench_train_times_both_layouts_of_the_shipped_network(tmp_path):
+def test_bench_train_times_both_layouts_and_bf16_of_the_shipped_network(tmp_path):
     out = tmp_path / "train.json"
     res = lowfc("bench", "train", "--model", "models/nirc2-vortex-20", "--batch", "16", "--steps", "2",
                 "--repeats", "1", "--threads", "1", "--json", str(out))
@@ -96,7 +96,8 @@ def test_bench_train_times_both_layouts_of_the_shipped_network(tmp_path):
     assert doc["settings"]["network"]["in_channels"] == 3 and doc["settings"]["torch_threads"] == 1
     card = json.loads((ROOT / "models/nirc2-vortex-20/card.json").read_text())
     assert doc["settings"]["parameters"] == card["parameters"]
-    assert [c["layout"] for c in doc["cases"]] == ["contiguous", "channels-last"]
+    assert [(c["layout"], c["precision"]) for c in doc["cases"]] == [("contiguous", "fp32"), ("channels-last", "fp32"),
+                                                                    ("channels-last", "bf16")]
     for c in doc["cases"]:
         assert c["samples_per_s"] > 0 and c["ms_per_step"] == pytest.approx(16e3 / c["samples_per_s"])
     assert doc["cases"][0]["speedup"] == 1.0 and "samples/s" in res.stdout

@@ -1,28 +1,49 @@
 #!/usr/bin/env bash
 # models/nirc2-vortex-20, the shipped default, within the 45-minute budget on 2 cores (its card's
-# training.total_minutes_data_and_training counts every step, data included):
-#  1. 200 000 random pairs of the mixed recipe, trained on for up to 14 min (round 0); then 5 on-policy
-#     rounds, each 30 000 pairs along closed loops the last model steers and 3 epochs of fine-tuning;
-#     the mean of the five rounds' weights is $WORK/nirc2-vortex-20-mean.
-#  2. That mean fine-tuned for 6 epochs on the five rounds' loops together (150 000 pairs; lowfc train
-#     --data A,B,...: DAgger's aggregate of what the rounds' loops met): the model. The loops' generation
-#     is counted once (training.datasets_counted), in the rounds' cards.
-# The card's run trained torch on one thread (OMP_NUM_THREADS=1 limited it then); lowfc train now takes both
-# cores whatever OMP_NUM_THREADS says, so a rerun trains faster (docs/results.md, Speed).
+# training.total_minutes_data_and_training counts every step, data included). Training runs torch on both
+# cores with the forward pass under bfloat16 autocast (--precision bf16: this machine's Xeon has AMX).
+#  1. 200 000 random pairs of the mixed recipe, trained on for 7 epochs (round 0); then 5 on-policy rounds,
+#     each 30 000 pairs along closed loops the last model steers and 3 epochs of fine-tuning; the mean of
+#     the five rounds' weights is $WORK/nirc2-vortex-20-mean.
+#  2. LOW_FLUX_ROUNDS (4) on-policy rounds from that mean over models/recipes/nirc2-low-flux.json (the same
+#     instruments at 3e5-3e7 photons a frame, a tenth of the loops ideal and a tenth noise-free), seeds
+#     101-104; the mean of their weights is $WORK/low-flux/mean.
+#  3. That mean fine-tuned for 3 epochs on the loops of both phases together (270 000 pairs; lowfc train
+#     --data A,B,...: DAgger's aggregate of what the rounds' loops met): the model. The loops' generation is
+#     counted once (training.datasets_counted), in the rounds' cards.
+# The recipe before this one (the shipped model of commit e81e684: 5 mixed rounds, their mean trained 6 epochs
+# on their loops, in float32 on one thread) is `git show e81e684:models/recipes/nirc2-vortex-20.sh`.
 #   bash models/recipes/nirc2-vortex-20.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-WORK=${WORK:-data/nirc2-vortex-20-mixed}
+WORK=${WORK:-data/nirc2-vortex-20-v4}
 OUT=${OUT:-models/nirc2-vortex-20}
 ROUNDS=5
+LOW_FLUX_ROUNDS=${LOW_FLUX_ROUNDS:-4}
 export OMP_NUM_THREADS=1
-FLAGS=(--augment --soft-floor 1e-4 --difference-scale 3e-4)
+FLAGS=(--augment --soft-floor 1e-4 --difference-scale 3e-4 --precision bf16)
 
 MEAN=$WORK/nirc2-vortex-20-mean
 [ -f "$MEAN/card.json" ] || lowfc train --preset keck-nirc2-lp-vortex --recipe mixed --pairs 200000 --data "$WORK" \
-    --out "$MEAN" --epochs 11 --max-minutes 14 "${FLAGS[@]}" \
+    --out "$MEAN" --epochs 7 --max-minutes 10 "${FLAGS[@]}" \
     --loop-rounds $ROUNDS --loop-pairs 30000 --loop-epochs 3 --loop-average $ROUNDS
+LOW=$WORK/low-flux
+prev=$MEAN
+for k in $(seq 1 "$LOW_FLUX_ROUNDS"); do
+  [ -f "$LOW/r$k/card.json" ] || {
+    lowfc data generate "$LOW/loop$k" --preset keck-nirc2-lp-vortex --recipe models/recipes/nirc2-low-flux.json \
+        --pairs 30000 --policy "$prev" --seed $((100 + k))
+    lowfc train --init "$prev" --data "$LOW/loop$k" --out "$LOW/r$k" --epochs 3 --learning-rate 5e-4 "${FLAGS[@]}"
+  }
+  prev=$LOW/r$k
+done
+[ -f "$LOW/mean/card.json" ] || python -c "
+import sys
+from service.learning.workflow import average_models
+average_models([f'{sys.argv[1]}/r{k}' for k in range(1, int(sys.argv[2]) + 1)], sys.argv[1] + '/mean')
+" "$LOW" "$LOW_FLUX_ROUNDS"
 loops=()
 for k in $(seq 1 $ROUNDS); do loops+=("$WORK/rounds/nirc2-vortex-20-mean-loop$k"); done
-lowfc train --init "$MEAN" --data "$(IFS=,; echo "${loops[*]}")" --out "$OUT" --epochs 6 --learning-rate 5e-4 \
+for k in $(seq 1 "$LOW_FLUX_ROUNDS"); do loops+=("$LOW/loop$k"); done
+lowfc train --init "$LOW/mean" --data "$(IFS=,; echo "${loops[*]}")" --out "$OUT" --epochs 3 --learning-rate 5e-4 \
     "${FLAGS[@]}"

@@ -2,9 +2,11 @@
 
 It times the optimiser step that ``lowfc train`` runs (``service.learning.train.training_step``:
 forward, magnitude and sign loss, backward, AdamW) on random inputs of a model's shape (its
-card's network: frame size, channels, layers), in both memory layouts of the conv tensors:
-the default (NCHW) and channels-last (NHWC), which ``lowfc train`` uses. Best of ``repeats``
-runs of ``steps`` steps each, after one untimed run, the layouts taking turns. What a training
+card's network: frame size, channels, layers), in both memory layouts of the conv tensors,
+the default (NCHW) and channels-last (NHWC), which ``lowfc train`` uses, and channels-last with the
+forward pass under bfloat16 autocast (``lowfc train --precision bf16``; fast where the CPU has
+bfloat16 matrix units, AMX or AVX512-BF16). Best of ``repeats`` runs of ``steps`` steps each, after
+one untimed run, the cases taking turns. What a training
 run adds (loading the shards, augmentation, validation) is not in it: a card's
 ``samples_per_s`` is the whole run's.
 """
@@ -13,9 +15,10 @@ from __future__ import annotations
 
 from .common import best_time_s, machine_info, set_torch_threads, write_json
 
-__all__ = ["LAYOUTS", "run_cases", "run"]
+__all__ = ["LAYOUTS", "CASES", "run_cases", "run"]
 
 LAYOUTS = ("contiguous", "channels-last")
+CASES = (("contiguous", "fp32"), ("channels-last", "fp32"), ("channels-last", "bf16"))  # (layout, precision)
 
 
 def _network_config(model: str | None):
@@ -28,8 +31,9 @@ def _network_config(model: str | None):
     return NetworkConfig.from_dict(load_card(model)["network"])
 
 
-def _case(config, layout: str, batch: int, steps: int, seed: int):
-    """(one timed run of ``steps`` optimiser steps, the network's parameter count) for a layout."""
+def _case(config, layout: str, precision: str, batch: int, steps: int, seed: int):
+    """(one timed run of ``steps`` optimiser steps, the network's parameter count) for a layout and a
+    training precision (``train.TRAIN_PRECISIONS``)."""
     import torch
 
     from ..learning.network import TokyoDriftNet
@@ -46,7 +50,7 @@ def _case(config, layout: str, batch: int, steps: int, seed: int):
     ny, nx = config.frame_shape
     frames = torch.randn(batch, config.in_channels, ny, nx)  # NCHW, as the training batches come
     act, target = torch.randn(batch, config.num_modes), torch.randn(batch, config.num_modes) * 0.3
-    settings = TrainSettings(batch_size=batch)
+    settings = TrainSettings(batch_size=batch, precision=precision)
 
     def run_steps():
         for _ in range(steps):
@@ -55,22 +59,24 @@ def _case(config, layout: str, batch: int, steps: int, seed: int):
     return run_steps, net.num_parameters()
 
 
-def run_cases(config, layouts=LAYOUTS, *, batch: int = 256, steps: int = 10, repeats: int = 3,
+def run_cases(config, cases=CASES, *, batch: int = 256, steps: int = 10, repeats: int = 3,
               seed: int = 0) -> list[dict]:
-    """Time every layout, the layouts taking turns in each repeat (a shared machine's drift hits
-    them alike); best of ``repeats`` after one untimed run each."""
+    """Time every (layout, precision) case, the cases taking turns in each repeat (a shared
+    machine's drift hits them alike); best of ``repeats`` after one untimed run each."""
     if batch < 1 or steps < 1 or repeats < 1:
         raise ValueError(f"batch, steps and repeats must be >= 1, got {batch}, {steps} and {repeats}")
-    cases = {layout: _case(config, layout, batch, steps, seed) for layout in layouts}
-    best = {layout: float("inf") for layout in layouts}
-    for fn, _ in cases.values():
+    runs = {case: _case(config, *case, batch, steps, seed) for case in cases}
+    best = {case: float("inf") for case in cases}
+    for fn, _ in runs.values():
         fn()
     for _ in range(repeats):
-        for layout, (fn, _) in cases.items():
-            best[layout] = min(best[layout], best_time_s(fn, 1, warmup=0))
-    return [{"layout": layout, "batch": batch, "steps": steps, "parameters": cases[layout][1],
-             "samples_per_s": batch * steps / best[layout], "ms_per_step": 1e3 * best[layout] / steps}
-            for layout in layouts]
+        for case, (fn, _) in runs.items():
+            best[case] = min(best[case], best_time_s(fn, 1, warmup=0))
+    return [{"layout": layout, "precision": precision, "batch": batch, "steps": steps,
+             "parameters": runs[(layout, precision)][1],
+             "samples_per_s": batch * steps / best[(layout, precision)],
+             "ms_per_step": 1e3 * best[(layout, precision)] / steps}
+            for layout, precision in cases]
 
 
 def run(json_path: str | None = None, *, model: str | None = None, batch: int = 256, steps: int = 10,
@@ -81,7 +87,7 @@ def run(json_path: str | None = None, *, model: str | None = None, batch: int = 
     console = console or Console()
     threads = set_torch_threads(torch_threads)
     config = _network_config(model)
-    with console.status("train: " + ", ".join(LAYOUTS)):
+    with console.status("train: " + ", ".join(f"{layout} {precision}" for layout, precision in CASES)):
         cases = run_cases(config, batch=batch, steps=steps, repeats=repeats)
     base = cases[0]["samples_per_s"]
     for c in cases:
@@ -97,10 +103,11 @@ def run(json_path: str | None = None, *, model: str | None = None, batch: int = 
     }
     table = Table(title=f"lowfc bench train ({result['settings']['parameters']:,} parameters, batch {batch}, "
                         f"torch {threads} thread(s))")
-    for col in ("layout", "samples/s", "ms per step", "speed-up"):
+    for col in ("layout", "precision", "samples/s", "ms per step", "speed-up"):
         table.add_column(col, justify="right")
     for c in cases:
-        table.add_row(c["layout"], f"{c['samples_per_s']:.0f}", f"{c['ms_per_step']:.1f}", f"{c['speedup']:.2f}x")
+        table.add_row(c["layout"], c["precision"], f"{c['samples_per_s']:.0f}", f"{c['ms_per_step']:.1f}",
+                      f"{c['speedup']:.2f}x")
     console.print(table)
     write_json(result, json_path, console)
     return result

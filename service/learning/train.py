@@ -43,10 +43,11 @@ import torch
 from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss, reverse_pair
 from .symmetry import apply_symmetries
 
-__all__ = ["Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step", "evaluate_loss",
-           "validation_shards", "sign_hits"]
+__all__ = ["TRAIN_PRECISIONS", "Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step",
+           "evaluate_loss", "validation_shards", "sign_hits"]
 
 CHECKPOINT = "checkpoint.safetensors"
+TRAIN_PRECISIONS = ("fp32", "bf16")  # TrainSettings.precision
 
 
 @dataclass(frozen=True)
@@ -71,8 +72,14 @@ class TrainSettings:
     # torch's threads while training (None: the cores this process may run on, shared among the ranks;
     # not OMP_NUM_THREADS, which the loop and the data workers set to 1 for numpy's small matrices)
     threads: int | None = None
+    # "bf16": the forward pass under bfloat16 autocast (weights, optimiser and loss in float32), for CPUs
+    # with bfloat16 matrix units (AMX, AVX512-BF16); "fp32": everything in float32. Validation and the
+    # exported graphs are float32 either way.
+    precision: str = "fp32"
 
     def __post_init__(self):
+        if self.precision not in TRAIN_PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(TRAIN_PRECISIONS)}, got {self.precision!r}")
         for name in ("epochs", "batch_size", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -203,9 +210,12 @@ class _Data:
 def training_step(model, opt, frames, actuation, target, settings: TrainSettings, channels_last: bool = True,
                   flip_group: torch.Tensor | None = None):
     """One optimiser step on a batch; returns (loss, MAE, BCE). The frames go in channels-last when
-    the network's weights are (``train`` puts them so; ``lowfc bench train`` times both layouts)."""
+    the network's weights are (``train`` puts them so; ``lowfc bench train`` times both layouts), the
+    forward pass under bfloat16 autocast with ``settings.precision`` "bf16"."""
     fmt = torch.channels_last if channels_last else torch.contiguous_format
-    mag, logit = model(frames.contiguous(memory_format=fmt), actuation)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=settings.precision == "bf16"):
+        mag, logit = model(frames.contiguous(memory_format=fmt), actuation)
+    mag, logit = mag.float(), logit.float()  # the loss in float32 (no copy when they are already)
     loss, mae, bce = magnitude_sign_loss(mag, logit, target, settings.sign_weight, settings.relative_floor_rad,
                                          flip_group)
     opt.zero_grad(set_to_none=True)
@@ -403,9 +413,11 @@ def _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resu
     history, start_epoch, best_loss, best_epoch, spent = [], 0, float("inf"), -1, 0.0
     best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
-    # (resolve_flip only when set: checkpoints written before the option existed still resume)
+    # (resolve_flip and precision only when not their defaults: checkpoints written before the options
+    # existed still resume)
     run_id = {"settings": {k: v for k, v in settings.to_dict().items()
-                           if k not in ("max_minutes", "threads") and not (k == "resolve_flip" and not v)},
+                           if k not in ("max_minutes", "threads") and not (k == "resolve_flip" and not v)
+                           and not (k == "precision" and v == "fp32")},
               "network": net_config.to_dict(), "normalisation": norm.to_dict(), "samples": len(data)}
     if rank_shards is not None:
         run_id["rank_shards"] = [rank_shards.local_train, rank_shards.validation, rank_shards.global_train]

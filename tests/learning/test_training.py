@@ -1,5 +1,6 @@
 """Training, checkpoints, model directories, ONNX parity and the TD estimator."""
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -17,7 +18,7 @@ from service.learning.dataset import load_arrays, read_spec
 from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
                                         load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
 from service.learning.network import NetworkConfig, TokyoDriftNet
-from service.learning.train import TrainSettings, _Data, evaluate_loss, train, training_threads
+from service.learning.train import TrainSettings, _Data, evaluate_loss, train, training_step, training_threads
 from service.learning.workflow import load_recipe
 from service.optics.instrument import Instrument
 
@@ -272,9 +273,38 @@ def test_training_runs_torch_on_the_cores_whatever_the_process_ran_with_and_give
     assert card["training"]["hardware"]["torch_threads"] == cores
 
 
+def test_bf16_training_runs_the_forward_in_bfloat16_keeps_float32_weights_and_lowers_both_losses(
+        tiny_dataset, tiny_instrument, tmp_path):
+    """--precision bf16: the conv and dense layers compute in bfloat16 under autocast, the weights, the
+    optimiser and the loss stay float32, and the run learns as a float32 one does; its checkpoint is
+    another run's for a float32 resume."""
+    arrays, sizes, spec = _data(tiny_dataset)
+    norm, cfg = tiny_norm(tiny_instrument, spec.recipe), tiny_net_config(tiny_instrument)
+    seen = {}
+    for precision in ("fp32", "bf16"):
+        net = TokyoDriftNet(cfg)
+        net.features[0].register_forward_hook(lambda m, i, o, p=precision: seen.update({p: o.dtype}) and None)
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+        f, a, t = _Data(arrays, norm).batch(torch.arange(8))
+        loss, _, _ = training_step(net.to(memory_format=torch.channels_last), opt, f, a, t,
+                                   TrainSettings(precision=precision))
+        assert loss.dtype == torch.float32 and all(w.dtype == torch.float32 for w in net.parameters())
+    assert seen == {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+    settings = TrainSettings(epochs=6, batch_size=50, learning_rate=3e-3, seed=1, patience=10, precision="bf16")
+    torch.manual_seed(settings.seed)
+    before = evaluate_loss(TokyoDriftNet(cfg), _Data(arrays, norm), np.arange(400), settings)
+    res = train(arrays, sizes, cfg, norm, settings, tmp_path / "ck")
+    after = evaluate_loss(res.network, _Data(arrays, norm), np.arange(400), settings)
+    assert after["val_mae_rad"] < 0.8 * before["val_mae_rad"] and after["val_bce"] < before["val_bce"] - 0.01
+    assert all(v.dtype == torch.float32 for v in res.network.state_dict().values() if v.is_floating_point())
+    with pytest.raises(ValueError, match="another run: its settings"):
+        train(arrays, sizes, cfg, norm, dataclasses.replace(settings, precision="fp32"), tmp_path / "ck", resume=True)
+
+
 def test_bad_training_settings_are_refused_naming_the_field():
     for fields, word in (({"epochs": 0}, "epochs"), ({"batch_size": 0}, "batch_size"), ({"learning_rate": 0}, "learning_rate"),
-                         ({"threads": 0}, "threads")):
+                         ({"threads": 0}, "threads"), ({"precision": "fp16"}, "precision")):
         with pytest.raises(ValueError, match=word):
             TrainSettings(**fields)
 
@@ -446,9 +476,20 @@ def _broken_onnx_copy(model, tmp_path):
     return d
 
 
+def _chain_to(card: dict, name: str) -> tuple[list[dict], dict]:
+    """(the models of a card's init chain down to the one called ``name``, oldest first; that one).
+    An averaged model stands in the chain with its last member's command and init."""
+    node, chain = card["init"], []
+    while node["name"] != name:
+        chain.append(node)
+        node = node["init"]
+    return chain[::-1], node
+
+
 def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
-    """models/recipes/nirc2-vortex-20.sh, run from nothing with a lowfc that only writes down its arguments,
-    issues the first training's command (the card's init) and then the last step's (the card's command)."""
+    """models/recipes/nirc2-vortex-20.sh, run from nothing with a lowfc (and a python) that only write down
+    their arguments, issues the first training's command, each low-flux round's data and training, the mean of
+    those rounds and the last step: the commands and the data its card records."""
     import os
     import stat
     import subprocess
@@ -456,15 +497,24 @@ def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
     recipes = tmp_path / "models" / "recipes"
     recipes.mkdir(parents=True)
     shutil.copy(SHIPPED.parent / "recipes" / "nirc2-vortex-20.sh", recipes)  # it runs from its tree's root
-    fake = tmp_path / "bin" / "lowfc"
-    fake.parent.mkdir()
-    fake.write_text('#!/bin/sh\necho lowfc "$@" >> "$LOWFC_LOG"\n')
-    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for exe, logged in (("lowfc", 'lowfc "$@"'), ("python", 'python "$3" "$4"')):  # python -c CODE LOW ROUNDS
+        (bin_dir / exe).write_text(f'#!/bin/sh\necho {logged} >> "$LOWFC_LOG"\n')
+        (bin_dir / exe).chmod((bin_dir / exe).stat().st_mode | stat.S_IEXEC)
     log = tmp_path / "commands.log"
-    env = {**os.environ, "PATH": f"{fake.parent}:{os.environ['PATH']}", "LOWFC_LOG": str(log)}
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "LOWFC_LOG": str(log)}
     subprocess.run(["bash", str(recipes / "nirc2-vortex-20.sh")], check=True, env=env, cwd=tmp_path)
     card = read_model(SHIPPED)[0]
-    assert log.read_text().splitlines() == [card["init"]["command"], card["command"]]
+    rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
+    low = card["data"]["datasets"][5:]
+    expected = [first["command"]]
+    for d, r in zip(low, rounds, strict=True):
+        expected += [f"lowfc data generate {d['directory']} --preset keck-nirc2-lp-vortex --recipe "
+                     f"models/recipes/nirc2-low-flux.json --pairs {d['pairs']} --policy {d['policy']['model']} "
+                     f"--seed {d['seed']}", r["command"]]
+    expected += [f"python {Path(low[0]['directory']).parent} {len(low)}", card["command"]]
+    assert log.read_text().splitlines() == expected
 
 
 @pytest.mark.parametrize("name", ["nirc2-vortex-20", "nirc2-vortex-20-long"])
@@ -480,13 +530,25 @@ def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaign
     assert card["files"]["weights.safetensors"]["bytes"] <= 10e6
     if name == "nirc2-vortex-20":  # models/recipes/nirc2-vortex-20.sh
         assert minutes <= 45  # the issue's bar, every step counted
-        # the mean of five on-policy rounds after a first training, fine-tuned on the rounds' loops together
+        assert card["training"]["settings"]["precision"] == "bf16"
+        # a first training and the mean of five mixed on-policy rounds; four low-flux rounds from that mean and
+        # their mean; that mean fine-tuned on the nine rounds' loops together
         init, sets = card["init"], card["data"]["datasets"]
-        assert init["name"] == "nirc2-vortex-20-mean" and len(init["averaged"]) == 5
-        made = init["loop_rounds"]["made"]
-        assert init["loop_rounds"]["rounds"] == 5 and made[0]["pairs"] == 200_000
-        assert [d["seed"] for d in sets] == [1, 2, 3, 4, 5] and card["data"]["pairs"] == 150_000
-        assert [d["policy"]["weights_sha256"] for d in sets] == [m["weights_sha256"] for m in made[:5]]
+        rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
+        assert init["name"] == "mean" and [a["name"] for a in init["averaged"]] == ["r1", "r2", "r3", "r4"]
+        # the chain from the mean: its card is its last round's (that round's command), then rounds 3, 2, 1
+        assert rounds[-1] is init and [r["weights_sha256"] for r in rounds[:3]] == \
+            [a["weights_sha256"] for a in init["averaged"][:3]]
+        made = first["loop_rounds"]["made"]
+        assert first["loop_rounds"]["rounds"] == 5 and len(first["averaged"]) == 5 and made[0]["pairs"] == 200_000
+        low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
+        mixed = load_recipe("mixed").model_dump(mode="json")
+        assert [d["recipe"] for d in sets] == [mixed] * 5 + [low] * 4 and card["data"]["pairs"] == 270_000
+        assert [d["seed"] for d in sets] == [1, 2, 3, 4, 5, 101, 102, 103, 104]
+        # each loop steered by the model before it: the mixed rounds' models, then the mean, then each low-flux round
+        policies = [m["weights_sha256"] for m in made[:5]] + [first["weights_sha256"]] + \
+            [r["weights_sha256"] for r in rounds[:3]]
+        assert [d["policy"]["weights_sha256"] for d in sets] == policies
         # the loops' generation is in the rounds' cards, so in the initial model's cost: not counted twice
         assert card["training"]["generation_seconds_counted_before"] == pytest.approx(card["data"]["generation_seconds"])
         assert minutes == pytest.approx(init["total_minutes_data_and_training"] + card["training"]["seconds"] / 60)
