@@ -533,12 +533,15 @@ def train(
     loop_learning_rate: Annotated[float, typer.Option(help="peak learning rate of the rounds")] = 5e-4,
     loop_average: Annotated[int, typer.Option(
         help="the model is the mean of the weights of the last this many rounds (1: the last round's model)")] = 1,
+    loop_recipe: Annotated[Optional[str], typer.Option(
+        help="the rounds' loops run on this recipe's instruments (a name or a JSON file, as --recipe; "
+             "default: the first training data's recipe)")] = None,
 ):
     """Train a Tokyo Drift model into a model directory (card, safetensors weights, ONNX)."""
     from rich.console import Console
 
     from .learning.train import TrainSettings
-    from .learning.workflow import LoopRounds, train_model, train_with_loop_rounds
+    from .learning.workflow import LoopRounds, load_recipe, train_model, train_with_loop_rounds
 
     console = Console()
     try:
@@ -559,6 +562,8 @@ def train(
         _fail("--search trains new networks: it takes no --init or --loop-rounds")
     if loop_rounds and policy:
         _fail("--loop-rounds makes its own policies (the last model of each round): give no --policy")
+    if loop_recipe is not None and not loop_rounds:
+        _fail("--loop-recipe is the recipe of the --loop-rounds: give --loop-rounds too")
     data_dirs = [d for d in data.split(",") if d]
     if not data_dirs:
         _fail("--data names no dataset directory")
@@ -567,7 +572,7 @@ def train(
     data = data_dirs[0] if len(data_dirs) == 1 else data
     try:
         loop = LoopRounds(loop_rounds, loop_pairs, loop_epochs, loop_learning_rate, loop_steps, _gain_range(loop_gain),
-                          loop_average)
+                          loop_average, None if loop_recipe is None else load_recipe(loop_recipe))
     except ValueError as e:
         _fail(str(e))
     try:

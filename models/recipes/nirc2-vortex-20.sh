@@ -11,6 +11,8 @@
 #  3. That mean fine-tuned for 3 epochs on the loops of both phases together (270 000 pairs; lowfc train
 #     --data A,B,...: DAgger's aggregate of what the rounds' loops met): the model. The loops' generation is
 #     counted once (training.datasets_counted), in the rounds' cards.
+# LOW_RECIPE and LOW: another recipe for step 2's rounds, and the directory they go to (a variant tried with
+# models/recipes/nirc2-rounds.json, docs/results.md).
 # The recipe before this one (the shipped model of commit e81e684: 5 mixed rounds, their mean trained 6 epochs
 # on their loops, in float32 on one thread) is `git show e81e684:models/recipes/nirc2-vortex-20.sh`.
 #   bash models/recipes/nirc2-vortex-20.sh
@@ -20,6 +22,7 @@ WORK=${WORK:-data/nirc2-vortex-20-v4}
 OUT=${OUT:-models/nirc2-vortex-20}
 ROUNDS=5
 LOW_FLUX_ROUNDS=${LOW_FLUX_ROUNDS:-4}
+LOW_RECIPE=${LOW_RECIPE:-models/recipes/nirc2-low-flux.json}
 export OMP_NUM_THREADS=1
 FLAGS=(--augment --soft-floor 1e-4 --difference-scale 3e-4 --precision bf16)
 
@@ -27,11 +30,11 @@ MEAN=$WORK/nirc2-vortex-20-mean
 [ -f "$MEAN/card.json" ] || lowfc train --preset keck-nirc2-lp-vortex --recipe mixed --pairs 200000 --data "$WORK" \
     --out "$MEAN" --epochs 7 --max-minutes 10 "${FLAGS[@]}" \
     --loop-rounds $ROUNDS --loop-pairs 30000 --loop-epochs 3 --loop-average $ROUNDS
-LOW=$WORK/low-flux
+LOW=${LOW:-$WORK/low-flux}
 prev=$MEAN
 for k in $(seq 1 "$LOW_FLUX_ROUNDS"); do
   [ -f "$LOW/r$k/card.json" ] || {
-    lowfc data generate "$LOW/loop$k" --preset keck-nirc2-lp-vortex --recipe models/recipes/nirc2-low-flux.json \
+    lowfc data generate "$LOW/loop$k" --preset keck-nirc2-lp-vortex --recipe "$LOW_RECIPE" \
         --pairs 30000 --policy "$prev" --seed $((100 + k))
     lowfc train --init "$prev" --data "$LOW/loop$k" --out "$LOW/r$k" --epochs 3 --learning-rate 5e-4 "${FLAGS[@]}"
   }

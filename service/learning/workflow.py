@@ -335,7 +335,8 @@ class LoopRounds:
     weights of the last ``average`` rounds' models (1: the last round's own). Each round's
     fine-tuning moves the network by a step as large as the one before, so the last model is one
     draw among its neighbours; the mean of the chain's last steps is the steadier estimate
-    (Polyak averaging, as in stochastic weight averaging)."""
+    (Polyak averaging, as in stochastic weight averaging). ``recipe``: the instruments the rounds'
+    loops run on (None: the first training data's recipe)."""
 
     rounds: int = 0
     pairs: int = 50_000
@@ -344,6 +345,7 @@ class LoopRounds:
     steps: int = 10
     gain_range: tuple[float, float] = (0.2, 1.0)
     average: int = 1
+    recipe: DataRecipe | None = None
 
     def __post_init__(self):
         if self.rounds < 0 or self.pairs < self.steps or self.epochs < 1 or not self.learning_rate > 0:
@@ -357,7 +359,12 @@ class LoopRounds:
         LoopPolicy(model="-", weights_sha256="-", steps=self.steps, gain_range=self.gain_range)  # their checks
 
     def to_dict(self) -> dict:
-        return {**asdict(self), "gain_range": list(self.gain_range)}
+        d = {**asdict(self), "gain_range": list(self.gain_range)}
+        if self.recipe is None:
+            d.pop("recipe")
+        else:
+            d["recipe"] = self.recipe.model_dump(mode="json")
+        return d
 
 
 def round_paths(data_dir, out_dir, k: int, rounds: int, averaged: bool = False) -> tuple[Path, Path]:
@@ -398,7 +405,7 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
     for k in range(1, loop.rounds + 1):
         data_k, model_k = round_paths(data_dir, out_dir, k, loop.rounds, averaged)
         policy = LoopPolicy.of_model(model, steps=loop.steps, gain_range=loop.gain_range)
-        spec_k = DatasetSpec(base.instrument_config, base.recipe, base.seed + k, base.shard_size,
+        spec_k = DatasetSpec(base.instrument_config, loop.recipe or base.recipe, base.seed + k, base.shard_size,
                              pairs_to_shards(loop.pairs, base.shard_size), policy)
         if console is not None:
             console.print(f"round {k} of {loop.rounds}: on-policy data from {model}")

@@ -181,6 +181,11 @@ def test_cli_on_policy_data_and_fine_tuning(tiny_model, tmp_path):
     assert res.returncode == 2 and "not a model directory" in res.stderr
     res = lowfc("train", "--data", str(data), "--out", str(out), "--search", "2", "--init", str(tiny_model))
     assert res.returncode == 2 and "takes no --init" in res.stderr
+    res = lowfc("train", "--data", str(data), "--out", str(tmp_path / "z"), "--loop-recipe", "ideal")
+    assert res.returncode == 2 and "give --loop-rounds too" in res.stderr and not (tmp_path / "z").exists()
+    res = lowfc("train", "--data", str(data), "--out", str(tmp_path / "z"), "--loop-rounds", "1",
+                "--loop-recipe", str(tmp_path / "no-such-recipe.json"))
+    assert res.returncode == 2 and "no-such-recipe.json' is neither" in res.stderr and not (tmp_path / "z").exists()
 
 
 def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tmp_path):
@@ -217,11 +222,23 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
     with pytest.raises(ValueError, match="not a multiple of the 7 steps"):  # before any training
         train_with_loop_rounds(tiny_dataset, odd, None, settings, LoopRounds(rounds=1, pairs=40, steps=7))
     assert not odd.exists() and not round_paths(tiny_dataset, odd, 0, 1)[1].exists()
-    # averaged: every round's model under DATA/rounds, the model the mean of the last two's weights
+    assert "recipe" not in card["loop_rounds"] and read_spec(round_paths(tiny_dataset, out, 1, 2)[0]).recipe == \
+        read_spec(tiny_dataset).recipe  # without a loop recipe the rounds run on the first data's instruments
+    # averaged: every round's model under DATA/rounds, the model the mean of the last two's weights; the rounds'
+    # loops on a recipe of their own (low flux, no ideal loops), the first training's data left as it was
+    low_flux = DataRecipe.randomised(bandwidth_wavelengths=2, photons_per_frame=(1e6, 1e7), noise_free_fraction=0.0)
     mean_out = tmp_path / "models" / "tiny-mean"
-    card = train_with_loop_rounds(tiny_dataset, mean_out, None, settings, dataclasses.replace(loop, average=2),
+    card = train_with_loop_rounds(tiny_dataset, mean_out, None, settings,
+                                  dataclasses.replace(loop, average=2, recipe=low_flux),
                                   {"channels": (4, 8), "dense": (32,)}, workers=1, command=["lowfc", "train", "..."])
     r1, r2 = (round_paths(tiny_dataset, mean_out, k, 2, averaged=True)[1] for k in (1, 2))
+    for k in (1, 2):
+        data_k = round_paths(tiny_dataset, mean_out, k, 2, averaged=True)[0]
+        assert read_spec(data_k).recipe == low_flux
+        photons = load_arrays(data_k, keys=("photons",))["photons"]
+        assert photons.min() >= 1e6 and photons.max() <= 1e7  # every loop noisy, in the recipe's flux range
+    assert read_spec(tiny_dataset).recipe != low_flux
+    assert DataRecipe.model_validate(card["loop_rounds"]["recipe"]) == low_flux
     assert r2.name == "tiny-mean-r2" and card["name"] == "tiny-mean" and card["loop_rounds"]["average"] == 2
     (_, n1), (_, n2), (_, mean) = (load_network(d) for d in (r1, r2, mean_out))
     for k, v in mean.state_dict().items():

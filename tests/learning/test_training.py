@@ -561,3 +561,30 @@ def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaign
         sets = card["data"]["datasets"]
         assert [d["recipe"] for d in sets] == [low] * 5 + [mixed] * 5 and card["data"]["pairs"] == 300_000
         assert [d["seed"] for d in sets] == [104, 105, 106, 107, 108, 36, 37, 38, 39, 40]
+
+
+def test_the_tried_small_rounds_recipe_runs_its_rounds_on_the_rounds_recipe(tmp_path):
+    """models/recipes/nirc2-vortex-20-small-rounds.sh (tried, not shipped; docs/results.md), run with a lowfc that
+    only writes down its arguments: the first training with 12 rounds over nirc2-rounds.json, then the last step
+    on the last five rounds' loops, written away from the shipped model."""
+    import os
+    import stat
+    import subprocess
+
+    recipes = tmp_path / "models" / "recipes"
+    recipes.mkdir(parents=True)
+    shutil.copy(SHIPPED.parent / "recipes" / "nirc2-vortex-20-small-rounds.sh", recipes)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "lowfc").write_text('#!/bin/sh\necho lowfc "$@" >> "$LOWFC_LOG"\n')
+    (bin_dir / "lowfc").chmod((bin_dir / "lowfc").stat().st_mode | stat.S_IEXEC)
+    log = tmp_path / "commands.log"
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "LOWFC_LOG": str(log)}
+    subprocess.run(["bash", str(recipes / "nirc2-vortex-20-small-rounds.sh")], check=True, env=env, cwd=tmp_path)
+    first, last = log.read_text().splitlines()
+    assert "--loop-rounds 12 --loop-pairs 20000" in first and "--loop-recipe models/recipes/nirc2-rounds.json" in first
+    assert "--pairs 80000 --shard-size 2000" in first
+    rounds = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-rounds.json"))
+    assert rounds.photons_per_frame == (3e5, 3e7) and rounds.ideal_fraction == 0.15 and rounds.noise_free_fraction == 0.4
+    loops = ",".join(f"data/nirc2-vortex-20-v5/rounds/nirc2-vortex-20-mean-loop{k}" for k in range(8, 13))
+    assert f"--data {loops} " in last and "--out data/nirc2-vortex-20-v5/nirc2-vortex-20 " in last
