@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # TRIED, NOT SHIPPED (docs/results.md, Tokyo Drift: TD alone with it converged far less often than with the
-# shipped model, with the higher orders and at 1e6 photons). A nirc2-vortex-20 with more, smaller on-policy rounds from a smaller first training, in 30.9 min of
-# its card (33.0 min of wall time from nothing) on 2 cores, torch in bfloat16 autocast:
+# shipped model, with the higher orders and at 1e6 photons). A nirc2-vortex-20 with more, smaller on-policy
+# rounds from a smaller first training, in 30.9 min of its card (33.0 min of wall time from nothing) on 2 cores,
+# torch in bfloat16 autocast:
 #  1. 80 000 random pairs of the mixed recipe (shards of 2000), trained on for 6 epochs (round 0); then ROUNDS
 #     (12) on-policy rounds, each 20 000 pairs along closed loops the last model steers over
 #     models/recipes/nirc2-rounds.json (--loop-recipe: the mixed recipe's instruments with 15 % of the loops

@@ -402,10 +402,11 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
     card = train_model(data_dir, model, spec, settings, net_kwargs, workers, resume, console, command,
                        init_model=init_model)
     tune = dataclasses.replace(settings, epochs=loop.epochs, learning_rate=loop.learning_rate)
+    loop_recipe = base.recipe if loop.recipe is None else loop.recipe
     for k in range(1, loop.rounds + 1):
         data_k, model_k = round_paths(data_dir, out_dir, k, loop.rounds, averaged)
         policy = LoopPolicy.of_model(model, steps=loop.steps, gain_range=loop.gain_range)
-        spec_k = DatasetSpec(base.instrument_config, loop.recipe or base.recipe, base.seed + k, base.shard_size,
+        spec_k = DatasetSpec(base.instrument_config, loop_recipe, base.seed + k, base.shard_size,
                              pairs_to_shards(loop.pairs, base.shard_size), policy)
         if console is not None:
             console.print(f"round {k} of {loop.rounds}: on-policy data from {model}")

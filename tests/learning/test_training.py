@@ -486,25 +486,32 @@ def _chain_to(card: dict, name: str) -> tuple[list[dict], dict]:
     return chain[::-1], node
 
 
-def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
-    """models/recipes/nirc2-vortex-20.sh, run from nothing with a lowfc (and a python) that only write down
-    their arguments, issues the first training's command, each low-flux round's data and training, the mean of
-    those rounds and the last step: the commands and the data its card records."""
-    import os
+def _run_recipe_logging_its_commands(script: str, tmp_path, python: bool = False) -> list[str]:
+    """Run models/recipes/SCRIPT from nothing in tmp_path (it runs from its tree's root) with a lowfc (and with
+    ``python``, a python run as ``python -c CODE A B``) that only writes down its arguments; returns those lines."""
     import stat
     import subprocess
 
     recipes = tmp_path / "models" / "recipes"
     recipes.mkdir(parents=True)
-    shutil.copy(SHIPPED.parent / "recipes" / "nirc2-vortex-20.sh", recipes)  # it runs from its tree's root
+    shutil.copy(SHIPPED.parent / "recipes" / script, recipes)
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
-    for exe, logged in (("lowfc", 'lowfc "$@"'), ("python", 'python "$3" "$4"')):  # python -c CODE LOW ROUNDS
+    fakes = [("lowfc", 'lowfc "$@"')] + ([("python", 'python "$3" "$4"')] if python else [])
+    for exe, logged in fakes:
         (bin_dir / exe).write_text(f'#!/bin/sh\necho {logged} >> "$LOWFC_LOG"\n')
         (bin_dir / exe).chmod((bin_dir / exe).stat().st_mode | stat.S_IEXEC)
     log = tmp_path / "commands.log"
     env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "LOWFC_LOG": str(log)}
-    subprocess.run(["bash", str(recipes / "nirc2-vortex-20.sh")], check=True, env=env, cwd=tmp_path)
+    subprocess.run(["bash", str(recipes / script)], check=True, env=env, cwd=tmp_path)
+    return log.read_text().splitlines()
+
+
+def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
+    """models/recipes/nirc2-vortex-20.sh, run from nothing with a lowfc (and a python) that only write down
+    their arguments, issues the first training's command, each low-flux round's data and training, the mean of
+    those rounds and the last step: the commands and the data its card records."""
+    log = _run_recipe_logging_its_commands("nirc2-vortex-20.sh", tmp_path, python=True)
     card = read_model(SHIPPED)[0]
     rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
     low = card["data"]["datasets"][5:]
@@ -514,7 +521,7 @@ def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
                      f"models/recipes/nirc2-low-flux.json --pairs {d['pairs']} --policy {d['policy']['model']} "
                      f"--seed {d['seed']}", r["command"]]
     expected += [f"python {Path(low[0]['directory']).parent} {len(low)}", card["command"]]
-    assert log.read_text().splitlines() == expected
+    assert log == expected
 
 
 @pytest.mark.parametrize("name", ["nirc2-vortex-20", "nirc2-vortex-20-long"])
@@ -567,21 +574,7 @@ def test_the_tried_small_rounds_recipe_runs_its_rounds_on_the_rounds_recipe(tmp_
     """models/recipes/nirc2-vortex-20-small-rounds.sh (tried, not shipped; docs/results.md), run with a lowfc that
     only writes down its arguments: the first training with 12 rounds over nirc2-rounds.json, then the last step
     on the last five rounds' loops, written away from the shipped model."""
-    import os
-    import stat
-    import subprocess
-
-    recipes = tmp_path / "models" / "recipes"
-    recipes.mkdir(parents=True)
-    shutil.copy(SHIPPED.parent / "recipes" / "nirc2-vortex-20-small-rounds.sh", recipes)
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir()
-    (bin_dir / "lowfc").write_text('#!/bin/sh\necho lowfc "$@" >> "$LOWFC_LOG"\n')
-    (bin_dir / "lowfc").chmod((bin_dir / "lowfc").stat().st_mode | stat.S_IEXEC)
-    log = tmp_path / "commands.log"
-    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "LOWFC_LOG": str(log)}
-    subprocess.run(["bash", str(recipes / "nirc2-vortex-20-small-rounds.sh")], check=True, env=env, cwd=tmp_path)
-    first, last = log.read_text().splitlines()
+    first, last = _run_recipe_logging_its_commands("nirc2-vortex-20-small-rounds.sh", tmp_path)
     assert "--loop-rounds 12 --loop-pairs 20000" in first and "--loop-recipe models/recipes/nirc2-rounds.json" in first
     assert "--pairs 80000 --shard-size 2000" in first
     rounds = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-rounds.json"))
