@@ -151,6 +151,9 @@ class SampleBatch:
     higher_order_rms_rad: np.ndarray
     bandwidth: np.ndarray
     misaligned: np.ndarray
+    # (N, K) float32: the current frame's coefficients (rad) of the recipe's K higher-order modes, static
+    # plus varying (K = 0 without higher orders): the aberration the frame holds outside the corrected modes.
+    higher_order_rad: np.ndarray
 
     def arrays(self) -> dict:
         return dict(self.__dict__)
@@ -267,21 +270,25 @@ class Generator:
             electrons = electrons.clamp(max=r.full_well_e)
         return (electrons - bg) / ph  # calibrated with the nominal flux: the flux error stays
 
+    @property
+    def num_higher_orders(self) -> int:
+        return 0 if self.higher is None else int(self.higher.shape[0])
+
     def _higher_orders(self, n: int, ideal: np.ndarray, rng: np.random.Generator):
-        """(static rms, max varying rms, static phases or None) of n samples."""
-        r = self.recipe
+        """(static rms, max varying rms, static coefficients (n, K) rad) of n samples."""
+        r, k = self.recipe, self.num_higher_orders
         if self.higher is None:
-            return np.zeros(n), np.zeros(n), None
-        k = self.higher.shape[0]
+            return np.zeros(n), np.zeros(n), np.zeros((n, 0))
         ho_rms = np.where(ideal, 0.0, rng.uniform(*r.higher_order_rms_rad, n))
         vary_rms = np.where(ideal, 0.0, rng.uniform(0, r.higher_order_varying_rms_rad, n))
-        static = torch.as_tensor(_random_directions(rng, n, k, ho_rms), dtype=torch.float32) @ self.higher
-        return ho_rms, vary_rms, static
+        return ho_rms, vary_rms, _random_directions(rng, n, k, ho_rms)
 
-    def _varying(self, vary_rms: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
-        """One frame's varying higher-order phases (rms up to ``vary_rms`` each)."""
-        n, k = vary_rms.shape[0], self.higher.shape[0]
-        return torch.as_tensor(_random_directions(rng, n, k, vary_rms), dtype=torch.float32) @ self.higher
+    def _varying(self, vary_rms: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One frame's varying higher-order coefficients (n, K) rad (rms up to ``vary_rms`` each)."""
+        return _random_directions(rng, vary_rms.shape[0], self.num_higher_orders, vary_rms)
+
+    def _higher_order_phases(self, coefficients: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(coefficients, dtype=torch.float32) @ self.higher
 
     def _optics(self, n: int, ideal: np.ndarray, rng: np.random.Generator) -> dict:
         """Each sample's bandwidth and (mis)aligned pupil and Lyot stop."""
@@ -339,8 +346,12 @@ class Generator:
         phases = [inst.phases(d["target_rad"], include_extra=False), inst.phases(d["initial_rad"], include_extra=False)]
         ideal = d["ideal"]
         ho_rms, vary_rms, static = self._higher_orders(n, ideal, rng)
-        if static is not None:
-            phases = [phases[0] + static + self._varying(vary_rms, rng), phases[1] + static]
+        current_ho = static
+        if self.higher is not None:
+            varying = self._varying(vary_rms, rng)
+            static_phases = self._higher_order_phases(static)
+            phases = [phases[0] + static_phases + self._higher_order_phases(varying), phases[1] + static_phases]
+            current_ho = static + varying
         optics = self._optics(n, ideal, rng)
         power = torch.stack([self._render(phases[ch], optics) for ch in range(2)], dim=1)
         noisy, photons = self._noise_plan(n, ideal, rng)
@@ -351,7 +362,8 @@ class Generator:
         return SampleBatch(self._log_contrast(power), d["actuation_rad"].astype(np.float32),
                            d["target_rad"].astype(np.float32), d["initial_rad"].astype(np.float32),
                            d["gain"].astype(np.float32), d["probe"], photons.astype(np.float64),
-                           ho_rms.astype(np.float32), optics["bandwidth"].astype(np.float32), optics["misaligned"])
+                           ho_rms.astype(np.float32), optics["bandwidth"].astype(np.float32), optics["misaligned"],
+                           current_ho.astype(np.float32))
 
     def closed_loop_sample(self, loops: int, steps: int, policy, gain_range: Range,
                            rng: np.random.Generator) -> SampleBatch:
@@ -374,21 +386,24 @@ class Generator:
         rms = np.where(small, _log_uniform(rng, r.small_rms_rad, loops), rng.uniform(*r.initial_rms_rad, loops))
         error = _random_directions(rng, loops, m, rms)
         ho_rms, vary_rms, static = self._higher_orders(loops, ideal, rng)
+        static_phases = None if self.higher is None else self._higher_order_phases(static)
         optics = self._optics(loops, ideal, rng)
         noisy, photons = self._noise_plan(loops, ideal, rng)
         gain = rng.uniform(*gain_range, loops)
         change = _random_directions(rng, loops, m, rng.uniform(*r.probe_rms_rad, loops))
         jitter_max = np.where(ideal, 0.0, r.jitter_rms_rad)
 
-        def frame(err: np.ndarray) -> torch.Tensor:
-            ph = inst.phases(err, include_extra=False)
-            if static is not None:
-                ph = ph + static + self._varying(vary_rms, rng)
+        def frame(err: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
+            """A frame of the loops' errors, and its higher-order coefficients."""
+            ph, ho = inst.phases(err, include_extra=False), static
+            if self.higher is not None:
+                varying = self._varying(vary_rms, rng)
+                ph, ho = ph + static_phases + self._higher_order_phases(varying), static + varying
             power = self._render(ph, optics)
             self._apply_noise(power, noisy, photons, rng)
-            return power
+            return power, ho
 
-        previous = frame(error)
+        previous, _ = frame(error)
         parts = []
         for k in range(steps):
             jitter = np.zeros((loops, m))
@@ -396,14 +411,14 @@ class Generator:
                 kk = min(2, m)
                 jitter[:, :kk] = _random_directions(rng, loops, kk, rng.uniform(0, 1, loops) * jitter_max)
             before, error = error, error + change + jitter
-            current = frame(error)
+            current, ho = frame(error)
             parts.append((self._log_contrast(torch.stack([current, previous], dim=1)), change.astype(np.float32),
                           error.astype(np.float32), before.astype(np.float32),
                           np.full(loops, 0.0 if k == 0 else 1.0, np.float32) * gain.astype(np.float32),
-                          np.full(loops, k == 0)))
+                          np.full(loops, k == 0), ho.astype(np.float32)))
             change = -gain[:, None] * np.asarray(policy(current, previous, change), dtype=np.float64)
             previous = current
-        cat = [np.concatenate(x) for x in zip(*parts)]
+        *cat, ho = [np.concatenate(x) for x in zip(*parts)]
         rep = lambda a: np.tile(a, steps)  # noqa: E731  (the per-loop draws of each step's samples)
         return SampleBatch(*cat, rep(photons.astype(np.float64)), rep(ho_rms.astype(np.float32)),
-                           rep(optics["bandwidth"].astype(np.float32)), rep(optics["misaligned"]))
+                           rep(optics["bandwidth"].astype(np.float32)), rep(optics["misaligned"]), ho)

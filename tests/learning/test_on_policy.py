@@ -71,6 +71,14 @@ def test_closed_loop_instruments_are_drawn_per_loop(tiny_instrument):
         assert (per_step == per_step[0]).all(), key  # the same instrument for the whole loop
     ph = _by_step(b.photons, loops, steps)[0]
     assert 0 < np.mean(ph > 0) < 1 and np.mean(_by_step(b.higher_order_rms_rad, loops, steps)[0] > 0) > 0.5
+    # Each frame's higher orders: the loop's static part, plus a varying part drawn anew every frame.
+    ho = _by_step(b.higher_order_rad, loops, steps)
+    vary = gen.recipe.higher_order_varying_rms_rad
+    assert ho.shape == (steps, loops, gen.num_higher_orders)
+    assert np.linalg.norm(ho[1:] - ho[:1], axis=-1).max() <= 2 * vary + 1e-6
+    assert not np.array_equal(ho[1], ho[0])
+    rms = np.linalg.norm(ho, axis=-1)
+    assert np.abs(rms - _by_step(b.higher_order_rms_rad, loops, steps)).max() <= vary + 1e-6
     lc = _by_step(b.log_contrast, loops, steps)
     noisy = ph > 0
     # Noise is drawn for every frame, and the previous frame is still the one the loop saw.

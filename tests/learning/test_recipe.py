@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from pydantic import ValidationError
 
 from service.learning.dataset import DatasetSpec, generate, generate_shard, load_arrays, shard_path
@@ -75,6 +76,35 @@ def test_the_mixed_recipe_keeps_a_share_of_ideal_samples(tiny_instrument):
     np.testing.assert_allclose(b.log_contrast[k, 0].astype(np.float64), want, atol=4e-3)
     with pytest.raises(ValueError, match="ideal_fraction needs 0.0"):
         DataRecipe.mixed(bandwidths=(0.1,), bandwidth_probabilities=None)
+
+
+def test_each_frame_records_the_higher_orders_it_holds(tiny_instrument):
+    """``higher_order_rad`` is the current frame's aberration outside the corrected modes: its rms is the
+    sample's static rms within the varying part, and the noise-free, aligned, monochromatic frame is
+    the image of the corrected modes' error plus those coefficients on the recipe's basis."""
+    r = DataRecipe.randomised(bandwidth_wavelengths=2, higher_order_varying_rms_rad=0.02)
+    gen = Generator(tiny_instrument, r)
+    b = gen.sample(300, np.random.default_rng(9))
+    k_modes = r.higher_order_noll[1] - r.higher_order_noll[0] + 1
+    assert b.higher_order_rad.shape == (300, k_modes) == (300, gen.num_higher_orders)
+    assert b.higher_order_rad.dtype == np.float32
+    rms = np.linalg.norm(b.higher_order_rad, axis=1)
+    assert np.abs(rms - b.higher_order_rms_rad).max() <= r.higher_order_varying_rms_rad + 1e-6
+    assert np.abs(rms - b.higher_order_rms_rad).max() > 1e-4  # the varying part is in it
+    plain = np.flatnonzero((b.photons == 0) & (b.bandwidth == 0) & ~b.misaligned & (b.higher_order_rms_rad > 0.1))
+    assert plain.size
+    k = int(plain[0])
+    phase = (tiny_instrument.phases(b.target_rad[k][None].astype(np.float64), include_extra=False)
+             + torch.as_tensor(b.higher_order_rad[k][None]) @ gen.higher)
+    img = tiny_instrument.propagator.images(phase)[0].numpy()
+    want = np.log10(np.maximum(img / tiny_instrument.unocculted_peak, r.log_floor))
+    np.testing.assert_allclose(b.log_contrast[k, 0].astype(np.float64), want, atol=4e-3)
+    without = np.log10(np.maximum(tiny_instrument.images(b.target_rad[k][None].astype(np.float64),
+                                                         include_extra=False)[0] / tiny_instrument.unocculted_peak,
+                                  r.log_floor))
+    assert np.abs(b.log_contrast[k, 0] - without).max() > 0.1  # and the higher orders do show in the frame
+    # A recipe without higher orders records none.
+    assert Generator(tiny_instrument, DataRecipe()).sample(5, np.random.default_rng(0)).higher_order_rad.shape == (5, 0)
 
 
 def test_frames_carry_the_error_and_the_noise(tiny_instrument):
