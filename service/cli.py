@@ -482,6 +482,44 @@ def data_generate(
                     f"({res['pairs_per_s']:.0f} pairs/s) in {directory}")
 
 
+@data_app.command("score")
+def data_score(
+    directory: Annotated[str, typer.Argument(help="dataset directory (random or on-policy pairs)")],
+    model: Annotated[str, typer.Option(help="TD model directory (trained for the data's instrument)")],
+    rms: Annotated[str, typer.Option(help="LOW,HIGH: only the pairs whose current error rms (rad) lies in it")] = "0.05,0.3",
+    gain: Annotated[float, typer.Option(help="loop gain of the step_left column")] = 0.6,
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the rows to this JSON file")] = None,
+):
+    """A model's estimates of a dataset's pairs against the truth, per regime: slope, correlation, signs, MAE,
+    what a loop step leaves, and the share of the error that the higher orders explain linearly."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from .bench.common import write_json
+    from .learning.scoring import score_model_on_data
+
+    try:
+        lo, hi = (float(v) for v in rms.split(","))
+    except ValueError:
+        _fail(f"--rms takes LOW,HIGH in rad, got {rms!r}")
+    try:
+        doc = score_model_on_data(model, directory, (lo, hi), gain)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    console = Console()
+    table = Table(title=f"lowfc data score: {doc['model_name']} on {directory} ({doc['pairs']} pairs; current error "
+                        f"{lo:g}-{hi:g} rad rms; step at gain {gain:g})")
+    cols = ("pairs", "slope", "correlation", "sign_accuracy", "mae_rad", "step_left", "higher_order_share")
+    table.add_column("regime")
+    for head in ("pairs", "slope", "corr", "signs", "MAE rad", "step left", "HO share"):
+        table.add_column(head, justify="right")
+    for r in doc["rows"]:
+        cells = [str(r["pairs"])] + [("-" if r.get(c) is None else f"{r[c]:.3f}") for c in cols[1:]]
+        table.add_row(r["regime"], *cells)
+    console.print(table)
+    write_json(doc, json_path, console)
+
+
 @app.command()
 def train(
     out: Annotated[str, typer.Option(help="model directory to write (models/NAME)")],

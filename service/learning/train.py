@@ -43,7 +43,7 @@ import torch
 from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss, reverse_pair
 from .symmetry import apply_symmetries
 
-__all__ = ["TRAIN_PRECISIONS", "Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step",
+__all__ = ["TRAIN_PRECISIONS", "PairData", "Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step",
            "evaluate_loss", "validation_shards", "sign_hits"]
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -166,7 +166,7 @@ class TrainResult:
     threads: int = 1  # torch's, while training (``training_threads``)
 
 
-class _Data:
+class PairData:
     """In-memory frames (float16), actuations and targets, normalised per batch. The non-linear
     parts of the map (the soft floor, the difference channel) are made once at load, into copies."""
 
@@ -268,7 +268,7 @@ def sign_hits(logits: torch.Tensor, target: torch.Tensor, min_rad: float, flip_g
 
 
 @torch.no_grad()
-def evaluate_loss(net: TokyoDriftNet, data: _Data, idx: np.ndarray, settings: TrainSettings,
+def evaluate_loss(net: TokyoDriftNet, data: PairData, idx: np.ndarray, settings: TrainSettings,
                   batch: int = 1024, flip_group: torch.Tensor | None = None) -> dict:
     """Validation losses and sign accuracy (with ``flip_group``, its signs up to their common flip,
     the better of the two per sample, as the loss scores them)."""
@@ -381,7 +381,7 @@ def _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resu
         group = torch.zeros(net_config.num_modes, dtype=torch.bool)
         group[list(flip_group)] = True
     torch.manual_seed(settings.seed)
-    data = _Data(arrays, norm)
+    data = PairData(arrays, norm)
     if rank_shards is None:
         tr, va = _split(shard_sizes, settings.validation_fraction)
         global_train = len(tr)

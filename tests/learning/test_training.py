@@ -18,7 +18,7 @@ from service.learning.dataset import load_arrays, read_spec
 from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
                                         load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
 from service.learning.network import NetworkConfig, TokyoDriftNet
-from service.learning.train import TrainSettings, _Data, evaluate_loss, train, training_step, training_threads
+from service.learning.train import TrainSettings, PairData, evaluate_loss, train, training_step, training_threads
 from service.learning.workflow import load_recipe
 from service.optics.instrument import Instrument
 
@@ -37,9 +37,9 @@ def test_a_tiny_seeded_run_lowers_both_losses(tiny_dataset, tiny_instrument):
     norm = tiny_norm(tiny_instrument, spec.recipe)
     settings = TrainSettings(epochs=6, batch_size=50, learning_rate=3e-3, seed=1, patience=10)
     torch.manual_seed(settings.seed)
-    before = evaluate_loss(TokyoDriftNet(tiny_net_config(tiny_instrument)), _Data(arrays, norm), np.arange(400), settings)
+    before = evaluate_loss(TokyoDriftNet(tiny_net_config(tiny_instrument)), PairData(arrays, norm), np.arange(400), settings)
     res = train(arrays, sizes, tiny_net_config(tiny_instrument), norm, settings)
-    after = evaluate_loss(res.network, _Data(arrays, norm), np.arange(400), settings)  # the training shards
+    after = evaluate_loss(res.network, PairData(arrays, norm), np.arange(400), settings)  # the training shards
     assert after["val_mae_rad"] < 0.8 * before["val_mae_rad"]
     assert after["val_bce"] < before["val_bce"] - 0.01
     assert len(res.history) == 6 and {"val_loss", "val_sign_accuracy", "train_mae_rad"} <= set(res.history[0])
@@ -285,7 +285,7 @@ def test_bf16_training_runs_the_forward_in_bfloat16_keeps_float32_weights_and_lo
         net = TokyoDriftNet(cfg)
         net.features[0].register_forward_hook(lambda m, i, o, p=precision: seen.update({p: o.dtype}) and None)
         opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
-        f, a, t = _Data(arrays, norm).batch(torch.arange(8))
+        f, a, t = PairData(arrays, norm).batch(torch.arange(8))
         loss, _, _ = training_step(net.to(memory_format=torch.channels_last), opt, f, a, t,
                                    TrainSettings(precision=precision))
         assert loss.dtype == torch.float32 and all(w.dtype == torch.float32 for w in net.parameters())
@@ -293,9 +293,9 @@ def test_bf16_training_runs_the_forward_in_bfloat16_keeps_float32_weights_and_lo
 
     settings = TrainSettings(epochs=6, batch_size=50, learning_rate=3e-3, seed=1, patience=10, precision="bf16")
     torch.manual_seed(settings.seed)
-    before = evaluate_loss(TokyoDriftNet(cfg), _Data(arrays, norm), np.arange(400), settings)
+    before = evaluate_loss(TokyoDriftNet(cfg), PairData(arrays, norm), np.arange(400), settings)
     res = train(arrays, sizes, cfg, norm, settings, tmp_path / "ck")
-    after = evaluate_loss(res.network, _Data(arrays, norm), np.arange(400), settings)
+    after = evaluate_loss(res.network, PairData(arrays, norm), np.arange(400), settings)
     assert after["val_mae_rad"] < 0.8 * before["val_mae_rad"] and after["val_bce"] < before["val_bce"] - 0.01
     assert all(v.dtype == torch.float32 for v in res.network.state_dict().values() if v.is_floating_point())
     with pytest.raises(ValueError, match="another run: its settings"):
@@ -341,11 +341,11 @@ def test_training_batches_carry_the_soft_floor_and_leave_the_arrays_alone(tiny_d
     stored = arrays["log_contrast"].copy()
     norm = tiny_norm(tiny_instrument, spec.recipe)
     soft = type(norm)(peak=norm.peak, log_floor=norm.log_floor, soft_floor=1e-4)
-    frames, _, _ = _Data(arrays, soft).batch(torch.arange(10))
+    frames, _, _ = PairData(arrays, soft).batch(torch.arange(10))
     want = soft.frames_from_log(torch.as_tensor(stored[:10]).float())
     torch.testing.assert_close(frames, want, atol=2e-3, rtol=0)
     np.testing.assert_array_equal(arrays["log_contrast"], stored)
-    assert not torch.allclose(frames, _Data(arrays, norm).batch(torch.arange(10))[0], atol=1e-2)
+    assert not torch.allclose(frames, PairData(arrays, norm).batch(torch.arange(10))[0], atol=1e-2)
 
 
 def test_a_difference_channel_model_trains_and_its_loop_path_matches_the_batch_and_torch(tiny_dataset,
@@ -370,7 +370,7 @@ def test_a_difference_channel_model_trains_and_its_loop_path_matches_the_batch_a
     np.testing.assert_allclose(x[0, 2][bright], np.arcsinh(diff[bright] / 1e-4) / np.arcsinh(1e4), rtol=1e-3)
     # the stored data's path (float16 log contrast) gives the loop's input
     stored = np.stack([td.norm.log_contrast(powers[1:2]), td.norm.log_contrast(powers[0:1])], axis=1)
-    from_data = _Data({"log_contrast": stored.astype(np.float16), "actuation_rad": np.zeros((1, 20)),
+    from_data = PairData({"log_contrast": stored.astype(np.float16), "actuation_rad": np.zeros((1, 20)),
                        "target_rad": np.zeros((1, 20))}, td.norm).batch(torch.arange(1))[0]
     np.testing.assert_allclose(from_data.numpy()[:, :2], x[:, :2], atol=3e-3)
     # float16 logs hold a contrast to about 0.3 %: where the difference is small against the pixel
