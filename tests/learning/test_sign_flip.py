@@ -10,7 +10,7 @@ from service.learning.model_dir import load_network, load_td_estimator
 from service.learning.network import magnitude_sign_loss, pair_estimate, resolve_sign_flip, reverse_pair
 from service.learning.recipe import DataRecipe
 from service.learning.symmetry import FrameSymmetry, find_symmetries, invisible_sign_flip
-from service.learning.train import TrainSettings, _Data, sign_hits
+from service.learning.train import TrainSettings, PairData, sign_hits
 from service.optics.instrument import Instrument
 from service.optics.presets import get_preset
 from service.optics.zernike import noll_parity
@@ -132,7 +132,7 @@ def test_reversed_batches_take_the_previous_error_as_their_target(tiny_vvc_data,
     from service.learning.network import InputNormalisation
 
     arrays = load_arrays(tiny_vvc_data, keys=("log_contrast", "actuation_rad", "target_rad", "initial_rad"))
-    data = _Data(arrays, InputNormalisation(peak=tiny_vvc.unocculted_peak, difference_scale=3e-4))
+    data = PairData(arrays, InputNormalisation(peak=tiny_vvc.unocculted_peak, difference_scale=3e-4))
     idx = torch.arange(40)
     f, a, t = data.batch(idx)
     rf, ra, rt = data.reversed_in_part(idx, f, a, t, torch.Generator().manual_seed(1))
