@@ -1,6 +1,6 @@
 """How a Tokyo Drift model's estimates of a dataset's pairs compare with the truth, per regime.
 
-A closed-loop campaign says whether a model converges; this says why, in seconds, on pairs made
+A closed-loop campaign says whether a model converges; this says why, in a fraction of its time, on pairs made
 once (``lowfc data generate``, random or on-policy): for the pairs whose current error lies in
 a range of rms (by default 0.05-0.3 rad, where a loop converges or stalls), grouped by what the
 recipe drew for them (noise-free or not, higher orders, flux, bandwidth, misalignment):
