@@ -391,6 +391,23 @@ def bench_train(
         _fail(str(e))
 
 
+@bench_app.command("data")
+def bench_data(
+    directory: Annotated[str, typer.Argument(help="a dataset directory (lowfc data generate)")],
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
+    shards: Annotated[int, typer.Option(help="how many of its first shards to load")] = 6,
+    repeats: Annotated[int, typer.Option(help="timed runs of each way; the best is kept")] = 3,
+):
+    """Loading a dataset's training arrays: np.load and a concatenation, against dataset.read_shards (straight
+    into the result, CRC checked); seconds, MB/s and peak memory."""
+    from .bench import data as bench
+
+    try:
+        bench.run(directory, json_path, shards=shards, repeats=repeats)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+
+
 @bench_app.command("loop")
 def bench_loop(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,

@@ -16,8 +16,12 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import tempfile
 import time
+import zipfile
+import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +29,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .recipe import DataRecipe, Generator
 
-__all__ = ["DatasetSpec", "LoopPolicy", "generate", "generate_shard", "load_arrays", "shard_path", "read_spec"]
+__all__ = ["DatasetSpec", "LoopPolicy", "generate", "generate_shard", "load_arrays", "read_shards", "shard_indices",
+           "shard_path", "read_spec"]
 
 SPEC_FILE = "dataset.json"
 
@@ -228,15 +233,102 @@ def generate(directory, spec: DatasetSpec, shards=None, progress=None, write_dat
     return {"shards_made": len(todo), "seconds": dt, "pairs_per_s": len(todo) * spec.shard_size / dt if todo else 0.0}
 
 
-def load_arrays(directory, shards=None, keys=("log_contrast", "actuation_rad", "target_rad")) -> dict:
-    """Concatenate arrays of the shards on disk (default: all present, in order)."""
+@dataclass(frozen=True)
+class _Member:
+    """Where one array of a shard (an ``np.savez`` zip, members stored uncompressed) lies in its file."""
+
+    data_offset: int
+    header: bytes  # the .npy header, which the member's CRC covers with the data
+    dtype: np.dtype
+    shape: tuple
+    crc: int
+
+
+def _shard_members(path: Path, keys) -> dict[str, _Member] | None:
+    """The named arrays' places in a shard, or None when one is not a stored C-order member (then
+    ``np.load`` reads it). A missing array is a KeyError naming it."""
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as f:
+        out = {}
+        for name in keys:
+            try:
+                info = zf.getinfo(name + ".npy")
+            except KeyError:
+                raise KeyError(f"{path} holds no array {name!r} (it has {', '.join(zf.namelist())})") from None
+            if info.compress_type != zipfile.ZIP_STORED:
+                return None
+            f.seek(info.header_offset)
+            local = f.read(30)
+            if local[:4] != b"PK\x03\x04":
+                raise ValueError(f"{path} is damaged: no zip entry where {name} should begin")
+            start = info.header_offset + 30 + sum(struct.unpack("<HH", local[26:30]))
+            f.seek(start)
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read_header(f)
+            if fortran or dtype.hasobject:
+                return None
+            end = f.tell()
+            f.seek(start)
+            out[name] = _Member(end, f.read(end - start), dtype, tuple(shape), info.CRC)
+    return out
+
+
+def _read_member(path: Path, m: _Member, out: np.ndarray) -> None:
+    """One array of a shard straight into ``out`` (C-contiguous, its shape and dtype), CRC checked."""
+    buf = memoryview(out).cast("B")
+    with open(path, "rb") as f:
+        f.seek(m.data_offset)
+        got = f.readinto(buf)
+    if got != buf.nbytes:
+        raise ValueError(f"{path} is truncated: {got} of the {buf.nbytes} bytes of an array")
+    if zlib.crc32(buf, zlib.crc32(m.header)) != m.crc:
+        raise ValueError(f"{path} is damaged: an array fails its CRC check; make the shard again")
+
+
+def read_shards(paths, keys=("log_contrast", "actuation_rad", "target_rad")) -> dict:
+    """The named arrays of shard files, concatenated along the samples.
+
+    Each array is read straight from its file into its place in the result, its CRC checked: no
+    intermediate copy, so loading needs the result's memory only. (``np.load`` reads a zip member in
+    small pieces, several times slower, and concatenating the shards afterwards doubles the memory.)
+    """
+    paths = [Path(p) for p in paths]
+    members = [_shard_members(p, keys) for p in paths]
+    loaded = [None if m is not None else _np_load(p, keys) for p, m in zip(paths, members)]
+    out = {}
+    for name in keys:
+        parts = [(m[name].shape, m[name].dtype) if m is not None else (a[name].shape, a[name].dtype)
+                 for m, a in zip(members, loaded)]
+        rest, dtype = parts[0][0][1:], parts[0][1]
+        for p, (shape, dt) in zip(paths, parts):
+            if shape[1:] != rest or dt != dtype:
+                raise ValueError(f"{p}: {name} is {dt}{list(shape)}, the first shard's {dtype}{[None, *rest]}")
+        res = np.empty((sum(shape[0] for shape, _ in parts),) + rest, dtype=dtype)
+        i = 0
+        for p, m, a, (shape, _) in zip(paths, members, loaded, parts):
+            if m is not None:
+                _read_member(p, m[name], res[i:i + shape[0]])
+            else:
+                res[i:i + shape[0]] = a[name]
+            i += shape[0]
+        out[name] = res
+    return out
+
+
+def _np_load(path: Path, keys) -> dict:
+    with np.load(path) as z:
+        return {name: z[name] for name in keys}
+
+
+def shard_indices(directory, shards=None) -> list[int]:
+    """The shards to read: those given, or all present, in order (none present is refused)."""
     spec = read_spec(directory)
     ks = [k for k in range(spec.num_shards) if shard_path(directory, k).exists()] if shards is None else list(shards)
     if not ks:
         raise FileNotFoundError(f"{directory} holds no shard yet: run lowfc data generate")
-    parts = {k: [] for k in keys}
-    for k in ks:
-        with np.load(shard_path(directory, k)) as z:
-            for name in keys:
-                parts[name].append(z[name])
-    return {name: np.concatenate(v) for name, v in parts.items()}
+    return ks
+
+
+def load_arrays(directory, shards=None, keys=("log_contrast", "actuation_rad", "target_rad")) -> dict:
+    """Concatenate arrays of the shards on disk (default: all present, in order)."""
+    return read_shards([shard_path(directory, k) for k in shard_indices(directory, shards)], keys)

@@ -277,7 +277,7 @@ def datasets(directories, keys) -> tuple[dict, list[int]]:
     """(arrays, shard indices) of several dataset directories trained on as one, in the order given
     (validation takes the last shards, so the last directory's). They must share the instrument,
     the shard size and the stored contrast floor (the recipes and policies may differ)."""
-    from .dataset import load_arrays
+    from .dataset import read_shards, shard_indices
 
     seen = [Path(d).resolve() for d in directories]
     if len(set(seen)) < len(seen):
@@ -294,14 +294,8 @@ def datasets(directories, keys) -> tuple[dict, list[int]]:
         if sp.shard_size != specs[0].shard_size:
             raise ValueError(f"{d} holds shards of {sp.shard_size} pairs, {directories[0]} of {specs[0].shard_size}: "
                              f"datasets trained on together must share the shard size")
-    parts, shards = [], []
-    for d, sp in zip(directories, specs):
-        have = [k for k in range(sp.num_shards) if shard_path(d, k).exists()]
-        if not have:
-            raise FileNotFoundError(f"{d} holds no shard yet: run lowfc data generate")
-        parts.append(load_arrays(d, have, keys))
-        shards += [len(shards) + i for i in range(len(have))]
-    return {k: np.concatenate([p[k] for p in parts]) for k in keys}, shards
+    paths = [shard_path(d, k) for d in directories for k in shard_indices(d)]
+    return read_shards(paths, keys), list(range(len(paths)))
 
 
 def _data_record(directories, gen: dict, workers: int) -> dict:

@@ -1,13 +1,14 @@
 """The training-data recipe: the paper's statistics, the randomisation ranges, seeded shards."""
 
 import json
+import zipfile
 
 import numpy as np
 import pytest
 import torch
 from pydantic import ValidationError
 
-from service.learning.dataset import DatasetSpec, generate, generate_shard, load_arrays, shard_path
+from service.learning.dataset import DatasetSpec, generate, generate_shard, load_arrays, read_shards, shard_path
 from service.learning.recipe import DataRecipe, Generator
 
 from .conftest import tiny_config
@@ -133,6 +134,46 @@ def test_shards_are_seeded_and_resumable(tmp_path):
         generate(tmp_path, other)
 
 
+def test_shards_read_straight_into_the_result_as_numpy_reads_them_and_damage_is_refused(tiny_dataset, tmp_path):
+    """read_shards gives np.load's arrays, concatenated; a compressed shard is read through np.load; a
+    flipped byte, a truncated file, a missing array and shards that disagree are refused, naming what."""
+    import shutil
+
+    keys = ("log_contrast", "actuation_rad", "target_rad", "photons", "misaligned")
+    paths = [shard_path(tiny_dataset, k) for k in range(3)]
+    got = read_shards(paths, keys)
+    for name in keys:
+        want = []
+        for p in paths:
+            with np.load(p) as z:
+                want.append(z[name])
+        np.testing.assert_array_equal(got[name], np.concatenate(want))
+        assert got[name].dtype == want[0].dtype and got[name].flags.c_contiguous
+    with np.load(paths[0]) as z:
+        np.savez_compressed(tmp_path / "compressed.npz", **{k: z[k] for k in z.files})
+    mixed = read_shards([tmp_path / "compressed.npz", paths[1]], keys)
+    np.testing.assert_array_equal(mixed["log_contrast"], got["log_contrast"][:400])
+
+    damaged = tmp_path / "damaged.npz"
+    shutil.copy(paths[0], damaged)
+    raw = bytearray(damaged.read_bytes())
+    at = raw.index(b"log_contrast.npy") + 400  # inside that array's data
+    raw[at] ^= 0xFF
+    damaged.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="damaged.npz is damaged: an array fails its CRC"):
+        read_shards([damaged], ("log_contrast",))
+    truncated = tmp_path / "truncated.npz"  # a shard cut short loses its zip directory
+    full = paths[0].read_bytes()
+    truncated.write_bytes(full[:len(full) // 2])
+    with pytest.raises(zipfile.BadZipFile):
+        read_shards([truncated], ("log_contrast",))
+    with pytest.raises(KeyError, match="holds no array 'no_such'"):
+        read_shards(paths[:1], ("no_such",))
+    np.savez(tmp_path / "other.npz", log_contrast=np.zeros((5, 2, 3, 3), np.float16))
+    with pytest.raises(ValueError, match="other.npz: log_contrast is float16"):
+        read_shards([paths[0], tmp_path / "other.npz"], ("log_contrast",))
+
+
 @pytest.mark.parametrize("fields,word", [
     ({"gain_range": (1.5, 0.5)}, "gain_range"),
     ({"photons_per_frame": (0, 10)}, "photons_per_frame"),
@@ -186,3 +227,26 @@ def test_the_sign_prior_given_the_actuation(tiny_instrument):
     balanced = load_recipe("models/recipes/vampires-vvc-35.json")
     assert (balanced.sign_flip_probability, balanced.gain_range) == (0.0, (0.01, 1.5))
     assert 0.47 < agreement(balanced.model_copy(update={"higher_order_noll": (22, 45)})) < 0.57
+
+
+def test_bench_data_times_both_ways_of_loading_the_same_arrays(tiny_dataset, tmp_path):
+    """lowfc bench data: np.load + concatenate against read_shards on a dataset's first shards, a table and
+    JSON whose sizes are the dataset's; bad counts and a missing dataset are refused."""
+    from tests.test_cli import lowfc
+
+    out = tmp_path / "data.json"
+    res = lowfc("bench", "data", str(tiny_dataset), "--shards", "2", "--repeats", "1", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    arrays = load_arrays(tiny_dataset, [0, 1])
+    assert doc["shards"] == 2 and doc["pairs"] == 400
+    assert doc["result_MB"] == pytest.approx(sum(a.nbytes for a in arrays.values()) / 1e6)
+    assert [r["method"] for r in doc["rows"]] == ["np.load + concatenate", "read_shards"]
+    for r in doc["rows"]:
+        assert r["seconds"] > 0 and r["MB_per_s"] == pytest.approx(doc["result_MB"] / r["seconds"])
+        assert r["peak_MB"] >= doc["result_MB"] * 0.99  # at least the result itself
+    assert "read_shards" in res.stdout
+    res = lowfc("bench", "data", str(tiny_dataset), "--shards", "0")
+    assert res.returncode == 2 and "--shards and --repeats must be at least 1" in res.stderr
+    res = lowfc("bench", "data", str(tmp_path / "nothing"))
+    assert res.returncode == 2 and "nothing" in res.stderr
