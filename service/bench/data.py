@@ -50,7 +50,7 @@ def run(directory, json_path: str | None = None, shards: int = 6, repeats: int =
         raise ValueError(f"--shards and --repeats must be at least 1, got {shards} and {repeats}")
     paths = [shard_path(directory, k) for k in shard_indices(directory)[:shards]]
     result_bytes = sum(a.nbytes for a in read_shards(paths, KEYS).values())
-    pairs = len(read_shards(paths[:1], ("target_rad",))["target_rad"]) * len(paths)  # whole shards
+    pairs = len(read_shards(paths, ("target_rad",))["target_rad"])
     ways = {"np.load + concatenate": lambda: _np_load_then_concatenate(paths),
             "read_shards": lambda: read_shards(paths, KEYS)}
     times = {name: float("inf") for name in ways}

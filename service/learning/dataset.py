@@ -289,8 +289,9 @@ def read_shards(paths, keys=("log_contrast", "actuation_rad", "target_rad")) -> 
     """The named arrays of shard files, concatenated along the samples.
 
     Each array is read straight from its file into its place in the result, its CRC checked: no
-    intermediate copy, so loading needs the result's memory only. (``np.load`` reads a zip member in
-    small pieces, several times slower, and concatenating the shards afterwards doubles the memory.)
+    intermediate copy, so loading needs the result's memory only (a compressed shard, which np.savez
+    does not write, goes through ``np.load``). ``np.load`` of every shard and a concatenation, as
+    before, is slower and needs twice the memory: ``lowfc bench data`` times both.
     """
     paths = [Path(p) for p in paths]
     members = [_shard_members(p, keys) for p in paths]
