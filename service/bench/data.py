@@ -4,8 +4,8 @@ It reads the arrays that ``lowfc train`` reads (frames, DM changes, targets) fro
 shards of a dataset directory in two ways, taking turns: ``np.load`` of each shard then one
 concatenation (how the shards were loaded before ``dataset.read_shards``), and ``read_shards``, which
 reads each array straight into its place in the result and checks its CRC. Best of ``repeats`` runs
-after one untimed run each, so both read from the page cache once the first has warmed it: the figure
-is the CPU cost of loading, not the disk's speed. The peak memory is what ``tracemalloc`` sees numpy
+each, after one untimed run of each way, so both read from the page cache: the figure is the CPU cost
+of loading, not the disk's speed. The peak memory is what ``tracemalloc`` sees numpy
 allocate during one run, beside the result's own size.
 """
 
@@ -49,14 +49,16 @@ def run(directory, json_path: str | None = None, shards: int = 6, repeats: int =
     if shards < 1 or repeats < 1:
         raise ValueError(f"--shards and --repeats must be at least 1, got {shards} and {repeats}")
     paths = [shard_path(directory, k) for k in shard_indices(directory)[:shards]]
-    result_bytes = sum(a.nbytes for a in read_shards(paths, KEYS).values())
-    pairs = len(read_shards(paths, ("target_rad",))["target_rad"])
     ways = {"np.load + concatenate": lambda: _np_load_then_concatenate(paths),
             "read_shards": lambda: read_shards(paths, KEYS)}
+    first = ways["read_shards"]()  # also the warm-up of the page cache
+    result_bytes, pairs = sum(a.nbytes for a in first.values()), len(first["target_rad"])
+    del first
+    ways["np.load + concatenate"]()
     times = {name: float("inf") for name in ways}
     for _ in range(repeats):  # taking turns, so that both see the same machine
         for name, fn in ways.items():
-            times[name] = min(times[name], best_time_s(fn, 1, warmup=1))
+            times[name] = min(times[name], best_time_s(fn, 1, warmup=0))
     rows = []
     for name, fn in ways.items():
         t = times[name]
