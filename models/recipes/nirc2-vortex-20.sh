@@ -8,26 +8,29 @@
 #  2. LOW_FLUX_ROUNDS (4) on-policy rounds from that mean over models/recipes/nirc2-low-flux.json (the same
 #     instruments at 3e5-3e7 photons a frame, a tenth of the loops ideal and a tenth noise-free), seeds
 #     101-104; the mean of their weights is $WORK/low-flux/mean.
-#  3. That mean fine-tuned for 3 epochs at a peak learning rate of LAST_LR (4e-3) on the loops of both phases
-#     together (270 000 pairs; lowfc train --data A,B,...: DAgger's aggregate of what the rounds' loops met):
-#     the model. The loops' generation is counted once (training.datasets_counted), in the rounds' cards.
+#  3. That mean fine-tuned for LAST_EPOCHS (6) epochs at a peak learning rate of LAST_LR (4e-3) on the loops
+#     of both phases together (270 000 pairs; lowfc train --data A,B,...: DAgger's aggregate of what the rounds'
+#     loops met): the model. The loops' generation is counted once (training.datasets_counted), in the rounds'
+#     cards.
 # Every round of both phases fine-tunes at a peak learning rate of ROUND_LR (2e-3). The model before this one
-# (commit 3324f64) was this recipe with every round and the last step at 5e-4.
+# (commit 5823edc) was this recipe with LAST_EPOCHS=3 and WORK=data/v8; the one before that (commit 3324f64),
+# with every round and the last step at 5e-4 too.
 # LOW_RECIPE and LOW: another recipe for step 2's rounds, and the directory they go to (a variant tried with
-# models/recipes/nirc2-rounds.json, docs/results.md). ROUND_LR= (empty) and LAST_LR=5e-4 with
+# models/recipes/nirc2-rounds.json, docs/results.md). ROUND_LR= (empty), LAST_LR=5e-4 and LAST_EPOCHS=3 with
 # WORK=data/nirc2-vortex-20-v4 are the chain of the model of commit 3324f64.
 # The recipe before this one (the shipped model of commit e81e684: 5 mixed rounds, their mean trained 6 epochs
 # on their loops, in float32 on one thread) is `git show e81e684:models/recipes/nirc2-vortex-20.sh`.
 #   bash models/recipes/nirc2-vortex-20.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-WORK=${WORK:-data/v8}
+WORK=${WORK:-data/v9}
 OUT=${OUT:-models/nirc2-vortex-20}
 ROUNDS=5
 LOW_FLUX_ROUNDS=${LOW_FLUX_ROUNDS:-4}
 LOW_RECIPE=${LOW_RECIPE:-models/recipes/nirc2-low-flux.json}
 ROUND_LR=${ROUND_LR-2e-3}
 LAST_LR=${LAST_LR:-4e-3}
+LAST_EPOCHS=${LAST_EPOCHS:-6}
 ROUND_FLAGS=()
 [ -z "$ROUND_LR" ] || ROUND_FLAGS=(--loop-learning-rate "$ROUND_LR")
 export OMP_NUM_THREADS=1
@@ -56,5 +59,5 @@ average_models([f'{sys.argv[1]}/r{k}' for k in range(1, int(sys.argv[2]) + 1)], 
 loops=()
 for k in $(seq 1 $ROUNDS); do loops+=("$WORK/rounds/nirc2-vortex-20-mean-loop$k"); done
 for k in $(seq 1 "$LOW_FLUX_ROUNDS"); do loops+=("$LOW/loop$k"); done
-lowfc train --init "$LOW/mean" --data "$(IFS=,; echo "${loops[*]}")" --out "$OUT" --epochs 3 --learning-rate "$LAST_LR" \
-    "${FLAGS[@]}"
+lowfc train --init "$LOW/mean" --data "$(IFS=,; echo "${loops[*]}")" --out "$OUT" --epochs "$LAST_EPOCHS" \
+    --learning-rate "$LAST_LR" "${FLAGS[@]}"

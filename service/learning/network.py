@@ -123,6 +123,19 @@ class InputNormalisation:
         c = 10.0 ** log_pair.float()
         return self.difference(c[:, :1], c[:, 1:2])
 
+    def from_stored(self, log_pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Stored log contrast (B, 2, ny, nx), torch -> (``soft_log`` of it, float32; the difference
+        channel, or None with two channels): the same values to the bit as ``soft_log`` and
+        ``difference_from_log``, from one power of ten, in place (about 1.5 times faster)."""
+        c = torch.pow(10.0, log_pair.float())
+        diff = None
+        if self.channels == 3:
+            diff = torch.sub(c[:, :1], c[:, 1:2]).div_(self.difference_scale).asinh_()
+            diff.div_(float(np.arcsinh(1.0 / self.difference_scale)))
+        if self.soft_floor <= 0:
+            return log_pair.float(), diff
+        return c.add_(self.soft_floor).log10_(), diff
+
     def inputs(self, power: np.ndarray, previous: np.ndarray) -> np.ndarray:
         """(B, ny, nx) power frames, current and previous -> the network's (B, channels, ny, nx) input."""
         c, cp = self.contrast(power), self.contrast(previous)

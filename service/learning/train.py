@@ -168,19 +168,24 @@ class TrainResult:
 
 class PairData:
     """In-memory frames (float16), actuations and targets, normalised per batch. The non-linear
-    parts of the map (the soft floor, the difference channel) are made once at load, into copies."""
+    parts of the map (the soft floor, the difference channel) are made once at load, into copies,
+    or with ``in_place`` the soft floor over the stored frames themselves (``arrays["log_contrast"]``
+    then holds the soft log: for a caller that drops its arrays, one copy of the frames fewer in
+    memory, 4.4 GB for the 270 000 pairs of the shipped model's last step)."""
 
-    def __init__(self, arrays: dict, norm: InputNormalisation):
+    def __init__(self, arrays: dict, norm: InputNormalisation, in_place: bool = False):
         stored = torch.from_numpy(np.ascontiguousarray(arrays["log_contrast"]))
-        self.frames = stored if norm.soft_floor <= 0 else torch.empty_like(stored)
+        self.frames = stored if norm.soft_floor <= 0 or in_place else torch.empty_like(stored)
         self.difference = None if norm.channels == 2 else torch.empty_like(stored[:, :1])
         if norm.soft_floor > 0 or self.difference is not None:
-            for i in range(0, stored.shape[0], 4096):
-                chunk = stored[i:i + 4096]
+            # Chunks of 256 pairs keep the float32 intermediates in cache: 270 000 pairs take about a
+            # sixth of what chunks of 4096 and a power of ten per channel took.
+            for i in range(0, stored.shape[0], 256):
+                frames, difference = norm.from_stored(stored[i:i + 256])
                 if norm.soft_floor > 0:
-                    self.frames[i:i + 4096] = norm.soft_log(chunk.float())
+                    self.frames[i:i + 256] = frames
                 if self.difference is not None:
-                    self.difference[i:i + 4096] = norm.difference_from_log(chunk)
+                    self.difference[i:i + 256] = difference
         self.act = torch.from_numpy(np.ascontiguousarray(arrays["actuation_rad"], dtype=np.float32))
         self.target = torch.from_numpy(np.ascontiguousarray(arrays["target_rad"], dtype=np.float32))
         self.initial = (None if "initial_rad" not in arrays
@@ -339,7 +344,7 @@ def _load_checkpoint(directory: Path, net, opt, sched, expect: dict):
 def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm: InputNormalisation,
           settings: TrainSettings, checkpoint_dir=None, resume: bool = False, progress=None,
           epoch_callback=None, symmetries=(), rank_shards: RankShards | None = None,
-          init: tuple[str, dict] | None = None, flip_group=()) -> TrainResult:
+          init: tuple[str, dict] | None = None, flip_group=(), in_place: bool = False) -> TrainResult:
     """Train a network on in-memory arrays (``dataset.load_arrays``); see the module docstring.
 
     ``symmetries`` (``symmetry.find_symmetries`` of the data's instrument): with
@@ -348,7 +353,8 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     shards (see the module docstring); ``shard_sizes`` is then unused. ``flip_group`` (mode
     positions, ``symmetry.invisible_sign_flip``): with ``settings.resolve_flip``, its signs are
     scored up to their common flip and half of each training batch is in reverse time (the
-    arrays then need ``initial_rad``).
+    arrays then need ``initial_rad``). ``in_place``: the frames' soft floor is applied over
+    ``arrays["log_contrast"]`` (``PairData``), for a caller done with its arrays.
 
     ``progress(fraction_of_epoch)`` is called during an epoch, ``epoch_callback(epoch, row)``
     after each one (an Optuna pruner hooks in there and may raise to stop the run).
@@ -358,7 +364,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     torch.set_num_threads(threads)
     try:
         result = _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resume, progress,
-                        epoch_callback, symmetries, rank_shards, init, flip_group, ranks)
+                        epoch_callback, symmetries, rank_shards, init, flip_group, ranks, in_place)
     finally:
         torch.set_num_threads(threads_before)  # what the process ran with, for what it does next
     result.threads = threads
@@ -366,7 +372,7 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
 
 
 def _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resume, progress, epoch_callback,
-           symmetries, rank_shards, init, flip_group, ranks) -> TrainResult:
+           symmetries, rank_shards, init, flip_group, ranks, in_place) -> TrainResult:
     if net_config.in_channels != norm.channels:
         raise ValueError(f"the network takes {net_config.in_channels} input channels, the normalisation makes "
                          f"{norm.channels}")
@@ -381,7 +387,7 @@ def _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resu
         group = torch.zeros(net_config.num_modes, dtype=torch.bool)
         group[list(flip_group)] = True
     torch.manual_seed(settings.seed)
-    data = PairData(arrays, norm)
+    data = PairData(arrays, norm, in_place)
     if rank_shards is None:
         tr, va = _split(shard_sizes, settings.validation_fraction)
         global_train = len(tr)

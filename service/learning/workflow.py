@@ -219,7 +219,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
                            f"(MAE {row['val_mae_rad']:.4f} rad, BCE {row['val_bce']:.4f}), "
                            f"sign accuracy {row['val_sign_accuracy']:.3f}, {row['seconds'] / 60:.1f} min")
                        if console is not None else None, symmetries=symmetries, rank_shards=rank_shards,
-                       init=init, flip_group=flip_group)
+                       init=init, flip_group=flip_group, in_place=True)
     cfg = spec.instrument_config
     data = _data_record(data_dirs, gen, workers)
     sets = data.get("datasets", [data])  # one record per dataset trained on

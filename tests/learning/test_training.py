@@ -348,6 +348,31 @@ def test_training_batches_carry_the_soft_floor_and_leave_the_arrays_alone(tiny_d
     assert not torch.allclose(frames, PairData(arrays, norm).batch(torch.arange(10))[0], atol=1e-2)
 
 
+def test_stored_frames_map_in_one_pass_to_the_bit_and_in_place_on_request(tiny_dataset, tiny_instrument):
+    arrays, _, spec = _data(tiny_dataset)
+    stored = arrays["log_contrast"].copy()
+    norm = tiny_norm(tiny_instrument, spec.recipe)
+    log = torch.as_tensor(stored)
+    for kw in ({"soft_floor": 1e-4, "difference_scale": 3e-4}, {"soft_floor": 1e-4}, {"difference_scale": 3e-4}, {}):
+        n = type(norm)(peak=norm.peak, log_floor=norm.log_floor, **kw)
+        frames, difference = n.from_stored(log)
+        assert torch.equal(frames, n.soft_log(log.float()))  # the two-pass map of the models before, to the bit
+        if n.channels == 3:
+            assert torch.equal(difference, n.difference_from_log(log))
+        else:
+            assert difference is None
+        copied = PairData(arrays, n)
+        np.testing.assert_array_equal(arrays["log_contrast"], stored)  # a copy: the arrays are left alone
+        own = {k: v.copy() for k, v in arrays.items()}
+        mine = PairData(own, n, in_place=True)
+        idx = torch.arange(0, len(copied), 7)
+        for a, b in zip(copied.batch(idx), mine.batch(idx)):
+            assert torch.equal(a, b)
+        assert mine.frames.data_ptr() == torch.from_numpy(own["log_contrast"]).data_ptr()  # no second copy
+        if n.soft_floor > 0:
+            assert not np.array_equal(own["log_contrast"], stored)  # the caller's frames now hold the soft log
+
+
 def test_a_difference_channel_model_trains_and_its_loop_path_matches_the_batch_and_torch(tiny_dataset,
                                                                                          tiny_instrument, tmp_path):
     from service.learning.workflow import train_model
