@@ -399,7 +399,8 @@ def bench_data(
     repeats: Annotated[int, typer.Option(help="timed runs of each way; the best is kept")] = 3,
 ):
     """Loading a dataset's training arrays: np.load and a concatenation, against dataset.read_shards (straight
-    into the result, CRC checked); seconds, MB/s and peak memory."""
+    into the result, CRC checked); seconds, MB/s and peak memory. Then the frames' map to the network's
+    inputs (train.PairData) against the two passes of before."""
     from .bench import data as bench
 
     try:

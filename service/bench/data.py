@@ -7,11 +7,17 @@ reads each array straight into its place in the result and checks its CRC. Best 
 each, after one untimed run of each way, so both read from the page cache: the figure is the CPU cost
 of loading, not the disk's speed. The peak memory is what ``tracemalloc`` sees numpy
 allocate during one run, beside the result's own size.
+
+Then it times what ``lowfc train`` does next with the frames, the map to the network's input
+channels with the shipped recipe's ``--soft-floor 1e-4 --difference-scale 3e-4`` (``train.PairData``),
+on torch's threads as training runs it: the two passes of before (a power of ten per channel, chunks of
+4096 pairs) against ``PairData`` (one power of ten, chunks of 256), into new arrays and in place over
+the stored frames (which ``lowfc train`` does; the copy that it overwrites is made outside the timing).
 """
 
 from __future__ import annotations
 
-from .common import best_time_s, machine_info, write_json
+from .common import best_time_s, machine_info, set_torch_threads, write_json
 
 __all__ = ["KEYS", "run"]
 
@@ -27,6 +33,53 @@ def _np_load_then_concatenate(paths) -> dict:
             for k in KEYS:
                 parts[k].append(z[k])
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _two_passes(stored, norm) -> tuple:
+    """The input map of ``PairData`` before ``InputNormalisation.from_stored``: kept as the reference."""
+    import torch
+
+    frames, difference = torch.empty_like(stored), torch.empty_like(stored[:, :1])
+    for i in range(0, stored.shape[0], 4096):
+        chunk = stored[i:i + 4096]
+        frames[i:i + 4096] = norm.soft_log(chunk.float())
+        difference[i:i + 4096] = norm.difference_from_log(chunk)
+    return frames, difference
+
+
+def _mapping_rows(arrays: dict, repeats: int) -> list[dict]:
+    import time
+
+    import torch
+
+    from ..learning.network import InputNormalisation
+    from ..learning.train import PairData
+
+    norm = InputNormalisation(peak=1.0, soft_floor=1e-4, difference_scale=3e-4)
+    stored = torch.from_numpy(arrays["log_contrast"])
+
+    def in_place():
+        own = dict(arrays, log_contrast=arrays["log_contrast"].copy())
+        t0 = time.perf_counter()
+        PairData(own, norm, in_place=True)
+        return time.perf_counter() - t0
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        fn()
+        return time.perf_counter() - t0
+
+    ways = {"two passes, chunks of 4096 (before)": lambda: timed(lambda: _two_passes(stored, norm)),
+            "PairData, into new arrays": lambda: timed(lambda: PairData(arrays, norm)),
+            "PairData, in place (lowfc train)": in_place}
+    best = {name: float("inf") for name in ways}
+    for run in range(repeats + 1):  # taking turns; the first round warms up
+        for name, fn in ways.items():
+            t = fn()
+            if run:
+                best[name] = min(best[name], t)
+    pairs = len(stored)
+    return [{"method": name, "seconds": t, "seconds_per_100k_pairs": t * 1e5 / pairs} for name, t in best.items()]
 
 
 def _peak_bytes(fn) -> int:
@@ -64,8 +117,12 @@ def run(directory, json_path: str | None = None, shards: int = 6, repeats: int =
         t = times[name]
         rows.append({"method": name, "seconds": t, "MB_per_s": result_bytes / 1e6 / t,
                      "seconds_per_100k_pairs": t * 1e5 / pairs, "peak_MB": _peak_bytes(fn) / 1e6})
+    threads = set_torch_threads(None)
+    mapping = _mapping_rows(read_shards(paths, KEYS), repeats)
     doc = {"benchmark": "data", "directory": str(directory), "shards": len(paths), "pairs": pairs,
-           "result_MB": result_bytes / 1e6, "repeats": repeats, "machine": machine_info(), "rows": rows}
+           "result_MB": result_bytes / 1e6, "repeats": repeats, "machine": machine_info(), "rows": rows,
+           "input_mapping": {"soft_floor": 1e-4, "difference_scale": 3e-4, "torch_threads": threads,
+                             "rows": mapping}}
     console = Console()
     table = Table(title=f"lowfc bench data: {len(paths)} shards of {directory} ({pairs} pairs, "
                         f"{result_bytes / 1e6:.0f} MB of training arrays), best of {repeats}")
@@ -74,6 +131,13 @@ def run(directory, json_path: str | None = None, shards: int = 6, repeats: int =
     for r in rows:
         table.add_row(r["method"], f"{r['seconds']:.2f}", f"{r['MB_per_s']:.0f}", f"{r['seconds_per_100k_pairs']:.1f}",
                       f"{r['peak_MB']:.0f}")
+    console.print(table)
+    table = Table(title=f"the frames' map to the network's inputs (soft floor 1e-4, difference channel), "
+                        f"{threads} torch threads, best of {repeats}")
+    for head in ("method", "s", "s per 100k pairs"):
+        table.add_column(head, justify="left" if head == "method" else "right")
+    for r in mapping:
+        table.add_row(r["method"], f"{r['seconds']:.2f}", f"{r['seconds_per_100k_pairs']:.1f}")
     console.print(table)
     write_json(doc, json_path, console)
     return doc

@@ -126,7 +126,7 @@ class InputNormalisation:
     def from_stored(self, log_pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Stored log contrast (B, 2, ny, nx), torch -> (``soft_log`` of it, float32; the difference
         channel, or None with two channels): the same values to the bit as ``soft_log`` and
-        ``difference_from_log``, from one power of ten, in place (about 1.5 times faster)."""
+        ``difference_from_log``, from one power of ten and with in-place arithmetic on it."""
         c = torch.pow(10.0, log_pair.float())
         diff = None
         if self.channels == 3:

@@ -178,8 +178,8 @@ class PairData:
         self.frames = stored if norm.soft_floor <= 0 or in_place else torch.empty_like(stored)
         self.difference = None if norm.channels == 2 else torch.empty_like(stored[:, :1])
         if norm.soft_floor > 0 or self.difference is not None:
-            # Chunks of 256 pairs keep the float32 intermediates in cache: 270 000 pairs take about a
-            # sixth of what chunks of 4096 and a power of ten per channel took.
+            # Chunks of 256 pairs keep the float32 intermediates in cache (lowfc bench data times this
+            # against the two passes over chunks of 4096 of before).
             for i in range(0, stored.shape[0], 256):
                 frames, difference = norm.from_stored(stored[i:i + 256])
                 if norm.soft_floor > 0:

@@ -246,6 +246,13 @@ def test_bench_data_times_both_ways_of_loading_the_same_arrays(tiny_dataset, tmp
         assert r["seconds"] > 0 and r["MB_per_s"] == pytest.approx(doc["result_MB"] / r["seconds"])
         assert r["peak_MB"] >= doc["result_MB"] * 0.99  # at least the result itself
     assert "read_shards" in res.stdout
+    mapping = doc["input_mapping"]
+    assert mapping["soft_floor"] == 1e-4 and mapping["difference_scale"] == 3e-4 and mapping["torch_threads"] >= 1
+    assert [r["method"] for r in mapping["rows"]] == ["two passes, chunks of 4096 (before)", "PairData, into new arrays",
+                                                      "PairData, in place (lowfc train)"]
+    for r in mapping["rows"]:
+        assert r["seconds"] > 0 and r["seconds_per_100k_pairs"] == pytest.approx(r["seconds"] * 1e5 / 400)
+    assert "PairData, in place" in res.stdout
     res = lowfc("bench", "data", str(tiny_dataset), "--shards", "0")
     assert res.returncode == 2 and "--shards and --repeats must be at least 1" in res.stderr
     res = lowfc("bench", "data", str(tmp_path / "nothing"))
