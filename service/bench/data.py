@@ -22,6 +22,7 @@ from .common import best_time_s, machine_info, set_torch_threads, write_json
 __all__ = ["KEYS", "run"]
 
 KEYS = ("log_contrast", "actuation_rad", "target_rad")
+SOFT_FLOOR, DIFFERENCE_SCALE = 1e-4, 3e-4  # the shipped recipe's --soft-floor and --difference-scale
 
 
 def _np_load_then_concatenate(paths) -> dict:
@@ -55,7 +56,7 @@ def _mapping_rows(arrays: dict, repeats: int) -> list[dict]:
     from ..learning.network import InputNormalisation
     from ..learning.train import PairData
 
-    norm = InputNormalisation(peak=1.0, soft_floor=1e-4, difference_scale=3e-4)
+    norm = InputNormalisation(peak=1.0, soft_floor=SOFT_FLOOR, difference_scale=DIFFERENCE_SCALE)
     stored = torch.from_numpy(arrays["log_contrast"])
 
     def in_place():
@@ -104,9 +105,8 @@ def run(directory, json_path: str | None = None, shards: int = 6, repeats: int =
     paths = [shard_path(directory, k) for k in shard_indices(directory)[:shards]]
     ways = {"np.load + concatenate": lambda: _np_load_then_concatenate(paths),
             "read_shards": lambda: read_shards(paths, KEYS)}
-    first = ways["read_shards"]()  # also the warm-up of the page cache
+    first = ways["read_shards"]()  # also the warm-up of the page cache, and the mapping's arrays
     result_bytes, pairs = sum(a.nbytes for a in first.values()), len(first["target_rad"])
-    del first
     ways["np.load + concatenate"]()
     times = {name: float("inf") for name in ways}
     for _ in range(repeats):  # taking turns, so that both see the same machine
@@ -118,26 +118,25 @@ def run(directory, json_path: str | None = None, shards: int = 6, repeats: int =
         rows.append({"method": name, "seconds": t, "MB_per_s": result_bytes / 1e6 / t,
                      "seconds_per_100k_pairs": t * 1e5 / pairs, "peak_MB": _peak_bytes(fn) / 1e6})
     threads = set_torch_threads(None)
-    mapping = _mapping_rows(read_shards(paths, KEYS), repeats)
+    mapping = _mapping_rows(first, repeats)
     doc = {"benchmark": "data", "directory": str(directory), "shards": len(paths), "pairs": pairs,
            "result_MB": result_bytes / 1e6, "repeats": repeats, "machine": machine_info(), "rows": rows,
-           "input_mapping": {"soft_floor": 1e-4, "difference_scale": 3e-4, "torch_threads": threads,
+           "input_mapping": {"soft_floor": SOFT_FLOOR, "difference_scale": DIFFERENCE_SCALE, "torch_threads": threads,
                              "rows": mapping}}
     console = Console()
-    table = Table(title=f"lowfc bench data: {len(paths)} shards of {directory} ({pairs} pairs, "
-                        f"{result_bytes / 1e6:.0f} MB of training arrays), best of {repeats}")
-    for head in ("method", "s", "MB/s", "s per 100k pairs", "peak MB"):
-        table.add_column(head, justify="left" if head == "method" else "right")
-    for r in rows:
-        table.add_row(r["method"], f"{r['seconds']:.2f}", f"{r['MB_per_s']:.0f}", f"{r['seconds_per_100k_pairs']:.1f}",
-                      f"{r['peak_MB']:.0f}")
-    console.print(table)
-    table = Table(title=f"the frames' map to the network's inputs (soft floor 1e-4, difference channel), "
-                        f"{threads} torch threads, best of {repeats}")
-    for head in ("method", "s", "s per 100k pairs"):
-        table.add_column(head, justify="left" if head == "method" else "right")
-    for r in mapping:
-        table.add_row(r["method"], f"{r['seconds']:.2f}", f"{r['seconds_per_100k_pairs']:.1f}")
-    console.print(table)
+    columns = {"s": ("seconds", "{:.2f}"), "MB/s": ("MB_per_s", "{:.0f}"),
+               "s per 100k pairs": ("seconds_per_100k_pairs", "{:.1f}"), "peak MB": ("peak_MB", "{:.0f}")}
+    for title, table_rows in ((f"lowfc bench data: {len(paths)} shards of {directory} ({pairs} pairs, "
+                               f"{result_bytes / 1e6:.0f} MB of training arrays), best of {repeats}", rows),
+                              (f"the frames' map to the network's inputs (soft floor {SOFT_FLOOR:g}, difference "
+                               f"channel), {threads} torch threads, best of {repeats}", mapping)):
+        table = Table(title=title)
+        shown = {head: c for head, c in columns.items() if c[0] in table_rows[0]}
+        table.add_column("method")
+        for head in shown:
+            table.add_column(head, justify="right")
+        for r in table_rows:
+            table.add_row(r["method"], *(fmt.format(r[key]) for key, fmt in shown.values()))
+        console.print(table)
     write_json(doc, json_path, console)
     return doc
