@@ -90,6 +90,9 @@ def evaluate(
     td_precision: Annotated[Optional[str], typer.Option(
         help="td, td-robust, td-modes, model-based: TD's dense layers, fp32 (the export) or int8 (quantised at load; "
              "the files get an -int8 suffix)")] = None,
+    td_views: Annotated[Optional[str], typer.Option(
+        help="td, td-robust, td-modes, model-based: TD's estimate averaged over the instrument's frame symmetries "
+             "(group, the default) or of the pair alone (single; the files get a -single suffix)")] = None,
     record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,
     out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
 ):
@@ -98,7 +101,7 @@ def evaluate(
 
     from threadpoolctl import threadpool_limits
 
-    from .estimators.tokyo_drift import PRECISIONS
+    from .estimators.tokyo_drift import PRECISIONS, VIEWS
     from .evaluation import run_campaign
     from .evaluation.campaigns import CAMPAIGNS
 
@@ -109,12 +112,17 @@ def evaluate(
         if v is not None and v < 0 or (flag == "--photons" and v is not None and v <= 0):
             _fail(f"{flag} must be positive, got {v}")
     options = {k: v for k, v in (("iterations", iterations), ("model", model), ("higher_order", higher_order),
-                                 ("bandwidth", bandwidth), ("lyot_shift", lyot_shift), ("td_precision", td_precision))
+                                 ("bandwidth", bandwidth), ("lyot_shift", lyot_shift), ("td_precision", td_precision),
+                                 ("td_views", td_views))
                if v is not None}
     if td_precision is not None and td_precision not in PRECISIONS:
         _fail(f"--td-precision must be one of {', '.join(PRECISIONS)}, got {td_precision!r}")
+    if td_views is not None and td_views not in VIEWS:
+        _fail(f"--td-views must be one of {', '.join(VIEWS)}, got {td_views!r}")
     if record and td_precision not in (None, "fp32"):
         _fail("--record writes the model card's metrics, which are of its float32 graph: run without --td-precision")
+    if record and td_views not in (None, "group"):
+        _fail("--record writes the model card's metrics, which are of TD's default (group) views: run without --td-views")
     if record and model is not None and "," in model:
         _fail("--record writes one model card's metrics: an ensemble (--model A,B) is not one model")
     if algorithm is not None:
@@ -157,6 +165,8 @@ def serve(
     models_dir: Annotated[Optional[str], typer.Option(help="models directory (LOWFC_MODELS_DIR)")] = None,
     td_precision: Annotated[Optional[str], typer.Option(
         help="Tokyo Drift's dense layers: fp32 or int8 (LOWFC_TD_PRECISION)")] = None,
+    td_views: Annotated[Optional[str], typer.Option(
+        help="Tokyo Drift's estimate over the frame symmetries' views, group or single (LOWFC_TD_VIEWS)")] = None,
 ):
     """Run the correction daemon and its REST control plane (settings from LOWFC_* variables)."""
     import uvicorn
@@ -166,7 +176,7 @@ def serve(
 
     given = {k: v for k, v in dict(preset=preset, overrides=set_, instrument=instrument, api_host=host,
                                    api_port=port, model=model, models_dir=models_dir,
-                                   td_precision=td_precision).items() if v}
+                                   td_precision=td_precision, td_views=td_views).items() if v}
     try:
         settings = Settings(**given)
         app_ = create_app(settings)

@@ -154,7 +154,8 @@ class CorrectionService:
         """A TD estimator from the models directory (ModelNotFound, or ModelDirectoryError naming what is wrong)."""
         from .learning.model_dir import load_td_estimator
 
-        est = load_td_estimator(self._model_path(name), self.instrument, precision=self.settings.td_precision)
+        est = load_td_estimator(self._model_path(name), self.instrument, precision=self.settings.td_precision,
+                                views=self.settings.td_views)
         est.model_name = name  # the directory's name, what /models lists and the state file keeps
         return est
 

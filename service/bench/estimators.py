@@ -13,10 +13,12 @@ TD model ``--model``.
 
 ``td`` rows time a trained model (``--model``, default ``models/nirc2-vortex-20``) on its own
 instrument at batch 1 (frames of 1.0 rad rms, 0.3 rad of DM change): the estimator the loop runs
-(ONNX Runtime, one thread), the same with its dense layers in int8 (``--td-precision int8``;
-the row gives how far its estimates are from the float32 graph's on the timed pairs), and the
-same network in torch (one thread), with the weights' size. The three take turns, a half of the
-repeats at a time, so that a shared machine's slow spell is not one row's.
+(ONNX Runtime, one thread, its estimate averaged over the instrument's symmetry views, the
+views of a pair in one batch), the same with its dense layers in int8 (``--td-precision int8``;
+the row gives how far its estimates are from the float32 graph's on the timed pairs), both again
+on the pair alone (``--td-views single``), and the same network in torch (one thread), with the
+weights' size. They take turns, a half of the repeats at a time, so that a shared machine's slow
+spell is not one row's.
 """
 
 from __future__ import annotations
@@ -133,9 +135,11 @@ def time_td_ensemble(dirs: list[str], repeats: int = 200, seed: int = 0) -> list
 
 
 def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
-    """ONNX Runtime (the loop's path) and torch, batch 1, one thread each; a model with a sign flip
-    group runs its reversed pair too, in both. Several directories, comma-separated: their ensemble
-    (``time_td_ensemble``)."""
+    """ONNX Runtime (the loop's path) and torch, batch 1, one thread each: the estimate averaged over
+    the instrument's symmetry views (the default, ``network.SymmetryViews``: one batch of the views
+    a pair) and of the pair alone, each in fp32 and int8; torch with the default views. A model with a
+    sign flip group runs its reversed pair too, in all. Several directories, comma-separated: their
+    ensemble (``time_td_ensemble``)."""
     import torch
 
     from ..learning.model_dir import (WEIGHTS, load_network, load_td_estimator, quantize_dense_int8, read_model,
@@ -147,15 +151,14 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
         return time_td_ensemble(dirs, repeats, seed)
     card, net = load_network(model_dir)
     inst = Instrument(trained_instrument(card), seed=seed)
-    est = load_td_estimator(model_dir, inst)
-    est8 = load_td_estimator(model_dir, inst, precision="int8")
+    ests = {(p, v): load_td_estimator(model_dir, inst, precision=p, views=v)
+            for v in ("group", "single") for p in ("fp32", "int8")}
+    est = ests["fp32", "group"]
     pairs = _pairs(inst, seed, 1.0, 0.3)
     base = {"algorithm": "td", "model": card["name"], "frame_px": inst.frame_shape[0], "modes": inst.num_modes,
             "parameters": card["parameters"], "weights_mb": card["files"][WEIGHTS]["bytes"] / 1e6}
     # one pair at a time, as the loop runs (int8's activations are quantised per call, a batch at once)
-    c32 = np.array([est.estimate(*x).coefficients_rad for x in pairs])
-    c8 = np.array([est8.estimate(*x).coefficients_rad for x in pairs])
-    dev = np.abs(c8 - c32)
+    coeff = {k: np.array([e.estimate(*x).coefficients_rad for x in pairs]) for k, e in ests.items()}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -163,28 +166,33 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
         def run(x, a):
             return tuple(t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(a)))
 
-        def torch_estimate(p, prev, change):  # as the estimator: with the reversed pair when the card has a flip group
+        def torch_estimate(p, prev, change):  # as the estimator: its views, its reversed pair with a flip group
             x = est.norm.inputs(p[None], prev[None])
-            return pair_estimate(run, x, change[None], est.norm.actuation_scale_rad, est.flip_group)[0][0]
+            return pair_estimate(run, x, change[None], est.norm.actuation_scale_rad, est.flip_group, est.views)[0][0]
 
-        timed = {"fp32": [], "int8": [], "torch": []}
+        timers = {**{k: e.estimate for k, e in ests.items()}, ("torch", "group"): torch_estimate}
+        timed = {k: [] for k in timers}
         for _ in range(2):  # in turns
-            for key, fn in (("fp32", est.estimate), ("int8", est8.estimate), ("torch", torch_estimate)):
+            for key, fn in timers.items():
                 timed[key].append(_timed(fn, pairs, max(1, repeats // 2)))
     finally:
         torch.set_num_threads(threads)
-    deviation = {"max_abs_dev_from_fp32_rad": float(dev.max()), "median_abs_dev_from_fp32_rad": float(np.median(dev)),
-                 "sign_flips_from_fp32": int(np.sum(np.sign(c8) != np.sign(c32))), "coefficients_compared": int(dev.size)}
     onnx_bytes = read_model(model_dir)[1]
     graph_mb = {"fp32": len(onnx_bytes) / 1e6, "int8": len(quantize_dense_int8(onnx_bytes)) / 1e6}
     rows = []
-    for key, runtime, precision in (("fp32", "onnxruntime", "fp32"), ("int8", "onnxruntime", "int8"),
-                                    ("torch", "torch", "fp32")):
-        t = np.concatenate(timed[key])
-        rows.append({**base, "runtime": runtime, "precision": precision, "case": precision,
-                     **({"graph_mb": graph_mb[key]} if runtime == "onnxruntime" else {}),
-                     "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
-                     **(deviation if key == "int8" else {})})
+    for (key, views), t in timed.items():
+        runtime, precision = ("torch", "fp32") if key == "torch" else ("onnxruntime", key)
+        n_views = (est if views == "group" else ests["fp32", "single"]).views.size
+        row = {**base, "runtime": runtime, "precision": precision, "views": n_views,
+               "case": f"{precision}, {'1 view' if n_views == 1 else f'{n_views} views'}",
+               **({"graph_mb": graph_mb[key]} if runtime == "onnxruntime" else {}),
+               "median_ms": float(np.median(np.concatenate(t))), "p99_ms": float(np.percentile(np.concatenate(t), 99))}
+        if key == "int8":  # how far the int8 graph's estimates are from the float32 graph's, the same views
+            dev = np.abs(coeff["int8", views] - coeff["fp32", views])
+            row.update({"max_abs_dev_from_fp32_rad": float(dev.max()), "median_abs_dev_from_fp32_rad": float(np.median(dev)),
+                        "sign_flips_from_fp32": int(np.sum(np.sign(coeff["int8", views]) != np.sign(coeff["fp32", views]))),
+                        "coefficients_compared": int(dev.size)})
+        rows.append(row)
     return rows
 
 
@@ -221,7 +229,7 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
     console.print(table)
     for r in rows:
         if "max_abs_dev_from_fp32_rad" in r:
-            console.print(f"td int8: estimates within {r['max_abs_dev_from_fp32_rad']:.2g} rad of the float32 graph's "
+            console.print(f"td {r['case']}: estimates within {r['max_abs_dev_from_fp32_rad']:.2g} rad of the float32 graph's "
                           f"(median {r['median_abs_dev_from_fp32_rad']:.2g} rad, {r['sign_flips_from_fp32']} sign(s) "
                           f"flipped of {r['coefficients_compared']})")
     write_json(result, json_path, console)

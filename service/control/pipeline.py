@@ -267,6 +267,7 @@ class Pipeline:
         td = self.estimators.get("td")
         return {"state": self.state.value, "algorithm": self._algorithm, "gain": self.controller.gain,
                 "model": getattr(td, "model_name", None), "td_precision": getattr(td, "precision", None),
+                "td_views": getattr(td, "views_used", None),
                 "leak": self.controller.leak, "frames_in": self.frames_in, "commands_out": self.commands_out,
                 "rejected": dict(self.rejected), "last_frame_id": self._last_frame_id,
                 "last_command_id": self._last_command_id,

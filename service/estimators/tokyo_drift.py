@@ -17,6 +17,13 @@ modes' common sign) was trained to read those signs up to that flip. The network
 time on the pair reversed in time, which estimates the previous frame's error, and the flip is
 set from the two estimates and the DM change (``network.resolve_sign_flip``).
 
+``views="group"`` (the default) averages the estimate over the instrument's frame symmetries that
+the card lists (``network.SymmetryViews``: the frames flipped, the DM change and the estimate
+signed per mode, all the views in one batch): exactly equivariant, as the optics are, and with
+less of the network's error than one view. ``views="single"`` reads the pair alone. A card
+without symmetries, or with a ``sign_flip_group``, reads a single view either way
+(``views_used`` says which).
+
 ``precision`` says what the graph is: "fp32", the export (the one the parity test holds to
 torch), or "int8", its dense layers quantised (``model_dir.quantize_dense_int8``; at batch 1
 they are most of the network's time, bound by reading their weights).
@@ -30,10 +37,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..learning.network import InputNormalisation, card_flip_group, pair_estimate, resolve_sign_flip
+from ..learning.network import VIEWS, InputNormalisation, SymmetryViews, card_flip_group, pair_estimate, resolve_sign_flip
+from ..learning.symmetry import card_symmetries
 from .base import Estimator, ModalEstimate, diversity_probe
 
-__all__ = ["PRECISIONS", "TokyoDrift", "TokyoDriftEnsemble"]
+__all__ = ["PRECISIONS", "VIEWS", "TokyoDrift", "TokyoDriftEnsemble"]
 
 PRECISIONS = ("fp32", "int8")  # of the dense layers (see the module docstring)
 
@@ -42,7 +50,7 @@ class TokyoDrift(Estimator):
     name = "td"
 
     def __init__(self, card: dict, onnx_bytes: bytes, probe_rms_rad: float = 0.1, threads: int = 1,
-                 probe_seed: int = 0, min_diversity_rad: float = 1e-6, precision: str = "fp32"):
+                 probe_seed: int = 0, min_diversity_rad: float = 1e-6, precision: str = "fp32", views: str = "group"):
         import onnxruntime as ort
 
         ny, nx = card["frame_shape"]
@@ -64,6 +72,11 @@ class TokyoDrift(Estimator):
             raise ValueError(f"the model's ONNX graph cannot be loaded: {e}") from None
         self._check_graph(ny, nx)
         self.flip_group = card_flip_group(card, self.num_modes)
+        if views not in VIEWS:
+            raise ValueError(f"views must be one of {', '.join(VIEWS)}, got {views!r}")
+        self.views = SymmetryViews([] if views == "single" or self.flip_group.size else card_symmetries(card),
+                                   self.num_modes)
+        self.views_used = "group" if self.views.size > 1 else "single"
         self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
         self.min_diversity_rad = float(min_diversity_rad)
         self._last = None  # (the last current frame as given, the buffer holding its input)
@@ -78,6 +91,12 @@ class TokyoDrift(Estimator):
         self._mag = np.empty((1, self.num_modes), np.float32)
         self._logit = np.empty((1, self.num_modes), np.float32)
         self._bindings = [self._bind(buf, self._act, self._mag, self._logit) for buf in self._inputs]
+        if self.views.size > 1:  # every view of the pair in one batch: its own input, actuation and output buffers
+            v = self.views.size
+            self._view_in = np.empty((v, c, ny, nx), np.float32)
+            self._view_act = np.empty((v, self.num_modes), np.float32)
+            self._view_mag, self._view_logit = (np.empty_like(self._view_act) for _ in range(2))
+            self._view_binding = self._bind(self._view_in, self._view_act, self._view_mag, self._view_logit)
         if self.flip_group.size:  # the reversed pair: its own input, actuation and output buffers
             self._rev = np.empty((1, c, ny, nx), np.float32)
             self._act_rev, self._mag_rev, self._logit_rev = (np.empty_like(a) for a in (self._act, self._mag, self._logit))
@@ -114,12 +133,13 @@ class TokyoDrift(Estimator):
         def run(x, a):
             if self.precision == "fp32":
                 return self.session.run(None, {"frames": x, "actuation": a})
-            # int8 quantises its activations per call over the batch: one pair a call, as in the loop
-            outs = [self.session.run(None, {"frames": x[i:i + 1], "actuation": a[i:i + 1]}) for i in range(len(x))]
+            # int8 quantises its activations per call over the batch: one pair (its views) a call, as in the loop
+            k = self.views.size
+            outs = [self.session.run(None, {"frames": x[i:i + k], "actuation": a[i:i + k]}) for i in range(0, len(x), k)]
             return tuple(np.concatenate(o) for o in zip(*outs))
 
         coeff, logit = pair_estimate(run, self.norm.inputs(frames, previous), dm_change_rad,
-                                     self.norm.actuation_scale_rad, self.flip_group)
+                                     self.norm.actuation_scale_rad, self.flip_group, self.views)
         return coeff, 1.0 / (1.0 + np.exp(-logit))
 
     def first_step(self) -> ModalEstimate:
@@ -151,9 +171,14 @@ class TokyoDrift(Estimator):
         if self.norm.channels == 3:
             self.norm.difference(c, cp, out=x[0, 2])
         np.divide(d, self.norm.actuation_scale_rad, out=self._act[0], casting="same_kind")
-        self.session.run_with_iobinding(self._bindings[slot])
-        logit = self._logit[0].astype(np.float64)
-        c = self._mag[0].astype(np.float64) * np.where(logit >= 0, 1.0, -1.0)
+        if self.views.size > 1:
+            self.views.stack(x, self._act, self._view_in, self._view_act)
+            self.session.run_with_iobinding(self._view_binding)
+            c, logit = (v[0] for v in self.views.mean(self._view_mag, self._view_logit))
+        else:
+            self.session.run_with_iobinding(self._bindings[slot])
+            logit = self._logit[0].astype(np.float64)
+            c = self._mag[0].astype(np.float64) * np.where(logit >= 0, 1.0, -1.0)
         if self.flip_group.size:
             r = self._rev[0]
             r[0], r[1] = x[0, 1], x[0, 0]
@@ -165,7 +190,8 @@ class TokyoDrift(Estimator):
             previous_estimate = self._mag_rev[0].astype(np.float64) * np.where(lr >= 0, 1.0, -1.0)
             c = resolve_sign_flip(c[None], previous_estimate[None], d[None], self.flip_group)[0]
         confidence = float(np.mean(np.tanh(0.5 * np.abs(logit))))  # mean |2 P(positive) - 1|, in [0, 1]
-        return ModalEstimate(c, confidence, True, self.name, {"model": self.model_name, "precision": self.precision})
+        return ModalEstimate(c, confidence, True, self.name, {"model": self.model_name, "precision": self.precision,
+                                                              "views": self.views.size})
 
 
 class TokyoDriftEnsemble(Estimator):
@@ -194,6 +220,7 @@ class TokyoDriftEnsemble(Estimator):
         self.members = list(members)
         self.model_name = "+".join(str(m.model_name) for m in members)
         self.precision = first.precision
+        self.views_used = first.views_used if all(m.views_used == first.views_used for m in members) else "mixed"
         self.norm = first.norm  # the first member's map, for callers that show what TD reads
 
     def predict(self, frames: np.ndarray, previous: np.ndarray, dm_change_rad: np.ndarray):

@@ -283,11 +283,12 @@ def _higher_order_phases(inst: Instrument, rms: float, trials: int, seed: int, n
 
 def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                 algorithms=("td",), higher_order=None, bandwidth=None, lyot_shift=None, rms_range=(0.1, 3.5),
-                overrides=(), td_precision="fp32"):
+                overrides=(), td_precision="fp32", td_views="group"):
     """The paper's TD campaign on the instrument ``model`` was trained for (the NIRC2 vortex by
     default): random initial states over 0.1-3.5 rad, 16 iterations, gain 0.6, rows per 0.1 rad
     bin of the initial rms; other algorithms on the same states. ``td_precision``: TD's graph
-    (and the hybrid's TD), "fp32" or "int8" (``model_dir.load_td_estimator``). ``model``: a model
+    (and the hybrid's TD), "fp32" or "int8" (``model_dir.load_td_estimator``); ``td_views``: its
+    estimate averaged over the instrument's symmetries ("group") or of the pair alone ("single"). ``model``: a model
     directory, or several comma-separated, whose estimates TD averages (``model_dir.load_td``)."""
     from ..learning.model_dir import load_td
 
@@ -315,13 +316,14 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
                                                            *_effects(photons, bandwidth, lyot_shift, overrides)])
             run_inst, label = Instrument(sibling, seed=seed), f"{alg} ({where})"
         if alg == "td":
-            est = load_td(model, run_inst, precision=td_precision)
+            est = load_td(model, run_inst, precision=td_precision, views=td_views)
+            td_views = est.views_used  # what the model allows ("single" for a card without symmetries)
         elif alg in MODEL_BASED:
             # The estimator's model is the nominal instrument (what it is told, not the bandwidth or the
             # stop shift the frames have); with higher orders present it fits their modes as extra modes.
             opts = _estimator_options(alg, trials, config=td_config(photons, overrides=overrides, model=model),
                                       extra_noll=higher_order_noll(inst) if higher_order else None)
-            td = load_td(model, run_inst, precision=td_precision) if alg == "hybrid" else None
+            td = load_td(model, run_inst, precision=td_precision, views=td_views) if alg == "hybrid" else None
             est = make_estimator(alg, run_inst, td=td, **opts)
         else:
             est = make_estimator(alg, run_inst)
@@ -332,26 +334,27 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     extra_h = {"model": model, "x": "initial rms (rad), 0.1 rad bins", "estimate_ms_median": times,
                "higher_order_rms_rad": higher_order or 0.0, "lyot_shift_fraction_of_d": lyot_shift or 0.0,
                **({"higher_order_noll": list(higher_order_noll(inst))} if higher_order else {}),
-               "algorithms": list(algorithms), "td_precision": td_precision}
+               "algorithms": list(algorithms), "td_precision": td_precision, "td_views": td_views}
     return _header(config, settings, "+".join(algorithms), extra_h), rows
 
 
 def campaign_td_robust(trials=500, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                        algorithms=("td",), higher_order=None, bandwidth=None, lyot_shift=None, overrides=(),
-                       td_precision="fp32"):
+                       td_precision="fp32", td_views="group"):
     """TD with what an instrument adds (higher orders, noise, bandwidth, Lyot-stop shift), up to 3 rad."""
     if not (higher_order or photons or bandwidth or lyot_shift):
         raise ValueError("td-robust needs at least one of --higher-order, --photons, --bandwidth, --lyot-shift")
     return campaign_td(trials, seed, photons, iterations, progress, model, algorithms, higher_order, bandwidth,
-                       lyot_shift, rms_range=(0.1, 3.0), overrides=overrides, td_precision=td_precision)
+                       lyot_shift, rms_range=(0.1, 3.0), overrides=overrides, td_precision=td_precision,
+                       td_views=td_views)
 
 
 def campaign_model_based(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                          algorithms=("td", "model", "hybrid"), higher_order=None, bandwidth=None, lyot_shift=None,
-                         overrides=(), td_precision="fp32"):
+                         overrides=(), td_precision="fp32", td_views="group"):
     """The TD campaign (the model's instrument) with the model-based fit and the hybrid beside TD."""
     return campaign_td(trials, seed, photons, iterations, progress, model, algorithms, higher_order, bandwidth,
-                       lyot_shift, overrides=overrides, td_precision=td_precision)
+                       lyot_shift, overrides=overrides, td_precision=td_precision, td_views=td_views)
 
 
 def mode_response(estimate: np.ndarray, truth: np.ndarray) -> list[dict]:
@@ -365,7 +368,7 @@ def mode_response(estimate: np.ndarray, truth: np.ndarray) -> list[dict]:
 
 
 def campaign_td_modes(trials=300, seed=0, photons=None, progress=None, model=DEFAULT_TD_MODEL, higher_order=None,
-                      bandwidth=None, lyot_shift=None, overrides=(), rms_levels=(0.3, 1.0), td_precision="fp32"):
+                      bandwidth=None, lyot_shift=None, overrides=(), rms_levels=(0.3, 1.0), td_precision="fp32", td_views="group"):
     """Which modes a TD model sees: one estimate per pair, rows per corrected mode (x its Noll index).
 
     For each rms R of ``rms_levels``: the previous frame at a random error of rms R, the DM change
@@ -379,7 +382,8 @@ def campaign_td_modes(trials=300, seed=0, photons=None, progress=None, model=DEF
 
     config = td_config(photons, bandwidth, lyot_shift, overrides, model)
     inst = Instrument(config, seed=seed)
-    est = load_td(model, inst, precision=td_precision)
+    est = load_td(model, inst, precision=td_precision, views=td_views)
+    td_views = est.views_used
     inst.detector.rng = np.random.default_rng([seed, 1])
     rng = np.random.default_rng(seed)
     noll = np.arange(inst.first_noll, inst.first_noll + inst.num_modes)
@@ -396,7 +400,7 @@ def campaign_td_modes(trials=300, seed=0, photons=None, progress=None, model=DEF
         rows += [{"variant": f"rms {level:g} rad", "x": int(n), "trials": trials, **r}
                  for n, r in zip(noll, mode_response(coeff, after))]
     settings = LoopSettings(iterations=1, gain=0.6, noise=photons is not None)
-    extra_h = {"model": model, "td_precision": td_precision, "x": "Noll index of the corrected mode",
+    extra_h = {"model": model, "td_precision": td_precision, "td_views": td_views, "x": "Noll index of the corrected mode",
                "rms_levels_rad": list(rms_levels),
                "higher_order_rms_rad": higher_order or 0.0, "lyot_shift_fraction_of_d": lyot_shift or 0.0,
                **({"higher_order_noll": list(higher_order_noll(inst))} if higher_order else {})}
@@ -507,6 +511,8 @@ def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int 
             suffix += f"-{tag}{options[opt]:g}"
     if options.get("td_precision", "fp32") != "fp32":
         suffix += f"-{options['td_precision']}"
+    if options.get("td_views", "group") != "group":
+        suffix += f"-{options['td_views']}"
     json_path, png_path = out / f"{name}{suffix}.json", out / f"{name}{suffix}.png"
     json_path.write_text(json.dumps(doc, indent=2))
     _plot(name, header, rows, png_path)

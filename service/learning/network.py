@@ -21,7 +21,9 @@ import torch
 from torch import nn
 
 __all__ = ["InputNormalisation", "NetworkConfig", "TokyoDriftNet", "magnitude_sign_loss", "reverse_pair",
-           "resolve_sign_flip", "group_flip", "pair_estimate", "card_flip_group"]
+           "resolve_sign_flip", "group_flip", "pair_estimate", "card_flip_group", "SymmetryViews", "VIEWS"]
+
+VIEWS = ("group", "single")  # TD's views of a pair: its symmetry group's, averaged, or the pair alone
 
 
 @dataclass(frozen=True)
@@ -291,16 +293,69 @@ def group_flip(current: np.ndarray, previous: np.ndarray, change_rad: np.ndarray
     return np.where(miss.argmin(axis=0) < 2, 1.0, -1.0)
 
 
-def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_scale_rad: float, flip_group=()):
+class SymmetryViews:
+    """An estimate averaged over the instrument's frame symmetries (group averaging).
+
+    Each element of the group (``symmetry.symmetry_group`` of the symmetries a card lists) maps a
+    pair onto another valid pair: the frames flipped, the DM change signed per mode. The network
+    reads every view in one batch; each view's estimate is mapped back (the same signs) and the
+    estimates are averaged. The average is exactly equivariant, as the optics are: the view of a
+    pair gets the mapped estimate of the pair. A network trained with the symmetries as augmentation
+    is so only approximately, and its errors on the views of one pair differ: the average has less
+    of them. ``size`` views (the identity first) cost one batch of ``size`` pairs a pair.
+    """
+
+    def __init__(self, symmetries, num_modes: int):
+        from .symmetry import symmetry_group
+
+        elements = symmetry_group(symmetries)
+        for e in elements:
+            if len(e.mode_signs) != num_modes:
+                raise ValueError(f"the symmetry {e.name!r} signs {len(e.mode_signs)} modes, the model has {num_modes}")
+        self.names = ["identity"] + [e.name for e in elements]
+        self.axes = [()] + [tuple(a + 1 for a in e.frame_axes) for e in elements]  # of one pair (C, ny, nx)
+        self.signs = np.array([np.ones(num_modes)] + [e.mode_signs for e in elements], dtype=np.float64)
+        self.size = len(self.names)
+
+    def stack(self, inputs: np.ndarray, actuation: np.ndarray, out_inputs=None, out_actuation=None):
+        """Pairs (B, C, ny, nx) and actuations (B, M) -> their views, pair by pair ((B * size, ...):
+        row b * size + k is view k of pair b), into ``out_*`` when given."""
+        b, v = inputs.shape[0], self.size
+        xs = np.empty((b * v,) + inputs.shape[1:], np.float32) if out_inputs is None else out_inputs
+        acts = np.empty((b * v, actuation.shape[1]), np.float32) if out_actuation is None else out_actuation
+        for i in range(b):
+            for k, axes in enumerate(self.axes):
+                xs[i * v + k] = np.flip(inputs[i], axes) if axes else inputs[i]
+        np.multiply(actuation[:, None, :], self.signs[None], out=acts.reshape(b, v, -1), casting="same_kind")
+        return xs, acts
+
+    def mean(self, magnitude: np.ndarray, logits: np.ndarray):
+        """The network's outputs on ``stack``'s views -> (coefficients (B, M) rad, logits (B, M)), each
+        view's mapped back and averaged (the logits of P(positive) too)."""
+        m = self.signs.shape[1]
+        logit = np.asarray(logits, dtype=np.float64).reshape(-1, self.size, m) * self.signs
+        coeff = np.asarray(magnitude, dtype=np.float64).reshape(-1, self.size, m) * np.where(logit >= 0, 1.0, -1.0)
+        return coeff.mean(axis=1), logit.mean(axis=1)
+
+
+def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_scale_rad: float, flip_group=(),
+                  views: SymmetryViews | None = None):
     """(coefficients (B, M) rad, sign logits (B, M)) of a batch of normalised pairs.
 
     ``run(inputs, actuation)`` is the network (torch or ONNX Runtime) on float32 numpy arrays,
     returning numpy (magnitude, logits). With a ``flip_group`` the batch runs with its reversed
-    pairs beside it and the group's sign is set by ``resolve_sign_flip``.
+    pairs beside it and the group's sign is set by ``resolve_sign_flip``. With ``views``
+    (``SymmetryViews``), it runs on every view of each pair and the mapped estimates are averaged;
+    the two do not go together (a model with a flip group reads a single view).
     """
     d = np.asarray(change_rad, dtype=np.float64)
     x, a = inputs, d / actuation_scale_rad
     group = np.asarray(flip_group, dtype=int)
+    if views is not None and views.size > 1:
+        if group.size:
+            raise ValueError("a model with a sign flip group reads a single view of each pair")
+        mag, logit = run(*views.stack(np.ascontiguousarray(x, dtype=np.float32), a))
+        return views.mean(mag, logit)
     if group.size:
         x, a = np.concatenate([x, reverse_pair(x)]), np.concatenate([a, -a])
     mag, logit = run(np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(a, dtype=np.float32))

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 __all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries", "invisible_sign_flip",
-           "training_flip_group"]
+           "training_flip_group", "symmetry_group", "card_symmetries"]
 
 # Pupil transforms on the (y, x) pupil array, and the camera flips they may show up as.
 _PUPIL = {
@@ -167,3 +167,39 @@ def training_flip_group(instrument, settings, symmetries=()) -> tuple[int, ...]:
         raise ValueError(f"--resolve-flip: every sign of {instrument.config.name}'s corrected modes shows in one "
                          f"frame (no two frame symmetries share a flip); train without it")
     return group
+
+
+def symmetry_group(symmetries) -> list[FrameSymmetry]:
+    """The group that ``symmetries`` generate, less the identity: every product of them, each once.
+
+    Two symmetries compose into one whose frame flip is the combination of theirs (flips along the
+    same axis cancel) and whose mode signs are the products of theirs: the half turn is the
+    product of the two conjugate flips. An element that leaves the frame as it is but flips signs
+    is a flip no frame shows (``invisible_sign_flip``): averaging an estimate over it would cancel
+    those modes, so such a set is refused.
+    """
+    elements: dict[tuple[tuple[int, ...], tuple[float, ...]], FrameSymmetry] = {}
+    todo = list(symmetries)[::-1]  # the given ones first (their names kept), then their products
+    while todo:
+        s = todo.pop()
+        key = (tuple(sorted(s.frame_axes)), tuple(float(v) for v in s.mode_signs))
+        if key in elements:
+            continue
+        if not key[0]:
+            if any(v < 0 for v in key[1]):
+                raise ValueError(f"the symmetries {[t.name for t in symmetries]} include a sign flip that no frame "
+                                 f"shows (a product with no frame flip): an estimate cannot be averaged over it")
+            continue  # the identity
+        elements[key] = s
+        for t in list(elements.values()):
+            axes = tuple(sorted(set(s.frame_axes) ^ set(t.frame_axes)))
+            signs = tuple(float(a * b) for a, b in zip(s.mode_signs, t.mode_signs))
+            if (axes, signs) not in elements:
+                todo.insert(0, FrameSymmetry(f"{t.name} + {s.name}", axes, signs))
+    return sorted(elements.values(), key=lambda e: (len(e.frame_axes), e.frame_axes))
+
+
+def card_symmetries(card: dict) -> list[FrameSymmetry]:
+    """The frame symmetries a model card lists (``training.augmentation``: found on its nominal
+    instrument and trained with); none for a card without them."""
+    return [FrameSymmetry.from_dict(d) for d in (card.get("training") or {}).get("augmentation") or []]

@@ -68,6 +68,7 @@ def test_td_runs_the_loop_over_zenoh(service_settings, precision):
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(3)))
     with TestClient(create_app(settings)) as c:
         assert c.get("/status").json()["td_precision"] == precision
+        assert c.get("/status").json()["td_views"] == "single"  # the tiny card lists no symmetries to average over
         assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
         sim = Simulator(inst, "tdtest", make_config(listen=[], connect=[endpoint]), rate_hz=40.0)
         with sim:

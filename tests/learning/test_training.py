@@ -200,8 +200,15 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
     assert res.returncode == 0, res.stderr
     assert json.loads((out / "td-int8.json").read_text())["header"]["td_precision"] == "int8"
     assert json.loads((out / "td.json").read_text())["header"]["td_precision"] == "fp32"
+    # one view: its own files and header; the tiny card lists no symmetries, so the default reads one view too
+    res = lowfc("evaluate", "td-modes", "--model", str(model), "--trials", "4", "--td-views", "single", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "td-modes-single.json").read_text())["header"]["td_views"] == "single"
+    assert json.loads((out / "td.json").read_text())["header"]["td_views"] == "single"
     for bad, says in ((["--td-precision", "fp16"], "--td-precision must be one of fp32, int8"),
-                      (["--td-precision", "int8", "--record"], "run without --td-precision")):
+                      (["--td-precision", "int8", "--record"], "run without --td-precision"),
+                      (["--td-views", "all"], "--td-views must be one of group, single"),
+                      (["--td-views", "single", "--record"], "run without --td-views")):
         res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", *bad, "--out", str(out))
         assert res.returncode == 2 and says in res.stderr
     res = lowfc("evaluate", "td-modes", "--model", str(model), "--iterations", "3", "--out", str(out))
