@@ -313,7 +313,9 @@ class SymmetryViews:
             if len(e.mode_signs) != num_modes:
                 raise ValueError(f"the symmetry {e.name!r} signs {len(e.mode_signs)} modes, the model has {num_modes}")
         self.names = ["identity"] + [e.name for e in elements]
-        self.axes = [()] + [tuple(a + 1 for a in e.frame_axes) for e in elements]  # of one pair (C, ny, nx)
+        # each view's index into one pair (C, ny, nx): reversed along its frame axes
+        self._index = [(slice(None),) + tuple(slice(None, None, -1) if a in e else slice(None) for a in (0, 1))
+                       for e in [()] + [e.frame_axes for e in elements]]
         self.signs = np.array([np.ones(num_modes)] + [e.mode_signs for e in elements], dtype=np.float64)
         self.size = len(self.names)
 
@@ -324,8 +326,8 @@ class SymmetryViews:
         xs = np.empty((b * v,) + inputs.shape[1:], np.float32) if out_inputs is None else out_inputs
         acts = np.empty((b * v, actuation.shape[1]), np.float32) if out_actuation is None else out_actuation
         for i in range(b):
-            for k, axes in enumerate(self.axes):
-                xs[i * v + k] = np.flip(inputs[i], axes) if axes else inputs[i]
+            for k, index in enumerate(self._index):
+                xs[i * v + k] = inputs[i][index]
         np.multiply(actuation[:, None, :], self.signs[None], out=acts.reshape(b, v, -1), casting="same_kind")
         return xs, acts
 
@@ -334,8 +336,9 @@ class SymmetryViews:
         view's mapped back and averaged (the logits of P(positive) too)."""
         m = self.signs.shape[1]
         logit = np.asarray(logits, dtype=np.float64).reshape(-1, self.size, m) * self.signs
-        coeff = np.asarray(magnitude, dtype=np.float64).reshape(-1, self.size, m) * np.where(logit >= 0, 1.0, -1.0)
-        return coeff.mean(axis=1), logit.mean(axis=1)
+        mag = np.asarray(magnitude, dtype=np.float64).reshape(logit.shape)
+        coeff = np.where(logit >= 0, mag, -mag)
+        return np.add.reduce(coeff, axis=1) / self.size, np.add.reduce(logit, axis=1) / self.size
 
 
 def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_scale_rad: float, flip_group=(),

@@ -123,3 +123,29 @@ def _small_lyot(tmp_path):
     path = tmp_path / "small-lyot.json"
     path.write_text(apply_overrides(get_preset("keck-nirc2-k"), ["pupil_px=64", "detector.num_px=32"]).model_dump_json())
     return path
+
+
+@pytest.mark.parametrize("views", ["group", "single"])
+def test_the_shipped_model_runs_the_nirc2_loop_over_zenoh_with_the_views_asked_for(tmp_path, views):
+    """The shipped model in the service on its own instrument: four symmetry views by default
+    (LOWFC_TD_VIEWS=group), the pair alone with single; frames in and commands out over real Zenoh."""
+    from pathlib import Path
+
+    from service.learning.model_dir import load_card, trained_instrument
+
+    endpoint = free_endpoint()
+    settings = Settings(instrument="nirc2td", preset="keck-nirc2-lp-vortex", zenoh_listen=[endpoint],
+                        models_dir=Path("models"), model="nirc2-vortex-20", state_file=tmp_path / "state.json",
+                        api_token="tok", td_views=views)
+    inst = Instrument(trained_instrument(load_card("models/nirc2-vortex-20")), seed=4)
+    inst.set_aberration(inst.random_aberration(0.4, np.random.default_rng(4)))
+    with TestClient(create_app(settings)) as c:
+        st = c.get("/status").json()
+        assert st["model"] == "nirc2-vortex-20" and st["td_views"] == views and st["algorithm"] == "td"
+        assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
+        sim = Simulator(inst, "nirc2td", make_config(listen=[], connect=[endpoint]), rate_hz=20.0)
+        with sim:
+            assert wait_for(lambda: c.get("/status").json()["commands_out"] >= 8, timeout=60)
+        st = c.get("/status").json()
+        assert st["rejected"] == {} and len(st["last_estimate"]["coefficients_rad"]) == 20
+    assert inst.residual_rms_rad < 0.2  # from 0.4 rad: the loop corrects (gain 0.5, a probe first)
