@@ -108,7 +108,7 @@ def time_model_based(algorithm: str, model_dir: str, repeats: int = 200, seed: i
     base = {"algorithm": algorithm, "frame_px": inst.frame_shape[0], "modes": inst.num_modes, "preset": inst.config.name,
             "model_build_s": round(shared["build_s"], 1)}
     if td is not None:
-        base["model"] = td.model_name
+        base["model"], base["td_views"] = td.model_name, td.views.size
     return [{**base, "case": case, "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
             for case, t in (("closed loop", t_loop), ("independent pairs", t_cold))]
 
@@ -122,7 +122,8 @@ def time_td_ensemble(dirs: list[str], repeats: int = 200, seed: int = 0) -> list
     inst = Instrument(trained_instrument(cards[0]), seed=seed)
     ests = {p: load_td(dirs, inst, precision=p) for p in PRECISIONS}
     pairs = _pairs(inst, seed, 1.0, 0.3)
-    base = {"algorithm": "td", "model": ests["fp32"].model_name, "members": len(dirs), "frame_px": inst.frame_shape[0],
+    base = {"algorithm": "td", "model": ests["fp32"].model_name, "members": len(dirs),
+            "views": [m.views.size for m in ests["fp32"].members], "frame_px": inst.frame_shape[0],
             "modes": inst.num_modes, "parameters": sum(c["parameters"] for c in cards),
             "weights_mb": sum(c["files"][WEIGHTS]["bytes"] for c in cards) / 1e6}
     timed = {p: [] for p in PRECISIONS}

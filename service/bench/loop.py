@@ -198,7 +198,7 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
     if algorithm == "td":
         from .estimators import time_td
 
-        est_ms = time_td(TD_MODEL, repeats=100)[0]["median_ms"]
+        est_ms = time_td(TD_MODEL, repeats=100)[0]["median_ms"]  # fp32 with the default views, as the daemon runs
     else:
         est_ms = time_algorithm(algorithm, frame_px, repeats=100)["median_ms"]
     lat = np.asarray(res["latency_ms"])

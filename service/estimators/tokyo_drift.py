@@ -21,8 +21,8 @@ set from the two estimates and the DM change (``network.resolve_sign_flip``).
 the card lists (``network.SymmetryViews``: the frames flipped, the DM change and the estimate
 signed per mode, all the views in one batch): exactly equivariant, as the optics are, and with
 less of the network's error than one view. ``views="single"`` reads the pair alone. A card
-without symmetries, or with a ``sign_flip_group``, reads a single view either way
-(``views_used`` says which).
+without symmetries, or with a ``sign_flip_group`` or symmetries whose products hide a sign flip
+(a vector vortex), reads a single view either way (``views_used`` says which).
 
 ``precision`` says what the graph is: "fp32", the export (the one the parity test holds to
 torch), or "int8", its dense layers quantised (``model_dir.quantize_dense_int8``; at batch 1
@@ -38,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..learning.network import VIEWS, InputNormalisation, SymmetryViews, card_flip_group, pair_estimate, resolve_sign_flip
-from ..learning.symmetry import card_symmetries
+from ..learning.symmetry import HiddenSignFlip, card_symmetries
 from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["PRECISIONS", "VIEWS", "TokyoDrift", "TokyoDriftEnsemble"]
@@ -74,8 +74,11 @@ class TokyoDrift(Estimator):
         self.flip_group = card_flip_group(card, self.num_modes)
         if views not in VIEWS:
             raise ValueError(f"views must be one of {', '.join(VIEWS)}, got {views!r}")
-        self.views = SymmetryViews([] if views == "single" or self.flip_group.size else card_symmetries(card),
-                                   self.num_modes)
+        try:
+            self.views = SymmetryViews([] if views == "single" or self.flip_group.size else card_symmetries(card),
+                                       self.num_modes)
+        except HiddenSignFlip:  # trained with symmetries that hide a sign, without --resolve-flip: one view
+            self.views = SymmetryViews([], self.num_modes)
         self.views_used = "group" if self.views.size > 1 else "single"
         self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
         self.min_diversity_rad = float(min_diversity_rad)
@@ -239,4 +242,5 @@ class TokyoDriftEnsemble(Estimator):
             return self.first_step()
         return ModalEstimate(np.mean([o.coefficients_rad for o in outs], axis=0),
                              float(np.mean([o.quality for o in outs])), all(o.sign_resolved for o in outs),
-                             self.name, {"model": self.model_name, "members": len(outs), "precision": self.precision})
+                             self.name, {"model": self.model_name, "members": len(outs), "precision": self.precision,
+                                         "views": [m.views.size for m in self.members]})

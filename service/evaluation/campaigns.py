@@ -304,7 +304,7 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     if linear and config.name not in LINEAR_SIBLINGS:  # refused before any trial runs
         raise ValueError(f"{', '.join(linear)} beside TD needs a classical Lyot sibling of {config.name!r}; there is "
                          f"one for {', '.join(LINEAR_SIBLINGS)}")
-    rows, times = [], {}
+    rows, times, views_used = [], {}, td_views
     for alg in algorithms:
         run_inst, label = inst, alg
         if alg in linear:
@@ -317,13 +317,14 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
             run_inst, label = Instrument(sibling, seed=seed), f"{alg} ({where})"
         if alg == "td":
             est = load_td(model, run_inst, precision=td_precision, views=td_views)
-            td_views = est.views_used  # what the model allows ("single" for a card without symmetries)
+            views_used = est.views_used  # what the model allows ("single" for a card without symmetries)
         elif alg in MODEL_BASED:
             # The estimator's model is the nominal instrument (what it is told, not the bandwidth or the
             # stop shift the frames have); with higher orders present it fits their modes as extra modes.
             opts = _estimator_options(alg, trials, config=td_config(photons, overrides=overrides, model=model),
                                       extra_noll=higher_order_noll(inst) if higher_order else None)
             td = load_td(model, run_inst, precision=td_precision, views=td_views) if alg == "hybrid" else None
+            views_used = views_used if td is None else td.views_used
             est = make_estimator(alg, run_inst, td=td, **opts)
         else:
             est = make_estimator(alg, run_inst)
@@ -334,7 +335,7 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     extra_h = {"model": model, "x": "initial rms (rad), 0.1 rad bins", "estimate_ms_median": times,
                "higher_order_rms_rad": higher_order or 0.0, "lyot_shift_fraction_of_d": lyot_shift or 0.0,
                **({"higher_order_noll": list(higher_order_noll(inst))} if higher_order else {}),
-               "algorithms": list(algorithms), "td_precision": td_precision, "td_views": td_views}
+               "algorithms": list(algorithms), "td_precision": td_precision, "td_views": views_used}
     return _header(config, settings, "+".join(algorithms), extra_h), rows
 
 

@@ -335,10 +335,11 @@ class SymmetryViews:
         """The network's outputs on ``stack``'s views -> (coefficients (B, M) rad, logits (B, M)), each
         view's mapped back and averaged (the logits of P(positive) too)."""
         m = self.signs.shape[1]
-        logit = np.asarray(logits, dtype=np.float64).reshape(-1, self.size, m) * self.signs
-        mag = np.asarray(magnitude, dtype=np.float64).reshape(logit.shape)
-        coeff = np.where(logit >= 0, mag, -mag)
-        return np.add.reduce(coeff, axis=1) / self.size, np.add.reduce(logit, axis=1) / self.size
+        raw = np.asarray(logits, dtype=np.float64).reshape(-1, self.size, m)
+        mag = np.asarray(magnitude, dtype=np.float64).reshape(raw.shape)
+        # each view's estimate as one view reads it (a zero logit positive), then mapped back
+        coeff = np.where(raw >= 0, mag, -mag) * self.signs
+        return np.add.reduce(coeff, axis=1) / self.size, np.add.reduce(raw * self.signs, axis=1) / self.size
 
 
 def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_scale_rad: float, flip_group=(),

@@ -25,7 +25,11 @@ import numpy as np
 import torch
 
 __all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries", "invisible_sign_flip",
-           "training_flip_group", "symmetry_group", "card_symmetries"]
+           "training_flip_group", "symmetry_group", "card_symmetries", "HiddenSignFlip"]
+
+
+class HiddenSignFlip(ValueError):
+    """A set of symmetries whose group holds a sign flip that no frame shows (``symmetry_group``)."""
 
 # Pupil transforms on the (y, x) pupil array, and the camera flips they may show up as.
 _PUPIL = {
@@ -187,8 +191,8 @@ def symmetry_group(symmetries) -> list[FrameSymmetry]:
             continue
         if not key[0]:
             if any(v < 0 for v in key[1]):
-                raise ValueError(f"the symmetries {[t.name for t in symmetries]} include a sign flip that no frame "
-                                 f"shows (a product with no frame flip): an estimate cannot be averaged over it")
+                raise HiddenSignFlip(f"the symmetries {[t.name for t in symmetries]} include a sign flip that no "
+                                     f"frame shows (a product with no frame flip): an estimate cannot be averaged over it")
             continue  # the identity
         elements[key] = s
         for t in list(elements.values()):

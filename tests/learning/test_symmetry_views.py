@@ -46,6 +46,9 @@ def test_views_stack_pair_by_pair_and_map_the_estimates_back():
     coeff, mean_logit = views.mean(mag, logit)
     np.testing.assert_allclose(coeff, [[-0.2, 0.15], [1.0, -2.0]])
     np.testing.assert_allclose(mean_logit, [[-3.0, 2.0], [1.0, -1.0]])
+    # a zero logit reads as positive in its own view, as one view reads it: +0.5 there, -0.5 mapped back
+    coeff, _ = views.mean(np.array([[0.0, 0.0], [0.5, 0.0]]), np.array([[1.0, 1.0], [0.0, 1.0]]))
+    np.testing.assert_allclose(coeff, [[-0.25, 0.0]])
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +105,10 @@ def test_the_loop_path_runs_every_view_in_one_batch_as_the_batched_path_and_torc
 
     torch_est = pair_estimate(run, group.norm.inputs(cur, prev), d, group.norm.actuation_scale_rad, (), group.views)[0]
     np.testing.assert_allclose(torch_est, batched, atol=1e-5)
+    # the loop's reuse of the previous frame's input (the frame handed on is the last call's frame)
+    fresh = load_td_estimator(SHIPPED, shipped["inst"])
+    assert fresh.estimate(prev[1]).probe_rad is not None
+    np.testing.assert_allclose(fresh.estimate(cur[1], prev[1], d[1]).coefficients_rad, batched[1], atol=1e-6)
     int8 = load_td_estimator(SHIPPED, shipped["inst"], precision="int8")
     assert int8.views.size == 4
     np.testing.assert_allclose(int8.predict(cur, prev, d)[0],
@@ -117,6 +124,11 @@ def test_a_card_without_a_group_or_with_a_flip_group_reads_one_view_and_bad_view
     assert TokyoDrift(bare, onnx).views_used == "single"
     flip = {**card, "sign_flip_group": {"modes": [2, 3]}}
     assert TokyoDrift(flip, onnx).views_used == "single"
+    # symmetries whose product hides a sign flip (a vector vortex trained without --resolve-flip): one view
+    half = card["training"]["augmentation"][0]
+    hidden = {**half, "name": "conjugate", "mode_signs": [-s for s in half["mode_signs"]]}
+    hiding = {**card, "training": {**card["training"], "augmentation": [half, hidden]}}
+    assert TokyoDrift(hiding, onnx).views_used == "single"
     with pytest.raises(ValueError, match="views must be one of group, single, got 'all'"):
         TokyoDrift(card, onnx, views="all")
     with pytest.raises(ValueError, match="reads a single view"):
