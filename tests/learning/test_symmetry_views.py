@@ -134,3 +134,17 @@ def test_a_card_without_a_group_or_with_a_flip_group_reads_one_view_and_bad_view
     with pytest.raises(ValueError, match="reads a single view"):
         pair_estimate(lambda x, a: (x, a), np.zeros((1, 3, 64, 64), np.float32), np.zeros((1, 20)), 1.0, [2, 3],
                       shipped["group"].views)
+
+
+def test_the_campaigns_run_the_shipped_model_with_its_four_views_by_default(tmp_path):
+    from service.evaluation.campaigns import run_campaign
+
+    # the default with TD alone; one view with the hybrid beside it (its TD reads one view too)
+    for views, name, algorithms in ((None, "td-robust-ho0.2", ("td",)),
+                                    ("single", "td-robust-ho0.2-single", ("td", "hybrid"))):
+        opts = {} if views is None else {"td_views": views}
+        doc = run_campaign("td-robust", tmp_path, trials=4, higher_order=0.2, iterations=2, algorithms=algorithms,
+                           **opts)
+        assert doc["json_path"].endswith(f"{name}.json")
+        assert doc["header"]["td_views"] == (views or "group") and doc["header"]["model"] == SHIPPED
+        assert sum(r["trials"] for r in doc["rows"] if r["algorithm"] == "td") == 4
