@@ -79,7 +79,6 @@ class TokyoDrift(Estimator):
                                        self.num_modes)
         except HiddenSignFlip:  # trained with symmetries that hide a sign, without --resolve-flip: one view
             self.views = SymmetryViews([], self.num_modes)
-        self.views_used = "group" if self.views.size > 1 else "single"
         self.probe = diversity_probe(self.num_modes, probe_rms_rad, probe_seed)
         self.min_diversity_rad = float(min_diversity_rad)
         self._last = None  # (the last current frame as given, the buffer holding its input)
@@ -104,6 +103,11 @@ class TokyoDrift(Estimator):
             self._rev = np.empty((1, c, ny, nx), np.float32)
             self._act_rev, self._mag_rev, self._logit_rev = (np.empty_like(a) for a in (self._act, self._mag, self._logit))
             self._rev_binding = self._bind(self._rev, self._act_rev, self._mag_rev, self._logit_rev)
+
+    @property
+    def views_used(self) -> str:
+        """"group" when the estimate is averaged over several views, "single" for the pair alone."""
+        return "group" if self.views.size > 1 else "single"
 
     def _bind(self, frames: np.ndarray, actuation: np.ndarray, magnitude: np.ndarray, logits: np.ndarray):
         b = self.session.io_binding()
