@@ -92,7 +92,8 @@ def evaluate(
              "the files get an -int8 suffix)")] = None,
     td_views: Annotated[Optional[str], typer.Option(
         help="td, td-robust, td-modes, model-based: TD's estimate averaged over the instrument's frame symmetries "
-             "(group, the default) or of the pair alone (single; the files get a -single suffix)")] = None,
+             "(group, the default), over the pair and its half turn (half-turn) or of the pair alone (single); the "
+             "files get a -half-turn or -single suffix")] = None,
     record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,
     out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
 ):
@@ -166,7 +167,7 @@ def serve(
     td_precision: Annotated[Optional[str], typer.Option(
         help="Tokyo Drift's dense layers: fp32 or int8 (LOWFC_TD_PRECISION)")] = None,
     td_views: Annotated[Optional[str], typer.Option(
-        help="Tokyo Drift's estimate over the frame symmetries' views, group or single (LOWFC_TD_VIEWS)")] = None,
+        help="Tokyo Drift's estimate over the frame symmetries' views: group, half-turn or single (LOWFC_TD_VIEWS)")] = None,
 ):
     """Run the correction daemon and its REST control plane (settings from LOWFC_* variables)."""
     import uvicorn

@@ -43,9 +43,9 @@ class Settings(BaseSettings):
     model: str | None = Field(None, description="Tokyo Drift model to load at start (a directory in models_dir)")
     td_precision: Literal["fp32", "int8"] = Field(
         "fp32", description="Tokyo Drift's dense layers: fp32 (the exported graph) or int8 (quantised at load, faster)")
-    td_views: Literal["group", "single"] = Field(
-        "group", description="Tokyo Drift's estimate: averaged over the instrument's frame symmetries (group) or of "
-                             "the pair alone (single, about a third less time a frame)")
+    td_views: Literal["group", "half-turn", "single"] = Field(
+        "group", description="Tokyo Drift's estimate: averaged over the instrument's frame symmetries (group), over "
+                             "the pair and its half turn (half-turn, half the views), or of the pair alone (single)")
     gain: float = Field(0.5, gt=0, le=1)
     leak: float = Field(1.0, gt=0, le=1)
 

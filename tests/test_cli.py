@@ -77,10 +77,10 @@ def test_bench_estimators_writes_the_documented_json(tmp_path):
         assert {"algorithm", "frame_px", "modes", "median_ms", "p99_ms"} <= set(r)
         assert 0 < r["median_ms"] <= r["p99_ms"] and r["frame_px"] == 64 and r["modes"] == 20
     td = {(r["runtime"], r["precision"], r["views"]): r for r in rows if r["algorithm"] == "td"}
-    assert set(td) == {("onnxruntime", p, v) for p in ("fp32", "int8") for v in (4, 1)} | {("torch", "fp32", 4)}
+    assert set(td) == {("onnxruntime", p, v) for p in ("fp32", "int8") for v in (4, 2, 1)} | {("torch", "fp32", 4)}
     fp32 = td[("onnxruntime", "fp32", 4)]
     assert fp32["model"] == "nirc2-vortex-20" and 0 < fp32["weights_mb"] <= 10 and fp32["case"] == "fp32, 4 views"
-    for v in (4, 1):
+    for v in (4, 2, 1):
         int8 = td[("onnxruntime", "int8", v)]
         assert int8["coefficients_compared"] == 8 * 20 and 0 <= int8["median_abs_dev_from_fp32_rad"] < 0.01
     fits = {(r["algorithm"], r["case"]) for r in rows if r["algorithm"] in ("model", "hybrid")}

@@ -16,8 +16,8 @@ instrument at batch 1 (frames of 1.0 rad rms, 0.3 rad of DM change): the estimat
 (ONNX Runtime, one thread, its estimate averaged over the instrument's symmetry views, the
 views of a pair in one batch), the same with its dense layers in int8 (``--td-precision int8``;
 the row gives how far its estimates are from the float32 graph's on the timed pairs), both again
-on the pair alone (``--td-views single``), and the same network in torch (one thread), with the
-weights' size. They take turns, a half of the repeats at a time, so that a shared machine's slow
+with the pair and its half turn (``--td-views half-turn``) and on the pair alone (``--td-views
+single``), and the same network in torch (one thread), with the weights' size. They take turns, a half of the repeats at a time, so that a shared machine's slow
 spell is not one row's.
 """
 
@@ -138,7 +138,8 @@ def time_td_ensemble(dirs: list[str], repeats: int = 200, seed: int = 0) -> list
 def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     """ONNX Runtime (the loop's path) and torch, batch 1, one thread each: the estimate averaged over
     the instrument's symmetry views (the default, ``network.SymmetryViews``: one batch of the views
-    a pair) and of the pair alone, each in fp32 and int8; torch with the default views. A model with a
+    a pair), over the pair and its half turn, and of the pair alone, each in fp32 and int8; torch
+    with the default views. A model with a
     sign flip group runs its reversed pair too, in all. Several directories, comma-separated: their
     ensemble (``time_td_ensemble``)."""
     import torch
@@ -153,7 +154,7 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     card, net = load_network(model_dir)
     inst = Instrument(trained_instrument(card), seed=seed)
     ests = {(p, v): load_td_estimator(model_dir, inst, precision=p, views=v)
-            for v in ("group", "single") for p in ("fp32", "int8")}
+            for v in ("group", "half-turn", "single") for p in ("fp32", "int8")}
     est = ests["fp32", "group"]
     pairs = _pairs(inst, seed, 1.0, 0.3)
     base = {"algorithm": "td", "model": card["name"], "frame_px": inst.frame_shape[0], "modes": inst.num_modes,
@@ -183,7 +184,7 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     rows = []
     for (key, views), t in timed.items():
         runtime, precision = ("torch", "fp32") if key == "torch" else ("onnxruntime", key)
-        n_views = (est if views == "group" else ests["fp32", "single"]).views.size
+        n_views = ests["fp32", views].views.size
         row = {**base, "runtime": runtime, "precision": precision, "views": n_views,
                "case": f"{precision}, {'1 view' if n_views == 1 else f'{n_views} views'}",
                **({"graph_mb": graph_mb[key]} if runtime == "onnxruntime" else {}),

@@ -20,7 +20,8 @@ set from the two estimates and the DM change (``network.resolve_sign_flip``).
 ``views="group"`` (the default) averages the estimate over the instrument's frame symmetries that
 the card lists (``network.SymmetryViews``: the frames flipped, the DM change and the estimate
 signed per mode, all the views in one batch): exactly equivariant, as the optics are, and with
-less of the network's error than one view. ``views="single"`` reads the pair alone. A card
+less of the network's error than one view. ``views="half-turn"`` averages the pair and its half
+turn only (two views, half the cost); ``views="single"`` reads the pair alone. A card
 without symmetries, or with a ``sign_flip_group`` or symmetries whose products hide a sign flip
 (a vector vortex), reads a single view either way (``views_used`` says which).
 
@@ -38,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..learning.network import VIEWS, InputNormalisation, SymmetryViews, card_flip_group, pair_estimate, resolve_sign_flip
-from ..learning.symmetry import HiddenSignFlip, card_symmetries
+from ..learning.symmetry import HiddenSignFlip, card_symmetries, view_symmetries
 from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["PRECISIONS", "VIEWS", "TokyoDrift", "TokyoDriftEnsemble"]
@@ -74,8 +75,9 @@ class TokyoDrift(Estimator):
         self.flip_group = card_flip_group(card, self.num_modes)
         if views not in VIEWS:
             raise ValueError(f"views must be one of {', '.join(VIEWS)}, got {views!r}")
+        self._views_asked = views
         try:
-            self.views = SymmetryViews([] if views == "single" or self.flip_group.size else card_symmetries(card),
+            self.views = SymmetryViews([] if self.flip_group.size else view_symmetries(card_symmetries(card), views),
                                        self.num_modes)
         except HiddenSignFlip:  # trained with symmetries that hide a sign, without --resolve-flip: one view
             self.views = SymmetryViews([], self.num_modes)
@@ -106,8 +108,8 @@ class TokyoDrift(Estimator):
 
     @property
     def views_used(self) -> str:
-        """"group" when the estimate is averaged over several views, "single" for the pair alone."""
-        return "group" if self.views.size > 1 else "single"
+        """The views asked for ("group", "half-turn"), or "single" where the card gives none to average over."""
+        return self._views_asked if self.views.size > 1 else "single"
 
     def _bind(self, frames: np.ndarray, actuation: np.ndarray, magnitude: np.ndarray, logits: np.ndarray):
         b = self.session.io_binding()

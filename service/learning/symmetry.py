@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 __all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries", "invisible_sign_flip",
-           "training_flip_group", "symmetry_group", "card_symmetries", "HiddenSignFlip"]
+           "training_flip_group", "symmetry_group", "card_symmetries", "HiddenSignFlip", "view_symmetries"]
 
 
 class HiddenSignFlip(ValueError):
@@ -207,3 +207,16 @@ def card_symmetries(card: dict) -> list[FrameSymmetry]:
     """The frame symmetries a model card lists (``training.augmentation``: found on its nominal
     instrument and trained with); none for a card without them."""
     return [FrameSymmetry.from_dict(d) for d in (card.get("training") or {}).get("augmentation") or []]
+
+
+def view_symmetries(symmetries, views: str) -> list[FrameSymmetry]:
+    """What an estimate is averaged over (``network.SymmetryViews`` of the result): "group", every
+    element of ``symmetries``' group; "half-turn", the element that turns the frame by half a turn,
+    alone (a group of two views, half the cost); "single", none."""
+    if views == "group":
+        return list(symmetries)
+    if views == "half-turn":
+        return [e for e in symmetry_group(symmetries) if tuple(sorted(e.frame_axes)) == (0, 1)]
+    if views == "single":
+        return []
+    raise ValueError(f"views must be one of group, half-turn, single, got {views!r}")

@@ -90,6 +90,20 @@ def test_the_averaged_estimate_is_exactly_equivariant_and_one_view_is_not(shippe
     np.testing.assert_allclose(base, np.mean([single_base] + views, axis=0), atol=1e-6)
 
 
+def test_the_half_turn_views_are_the_pair_and_its_half_turn_exactly_equivariant_under_it(shipped):
+    cur, prev, d = (shipped[k] for k in ("current", "previous", "change"))
+    half = load_td_estimator(SHIPPED, shipped["inst"], views="half-turn")
+    assert half.views.size == 2 and half.views.names[1] == "half turn" and half.views_used == "half-turn"
+    turn = next(e for e in symmetry_group(card_symmetries(shipped["card"])) if e.name == "half turn")
+    s = np.asarray(turn.mode_signs)
+    base = half.predict(cur, prev, d)[0]
+    np.testing.assert_allclose(half.predict(_flip(cur, (0, 1)), _flip(prev, (0, 1)), d * s)[0], base * s, atol=1e-6)
+    one = shipped["single"]
+    np.testing.assert_allclose(base, 0.5 * (one.predict(cur, prev, d)[0] + s * one.predict(
+        _flip(cur, (0, 1)), _flip(prev, (0, 1)), d * s)[0]), atol=1e-6)
+    np.testing.assert_allclose(half.estimate(cur[2].copy(), prev[2].copy(), d[2]).coefficients_rad, base[2], atol=1e-6)
+
+
 def test_the_loop_path_runs_every_view_in_one_batch_as_the_batched_path_and_torch(shipped):
     group, cur, prev, d = (shipped[k] for k in ("group", "current", "previous", "change"))
     batched = group.predict(cur, prev, d)[0]
@@ -129,7 +143,7 @@ def test_a_card_without_a_group_or_with_a_flip_group_reads_one_view_and_bad_view
     hidden = {**half, "name": "conjugate", "mode_signs": [-s for s in half["mode_signs"]]}
     hiding = {**card, "training": {**card["training"], "augmentation": [half, hidden]}}
     assert TokyoDrift(hiding, onnx).views_used == "single"
-    with pytest.raises(ValueError, match="views must be one of group, single, got 'all'"):
+    with pytest.raises(ValueError, match="views must be one of group, half-turn, single, got 'all'"):
         TokyoDrift(card, onnx, views="all")
     with pytest.raises(ValueError, match="reads a single view"):
         pair_estimate(lambda x, a: (x, a), np.zeros((1, 3, 64, 64), np.float32), np.zeros((1, 20)), 1.0, [2, 3],

@@ -207,7 +207,7 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
     assert json.loads((out / "td.json").read_text())["header"]["td_views"] == "single"
     for bad, says in ((["--td-precision", "fp16"], "--td-precision must be one of fp32, int8"),
                       (["--td-precision", "int8", "--record"], "run without --td-precision"),
-                      (["--td-views", "all"], "--td-views must be one of group, single"),
+                      (["--td-views", "all"], "--td-views must be one of group, half-turn, single"),
                       (["--td-views", "single", "--record"], "run without --td-views")):
         res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", *bad, "--out", str(out))
         assert res.returncode == 2 and says in res.stderr
