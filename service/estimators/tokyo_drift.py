@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..learning.network import VIEWS, InputNormalisation, SymmetryViews, card_flip_group, pair_estimate, resolve_sign_flip
-from ..learning.symmetry import HiddenSignFlip, card_symmetries, view_symmetries
+from ..learning.network import InputNormalisation, SymmetryViews, card_flip_group, pair_estimate, resolve_sign_flip
+from ..learning.symmetry import VIEWS, HiddenSignFlip, card_symmetries, view_symmetries
 from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["PRECISIONS", "VIEWS", "TokyoDrift", "TokyoDriftEnsemble"]

@@ -21,10 +21,8 @@ import torch
 from torch import nn
 
 __all__ = ["InputNormalisation", "NetworkConfig", "TokyoDriftNet", "magnitude_sign_loss", "reverse_pair",
-           "resolve_sign_flip", "group_flip", "pair_estimate", "card_flip_group", "SymmetryViews", "VIEWS"]
+           "resolve_sign_flip", "group_flip", "pair_estimate", "card_flip_group", "SymmetryViews"]
 
-# TD's views of a pair: its symmetry group's, averaged; the pair and its half turn; or the pair alone
-VIEWS = ("group", "half-turn", "single")
 
 
 @dataclass(frozen=True)

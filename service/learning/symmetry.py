@@ -25,7 +25,11 @@ import numpy as np
 import torch
 
 __all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries", "invisible_sign_flip",
-           "training_flip_group", "symmetry_group", "card_symmetries", "HiddenSignFlip", "view_symmetries"]
+           "training_flip_group", "symmetry_group", "card_symmetries", "HiddenSignFlip", "view_symmetries", "VIEWS"]
+
+
+# TD's views of a pair: its symmetry group's, averaged; the pair and its half turn; or the pair alone
+VIEWS = ("group", "half-turn", "single")
 
 
 class HiddenSignFlip(ValueError):
@@ -219,4 +223,4 @@ def view_symmetries(symmetries, views: str) -> list[FrameSymmetry]:
         return [e for e in symmetry_group(symmetries) if tuple(sorted(e.frame_axes)) == (0, 1)]
     if views == "single":
         return []
-    raise ValueError(f"views must be one of group, half-turn, single, got {views!r}")
+    raise ValueError(f"views must be one of {', '.join(VIEWS)}, got {views!r}")
