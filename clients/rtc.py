@@ -10,6 +10,11 @@
 The client speaks the wire format of the README (``service.daemon.codec``): frames as raw
 little-endian bytes with a JSON attachment, commands as float64 coefficients (absolute
 offsets: applying the latest one is always right, a lost one heals itself).
+
+Identity: the client names its own ``camera_epoch`` (a boot id, new at every ``open``: its
+frame_id count restarts with it), and ``latest_command`` follows the daemon's
+``daemon_epoch``: a restarted daemon counts its command_id from 1 again, and its commands
+replace those of the run before (a late command of an older epoch is ignored).
 """
 
 from __future__ import annotations
@@ -29,6 +34,18 @@ from service.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, declare
 __all__ = ["RtcClient"]
 
 
+def _newer(msg: CommandMessage, latest: CommandMessage | None) -> bool:
+    """Does ``msg`` replace ``latest``: a later command of the same daemon run, or the first of a later run?"""
+    if latest is None:
+        return True
+    if msg.daemon_epoch == latest.daemon_epoch:
+        return msg.command_id > latest.command_id
+    a, b = msg.daemon_epoch, latest.daemon_epoch
+    if isinstance(a, int) and isinstance(b, int):
+        return a > b  # epochs are boot times: an older one is a late message of a stopped daemon
+    return True
+
+
 class RtcClient:
     """A Zenoh client of the correction daemon for an RTC.
 
@@ -44,16 +61,22 @@ class RtcClient:
 
     def __init__(self, instrument: str = "sim", connect: list[str] | None = None, config_file: str | None = None):
         self.instrument = instrument
-        self._config = make_config(listen=[], connect=connect or [DEFAULT_ENDPOINT], config_file=config_file)
+        # the endpoints given, else the session file's (its router and login), else the local daemon's
+        self._config = make_config(listen=[], connect=connect or ([] if config_file else [DEFAULT_ENDPOINT]),
+                                   config_file=config_file)
         self._session = None
         self._callbacks: list[Callable[[CommandMessage], None]] = []
         self._queue: queue.Queue = queue.Queue(maxsize=1024)
         self._lock = threading.Lock()
         self.latest_command: CommandMessage | None = None
         self.bad_commands = 0
+        self.daemon_epochs = 0  # daemon runs followed (1 after the first command)
+        self.camera_epoch: int | None = None
         self._next_frame_id = 1
 
     def open(self) -> "RtcClient":
+        self.camera_epoch = time.time_ns()
+        self._next_frame_id = 1
         s = zenoh.open(self._config)
         self._session = s
         self._pub = declare_loop_publisher(s, key(self.instrument, "camera/frame"), block=False)
@@ -80,7 +103,9 @@ class RtcClient:
             self.bad_commands += 1
             return
         with self._lock:
-            if self.latest_command is None or msg.command_id > self.latest_command.command_id:
+            if _newer(msg, self.latest_command):
+                if self.latest_command is None or msg.daemon_epoch != self.latest_command.daemon_epoch:
+                    self.daemon_epochs += 1
                 self.latest_command = msg
         if self._queue.full():
             self._queue.get_nowait()
@@ -107,14 +132,20 @@ class RtcClient:
         """Publish one frame; returns its frame_id.
 
         ``dm_command_id`` defaults to the latest command received, which the RTC is assumed to
-        have applied before this exposure; pass the right one when it knows better.
+        have applied before this exposure; pass the right one when it knows better (the id of the
+        command the DM actually holds: the daemon's DM watchdog relies on it).
         """
         if frame_id is None:
             frame_id = self._next_frame_id
         self._next_frame_id = frame_id + 1
-        if dm_command_id is None and self.latest_command is not None:
-            dm_command_id = self.latest_command.command_id
-        payload, att = encode_frame(image, frame_id, t_acq_ns or time.time_ns(), exposure_s, dm_command_id, camera)
+        latest = self.latest_command
+        epoch = None
+        if dm_command_id is None and latest is not None:
+            dm_command_id, epoch = latest.command_id, latest.daemon_epoch
+        elif latest is not None and dm_command_id == latest.command_id:
+            epoch = latest.daemon_epoch
+        payload, att = encode_frame(image, frame_id, t_acq_ns or time.time_ns(), exposure_s, dm_command_id, camera,
+                                    self.camera_epoch, epoch)
         self._pub.put(payload, attachment=att)
         return frame_id
 

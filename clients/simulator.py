@@ -2,8 +2,9 @@
 
 It subscribes to ``lowfc/<inst>/dm/command``, applies each absolute command to the
 Instrument, and publishes frames on ``lowfc/<inst>/camera/frame`` at a set rate, with the id
-of the command in effect during the exposure (``dm_command_id``), a slowly drifting aberration
-(random walk, rad rms per sqrt(s)) and the preset's detector noise.
+of the command in effect during the exposure (``dm_command_id``, with that command's
+``dm_command_epoch``), its own ``camera_epoch`` (a boot id: frame_id counts from 1 in each), a
+slowly drifting aberration (random walk, rad rms per sqrt(s)) and the preset's detector noise.
 """
 
 from __future__ import annotations
@@ -57,8 +58,10 @@ class Simulator:
         self._rng = np.random.default_rng(seed)
         self._config = zenoh_config
         self._lock = threading.Lock()
-        self._pending: tuple[int, np.ndarray] | None = None
+        self._pending: tuple[int, object, np.ndarray] | None = None
         self.command_id: int | None = None
+        self.command_epoch = None  # the daemon_epoch of the command in effect
+        self.camera_epoch: int | None = None
         self.commands_received = 0
         self.bad_commands = 0
         self.frame_id = 0
@@ -67,6 +70,7 @@ class Simulator:
         self._thread = None
 
     def start(self) -> "Simulator":
+        self.camera_epoch = time.time_ns()
         self._session = zenoh.open(self._config)
         self._sub = self._session.declare_subscriber(key(self.name, "dm/command"), self._on_command)
         self._pub = declare_loop_publisher(self._session, key(self.name, "camera/frame"), block=False)
@@ -98,7 +102,7 @@ class Simulator:
             self.bad_commands += 1
             return
         with self._lock:
-            self._pending = (msg.command_id, msg.coefficients_rad)
+            self._pending = (msg.command_id, msg.daemon_epoch, msg.coefficients_rad)
             self.commands_received += 1
 
     @property
@@ -112,8 +116,8 @@ class Simulator:
             with self._lock:
                 pending, self._pending = self._pending, None
             if pending is not None:  # the DM moves between exposures
-                self.command_id = pending[0]
-                self.instrument.apply_dm(pending[1])
+                self.command_id, self.command_epoch = pending[0], pending[1]
+                self.instrument.apply_dm(pending[2])
             ab = self.instrument.aberration_rad
             if self.drift:
                 ab = ab + self._rng.normal(0, self.drift * np.sqrt(period), self.instrument.num_modes)
@@ -124,7 +128,8 @@ class Simulator:
                 self.instrument.set_aberration(ab, self.instrument.extra_phase_rad)
             frame = self.instrument.frame()
             self.frame_id += 1
-            payload, att = encode_frame(frame, self.frame_id, time.time_ns(), period, self.command_id, "simulator")
+            payload, att = encode_frame(frame, self.frame_id, time.time_ns(), period, self.command_id, "simulator",
+                                        self.camera_epoch, self.command_epoch)
             self._pub.put(payload, attachment=att)
             next_t += period
             delay = next_t - time.perf_counter()

@@ -22,12 +22,28 @@ data_app = typer.Typer(help="Tokyo Drift training data.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
 
 PresetOpt = Annotated[str, typer.Option("--preset", "-p", help="preset name or a .yaml/.json instrument file")]
+ZenohConfigOpt = Annotated[Optional[str], typer.Option(
+    "--zenoh-config", help="a json5 Zenoh session file (deploy/zenoh/: its router and login); --connect replaces "
+                           "its endpoints")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override a field, e.g. coronagraph.fpm=corona300")]
 
 
 def _fail(message: str) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
+
+
+def _client_config(connect: str | None, zenoh_config: str | None):
+    """A client session's configuration: the endpoints given, else the session file's, else the local daemon's."""
+    import zenoh
+
+    from .daemon.zenoh_config import DEFAULT_ENDPOINT, make_config
+
+    endpoints = [e for e in (connect or "").split(",") if e] or ([] if zenoh_config else [DEFAULT_ENDPOINT])
+    try:
+        return make_config(listen=[], connect=endpoints, config_file=zenoh_config)
+    except (zenoh.ZError, ValueError, OSError) as e:
+        _fail(f"Zenoh configuration {zenoh_config}: {e}")
 
 
 @app.command()
@@ -173,6 +189,7 @@ def serve(
     import uvicorn
 
     from .api import create_app
+    from .api.guard import H11_MAX_HEADER_BYTES, guarded_h11_protocol, is_loopback_host
     from .config import Settings
 
     given = {k: v for k, v in dict(preset=preset, overrides=set_, instrument=instrument, api_host=host,
@@ -180,14 +197,24 @@ def serve(
                                    td_precision=td_precision, td_views=td_views).items() if v}
     try:
         settings = Settings(**given)
+    except (ValueError, LookupError) as e:
+        _fail(str(e))
+    if not settings.api_token and not is_loopback_host(settings.api_host):
+        _fail(f"LOWFC_API_HOST={settings.api_host} is reachable from other machines: set LOWFC_API_TOKEN (the bearer "
+              "token of mutating requests), or bind to 127.0.0.1")
+    try:
         app_ = create_app(settings)
     except (ValueError, LookupError) as e:
         _fail(str(e))
     typer.echo(f"lowfc serve: instrument {settings.instrument}, preset {settings.preset}; Zenoh listens on "
                f"{', '.join(settings.zenoh_listen) or '-'}; dashboard http://{settings.api_host}:{settings.api_port}/, "
                f"API http://{settings.api_host}:{settings.api_port}/docs")
-    # an open dashboard stream never ends by itself: give it 2 s, then stop (daemon, Zenoh) all the same
-    uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning", timeout_graceful_shutdown=2)
+    # an open dashboard stream never ends by itself: give it 2 s, then stop (daemon, Zenoh) all the same.
+    # h11 (never httptools) with a deadline on each request's line and headers, and a cap on their size;
+    # body size, body time, Host and Origin are create_app's RequestGuard
+    uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning", timeout_graceful_shutdown=2,
+                http=guarded_h11_protocol(settings.api_header_timeout_s),
+                h11_max_incomplete_event_size=H11_MAX_HEADER_BYTES)
 
 
 @app.command()
@@ -200,17 +227,20 @@ def sim(
     burst_rate: Annotated[float, typer.Option(help="aberration bursts per second (average)")] = 0.0,
     burst_rms: Annotated[float, typer.Option(help="rms of each burst, rad")] = 0.3,
     seed: Annotated[int, typer.Option()] = 0,
-    connect: Annotated[str, typer.Option(help="Zenoh endpoint(s) of the daemon, comma-separated")] = "tcp/127.0.0.1:7447",
+    connect: Annotated[Optional[str], typer.Option(
+        help="Zenoh endpoint(s) of the daemon or router, comma-separated (default: the --zenoh-config file's, or "
+             "tcp/127.0.0.1:7447)")] = None,
+    zenoh_config: ZenohConfigOpt = None,
 ):
     """Run the instrument simulator: DM commands in, camera frames out over Zenoh."""
     import signal
     import threading
 
     import numpy as np
+    import zenoh
 
     from clients.simulator import Simulator
 
-    from .daemon.zenoh_config import make_config
     from .files import instrument_from_spec
 
     if rate <= 0:
@@ -223,15 +253,23 @@ def sim(
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
+    conf = _client_config(connect, zenoh_config)
     try:
-        simulator = Simulator(inst, instrument, make_config(listen=[], connect=connect.split(",")), rate, drift, seed,
-                              burst_rate_hz=burst_rate, burst_rms_rad=burst_rms)
+        simulator = Simulator(inst, instrument, conf, rate, drift, seed, burst_rate_hz=burst_rate,
+                              burst_rms_rad=burst_rms)
     except ValueError as e:
         _fail(str(e))
-    with simulator as s:
+    try:
+        simulator.start()
+    except zenoh.ZError as e:
+        _fail(f"cannot reach {connect or zenoh_config or 'tcp/127.0.0.1:7447'}: {e}")
+    try:
         typer.echo(f"lowfc sim: {inst.config.name} at {rate} Hz on lowfc/{instrument}/camera/frame")
         while not done.wait(1.0):
-            typer.echo(f"frame {s.frame_id}  command {s.command_id}  residual {s.residual_rms_rad:.4f} rad rms")
+            typer.echo(f"frame {simulator.frame_id}  command {simulator.command_id}  "
+                       f"residual {simulator.residual_rms_rad:.4f} rad rms")
+    finally:
+        simulator.stop()
 
 
 @app.command()
@@ -266,8 +304,10 @@ def router(
 def record(
     out: Annotated[str, typer.Argument(help="output path stem: writes STEM.fits and STEM.aot.fits")],
     instrument: Annotated[str, typer.Option(help="<inst> of the Zenoh keys")] = "sim",
-    connect: Annotated[str, typer.Option(help="Zenoh endpoint(s) of the daemon or router, comma-separated")] =
-        "tcp/127.0.0.1:7447",
+    connect: Annotated[Optional[str], typer.Option(
+        help="Zenoh endpoint(s) of the daemon or router, comma-separated (default: the --zenoh-config file's, or "
+             "tcp/127.0.0.1:7447)")] = None,
+    zenoh_config: ZenohConfigOpt = None,
     seconds: Annotated[float, typer.Option(help="how long to record")] = 10.0,
     max_frames: Annotated[int, typer.Option(help="keep at most this many frames")] = 100_000,
     preset: Annotated[Optional[str], typer.Option(help="instrument preset or file for the AOT file's optics "
@@ -279,14 +319,13 @@ def record(
 
     from clients.recorder import Recorder
 
-    from .daemon.zenoh_config import make_config
     from .files import instrument_from_spec
     from .files.telemetry_files import write_aot, write_fits
 
     if seconds <= 0:
         _fail(f"--seconds must be positive, got {seconds}")
     try:
-        rec = Recorder(instrument, make_config(listen=[], connect=connect.split(",")), max_frames=max_frames)
+        rec = Recorder(instrument, _client_config(connect, zenoh_config), max_frames=max_frames)
     except ValueError as e:
         _fail(str(e))
     import zenoh
@@ -294,7 +333,7 @@ def record(
     try:
         rec.open()
     except zenoh.ZError as e:
-        _fail(f"cannot reach {connect}: {e}")
+        _fail(f"cannot reach {connect or zenoh_config or 'tcp/127.0.0.1:7447'}: {e}")
     try:
         time.sleep(seconds)
     finally:
@@ -441,6 +480,49 @@ def bench_loop(
                  latency_frames=latency_frames, offer_hz=offer_hz)
     except ValueError as e:  # e.g. the TD model is missing or does not fit
         _fail(str(e))
+
+
+@bench_app.command("pipeline")
+def bench_pipeline(
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
+    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f")] = "ff,2f2f",
+    frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64",
+    repeats: Annotated[int, typer.Option(help="frames timed per case")] = 600,
+):
+    """Pipeline.step per frame with the loop's plausibility limits and watchdogs on and off, in one run."""
+    from .bench import pipeline
+
+    algs = tuple(a.strip() for a in algorithms.split(","))
+    if any(a not in pipeline.ALGORITHMS for a in algs) or repeats < 100:
+        _fail(f"choose algorithms from {', '.join(pipeline.ALGORITHMS)}, --repeats >= 100")
+    try:
+        sizes = tuple(int(f) for f in frames.split(","))
+    except ValueError:
+        _fail(f"--frames is comma-separated integers, got {frames!r}")
+    pipeline.run(json_path, algorithms=algs, frames=sizes, repeats=repeats)
+
+
+@bench_app.command("soak")
+def bench_soak(
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
+    seconds: Annotated[float, typer.Option(help="how long the camera sends")] = 600.0,
+    rate: Annotated[float, typer.Option(help="messages per second the camera sends")] = 1000.0,
+    malformed: Annotated[float, typer.Option(help="fraction of messages that are not frames")] = 0.01,
+    implausible: Annotated[float, typer.Option(help="fraction of frames with a valid header over bad content")] = 0.01,
+    preset: PresetOpt = "keck-nirc2-k",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override an instrument field")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the aberration, the noise and the mix")] = 0,
+):
+    """A closed loop against a real `lowfc serve` under a hostile camera: deaths, accounting, memory."""
+    from .bench import soak
+
+    try:
+        result = soak.run(json_path, seconds=seconds, rate_hz=rate, malformed=malformed, implausible=implausible,
+                          preset=preset, overrides=tuple(set_ or ("detector.photons_per_frame=1e8",)), seed=seed)
+    except (ValueError, RuntimeError) as e:
+        _fail(str(e))
+    if not result["passed"]:
+        _fail("soak failed: " + ", ".join(k for k, ok in result["checks"].items() if not ok))
 
 
 def _dataset_spec(preset, set_, recipe, pairs, shard_size, seed, policy=None, loop_steps=10, loop_gain="0.2,1.0"):

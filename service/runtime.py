@@ -2,9 +2,12 @@
 
 ``CorrectionService(settings)`` builds everything from the settings; the control plane
 calls its methods, which take the daemon's lock so a change lands between two frames. The
-loop configuration (algorithm, gain, leak, Tokyo Drift model) survives a restart through a
-small JSON state file written atomically (a configured ``LOWFC_MODEL`` wins over it); a
-restarted daemon always starts with the loop open.
+loop configuration (algorithm, gain, leak, Tokyo Drift model) and the DM offset in effect
+survive a restart through a small JSON state file written atomically (on every change of the
+configuration, and at most twice a second while the offset changes, off the loop thread). The
+state file wins over the settings (``LOWFC_MODEL``, ``LOWFC_GAIN``...), which are the defaults of
+a first start. A restarted daemon starts with the loop open and takes over the last offset
+(``Pipeline.restore``): closing the loop again continues from where the DM is.
 
 The model-based estimators (``model``, ``hybrid``) are built when first selected (a few
 seconds: one propagation per pupil sample), outside the lock, while the loop runs on.
@@ -15,7 +18,10 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from pathlib import Path
+
+import numpy as np
 
 from .config import Settings
 from .control.pipeline import LoopState, PipelineEvent
@@ -35,15 +41,17 @@ class CorrectionService:
         self.settings = settings
         self.instrument = instrument_from_spec(settings.preset, settings.overrides)
         saved = self._load_state()
+        self._start_events: list[PipelineEvent] = []
         zconf = make_config(listen=settings.zenoh_listen, connect=settings.zenoh_connect,
                             config_file=settings.zenoh_config)
         td = None
-        if settings.model is None and saved.get("model"):  # the model of the last run, if it still loads
+        if saved.get("model"):  # the model of the last run (loaded over REST, say) wins, if it still loads
             try:
                 td = self._read_td(saved["model"])
-            except (LookupError, ValueError):
-                td = None
-        td = td or self._startup_td(settings.model)  # a configured LOWFC_MODEL wins over the state file
+            except (LookupError, ValueError) as e:
+                self._start_events.append(PipelineEvent("model", f"the state file's model {saved['model']!r} does not "
+                                                                 f"load ({e}); the configured default is used"))
+        td = td or self._startup_td(settings.model)  # LOWFC_MODEL: the model of a first start
         extra = {} if td is None else {"td": td}
         self._model_based = None
         algorithm = saved.get("algorithm", settings.algorithm)
@@ -54,35 +62,76 @@ class CorrectionService:
                 algorithm = None  # e.g. a saved hybrid whose TD model is gone: the first available one
         self.daemon = build_daemon(settings.instrument, self.instrument, zconf, algorithm=algorithm,
                                    gain=saved.get("gain", settings.gain), leak=saved.get("leak", settings.leak),
-                                   extra_estimators=extra)
+                                   extra_estimators=extra, limits=settings.loop_limits(),
+                                   heartbeat_timeout_s=settings.heartbeat_timeout_s)
         self.pipeline = self.daemon.pipeline
+        self._restore_offset(saved.get("dm"))
+        self._saved_offset = self.pipeline.offset()[:2]
+        self.daemon.add_tick(self._persist_offset)
 
     # -- persistence ---------------------------------------------------------------------
     def _load_state(self) -> dict:
+        """The state file's entries that are valid; a broken file or entry must not stop the service."""
         p = Path(self.settings.state_file)
         if not p.is_file():
             return {}
         try:
             data = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError):
-            return {}  # a broken state file must not stop the service: defaults apply
-        return {k: data[k] for k in ("algorithm", "gain", "leak", "model") if k in data}
+        except (OSError, ValueError):
+            return {}  # defaults apply
+        if not isinstance(data, dict):
+            return {}
+        state = {k: data[k] for k in ("algorithm", "model", "dm") if k in data}
+        for k in ("gain", "leak"):
+            v = data.get(k)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1:
+                state[k] = float(v)
+        return state
+
+    def _restore_offset(self, dm) -> None:
+        """Take over the DM offset the previous run left (not published: the DM holds it)."""
+        if not isinstance(dm, dict):
+            return
+        c = dm.get("command_rad")
+        try:
+            c = np.asarray(c, dtype=np.float64)
+            if c.shape != (self.pipeline.num_modes,) or not np.all(np.isfinite(c)):
+                raise ValueError(f"{c.shape} coefficients")
+        except (TypeError, ValueError) as e:
+            self._start_events.append(PipelineEvent("restore", f"the state file's DM offset is not usable ({e}): "
+                                                               "starting from zero"))
+            return
+        cid = dm.get("command_id")
+        self._start_events.append(self.pipeline.restore(c, dm.get("epoch"), cid if isinstance(cid, int) else None))
+
+    def _persist_offset(self) -> None:
+        """The supervisor's tick: write the state when the DM offset changed since the last write."""
+        with self.daemon.lock:
+            current = self.pipeline.offset()[:2]
+        if current != self._saved_offset:
+            self.save_state()
 
     def save_state(self) -> None:
         p = Path(self.settings.state_file)
         p.parent.mkdir(parents=True, exist_ok=True)
         with self.daemon.lock:
             td = self.pipeline.estimators.get("td")
+            epoch, command_id, command = self.pipeline.offset()
             doc = {"algorithm": self.pipeline.algorithm, "gain": self.pipeline.controller.gain,
-                   "leak": self.pipeline.controller.leak, "model": getattr(td, "model_name", None)}
+                   "leak": self.pipeline.controller.leak, "model": getattr(td, "model_name", None),
+                   "dm": {"epoch": epoch, "command_id": command_id, "command_rad": command.tolist(),
+                          "units": "rad", "basis": "zernike-noll", "first_noll": self.instrument.first_noll}}
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
         with os.fdopen(fd, "w") as f:
             json.dump(doc, f)
         os.replace(tmp, p)  # atomic on POSIX
+        self._saved_offset = (epoch, command_id)
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
         self.daemon.start()
+        for ev in self._start_events:
+            self.daemon.emit(ev)
 
     def stop(self) -> None:
         self.daemon.stop()
@@ -99,7 +148,7 @@ class CorrectionService:
 
     def reset(self) -> dict:
         with self.daemon.lock:
-            result = self.pipeline.reset()
+            result = self.pipeline.reset(time.monotonic_ns())
         self.daemon.publish_command(result)
         for ev in result.events:
             self.daemon.emit(ev)
@@ -142,13 +191,31 @@ class CorrectionService:
         return list_models(self.settings.models_dir)
 
     def _model_path(self, name: str) -> Path:
-        if not name or name in (".", "..") or "/" in name or "\\" in name:
-            raise ModelNotFound(f"a model is named by its directory in the models directory, got {name!r}")
-        path = Path(self.settings.models_dir) / name
-        if not path.is_dir():
+        """The model directory ``name`` of the models directory, symlinks resolved: ModelNotFound for a name
+        that is none of its entries (odd names included: too long, NUL), ModelDirectoryError for an entry
+        that resolves outside it (a symlink out is refused, never followed)."""
+        from .learning.model_dir import ModelDirectoryError
+
+        shown = name if len(name) <= 80 else name[:80] + "..."
+        if not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
+            raise ModelNotFound(f"a model is named by its directory in the models directory, got {shown!r}")
+        root = Path(self.settings.models_dir)
+        try:
+            path = root / name
+            if path.is_dir():
+                resolved, base = path.resolve(strict=True), root.resolve(strict=True)
+            else:
+                resolved = None
+        except (OSError, ValueError) as e:  # ENAMETOOLONG, a loop of links, ...: not a model of the directory
+            why = getattr(e, "strerror", None) or e
+            raise ModelNotFound(f"no model {shown!r} in the models directory ({why})") from None
+        if resolved is None:
             names = ", ".join(m["name"] for m in self.models()) or "empty"
-            raise ModelNotFound(f"no model {name!r} in the models directory ({names})")
-        return path
+            raise ModelNotFound(f"no model {shown!r} in the models directory ({names})")
+        if not resolved.is_relative_to(base):
+            raise ModelDirectoryError(f"{shown!r} resolves outside the models directory {base} (a symbolic link "
+                                      "out of it): refused")
+        return resolved
 
     def _read_td(self, name: str):
         """A TD estimator from the models directory (ModelNotFound, or ModelDirectoryError naming what is wrong)."""

@@ -22,7 +22,8 @@ AUTH = {"Authorization": "Bearer s3cret"}
 
 def test_status_and_health(settings):
     with TestClient(create_app(settings)) as c:
-        assert c.get("/health").json() == {"status": "ok"}
+        health = c.get("/health").json()
+        assert health["status"] == "ok" and health["ok"] and health["loop_heartbeat_age_s"] < 1.0
         st = c.get("/status").json()
         assert st["state"] == "open" and st["algorithm"] == "2f2f" and st["modes"]["count"] == 20
         assert st["frame_shape"] == [64, 64] and "uint16" in st["dtypes"] and st["rejected"] == {}
@@ -113,3 +114,19 @@ def test_frame_documents_are_8_bit_log_contrast():
     assert b[32, 32] == 255 and b[0, 0] == 0
     big = frame_document(np.ones((256, 256)), 1, peak=None)
     assert big["shape"] == [128, 128] and big["units"] == "log10 of the frame maximum"
+
+
+def test_health_answers_503_while_the_loop_thread_is_stuck(settings):
+    from tests.net import wait_for
+
+    settings = settings.model_copy(update={"heartbeat_timeout_s": 0.5})
+    with TestClient(create_app(settings)) as c:
+        daemon = c.app.state.service.daemon
+        assert c.get("/health").status_code == 200
+        with daemon.lock:  # the loop thread blocks on it (its idle watchdog takes it every 0.2 s)
+            assert wait_for(lambda: c.get("/health").status_code == 503, timeout=5)
+            doc = c.get("/health").json()
+            assert doc["status"] == "loop-stuck" and not doc["ok"] and doc["loop_heartbeat_age_s"] > 0.5
+        assert wait_for(lambda: c.get("/health").status_code == 200, timeout=5)
+        schema = c.get("/openapi.json").json()["paths"]["/health"]["get"]["responses"]
+        assert {"200", "503"} <= set(schema)

@@ -97,9 +97,16 @@ def test_a_foreign_client_with_raw_zenoh_and_raw_json(daemon):
         s.close()
 
 
-def test_the_example_bridge_runs(daemon):
-    d, ep = daemon
-    res = subprocess.run([sys.executable, "-m", "clients.examples.rtc_bridge", "--connect", ep, "--instrument", "rtc",
-                          "--count", "25", "--rate", "25"], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.count("command ") >= 10
+def test_the_example_bridge_runs():
+    # the bridge renders keck-nirc2-k's own frames (1e7 photons): a daemon of that instrument; one with
+    # another calibration refuses them (its model explains none of the frame)
+    ep = free_endpoint()
+    d = build_daemon("rtc", Instrument(get_preset("keck-nirc2-k")), make_config(listen=[ep], connect=[]))
+    with d:
+        with d.lock:
+            d.pipeline.set_state(LoopState.CLOSED)
+        res = subprocess.run([sys.executable, "-m", "clients.examples.rtc_bridge", "--connect", ep, "--instrument",
+                              "rtc", "--count", "25", "--rate", "25"], cwd=ROOT, capture_output=True, text=True,
+                             timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert res.stdout.count("command ") >= 10, d.status()["rejected"]

@@ -2,25 +2,28 @@
 
 Mutating endpoints need ``Authorization: Bearer <LOWFC_API_TOKEN>`` when a token is
 configured (401 without one, 403 with a wrong one); bad bodies get 422 naming the field.
+Before any route, ``guard.RequestGuard`` checks the Host, the Origin of mutating requests, the
+body's type, size and arrival time (400, 403, 415, 413, 408); every route documents the errors
+it can answer, with their schema, in OpenAPI.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import secrets
 from contextlib import asynccontextmanager
 from typing import Annotated, Literal
 
 from pathlib import Path
 
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
-from fastapi.responses import FileResponse, StreamingResponse
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..config import Settings
 from ..runtime import MODEL_BASED, CorrectionService
+from .guard import RequestGuard, bearer_refusal
 
 __all__ = ["create_app"]
 
@@ -30,10 +33,20 @@ class LoopBody(BaseModel):
     state: Literal["closed", "open", "paused"]
 
 
+MODEL_NAME = dict(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")
+
+
 class EstimatorBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     algorithm: Literal["ff", "2f2f", "td", "model", "hybrid"]
-    model: str | None = None
+    model: str | None = Field(None, description="a model of the models directory to load first (td, hybrid)",
+                              **MODEL_NAME)
+
+    @model_validator(mode="after")
+    def _model_needs_td(self):
+        if self.model is not None and self.algorithm not in ("td", "hybrid"):
+            raise ValueError("a model is given with algorithm 'td' or 'hybrid' only")
+        return self
 
 
 class GainsBody(BaseModel):
@@ -44,7 +57,33 @@ class GainsBody(BaseModel):
 
 class ModelBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str = Field(..., min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
+    name: str = Field(..., description="a directory of the models directory", **MODEL_NAME)
+
+
+class ErrorResponse(BaseModel):
+    """A refusal: what was wrong, in words."""
+    detail: str
+
+
+ERRORS = {
+    400: "the Host header names a host this control plane does not answer to (LOWFC_API_ALLOWED_HOSTS), "
+         "or a malformed Content-Length",
+    401: "a token is configured and the request has no 'Authorization: Bearer <token>'",
+    403: "a wrong bearer token; a cross-site Origin or Referer; or no token configured and a client off loopback",
+    404: "no such model in the models directory",
+    408: "the request body did not arrive within LOWFC_API_BODY_TIMEOUT_S",
+    409: "refused in this state: the running configuration is unchanged",
+    413: "the request body is over LOWFC_API_MAX_BODY_BYTES",
+    415: "a body that is not Content-Type: application/json",
+    431: "the request line and headers are over 16 KiB",
+}
+
+
+def _errors(*codes: int) -> dict:
+    return {c: {"model": ErrorResponse, "description": ERRORS[c]} for c in (400, 431, *codes)}
+
+
+MUTATING = (401, 403, 408, 413, 415)
 
 
 def _service(request: Request) -> CorrectionService:
@@ -55,14 +94,10 @@ Service = Annotated[CorrectionService, Depends(_service)]
 
 
 def _auth(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
-    token = request.app.state.settings.api_token
-    if not token:
-        return
-    if authorization is None or not authorization.startswith("Bearer "):
-        raise HTTPException(401, "this control plane needs 'Authorization: Bearer <token>' on mutating requests",
-                            headers={"WWW-Authenticate": "Bearer"})
-    if not secrets.compare_digest(authorization[7:], token):
-        raise HTTPException(403, "the bearer token is not the configured one")
+    """The bearer token (RequestGuard checks it first, before the body is read; this is the route's own check)."""
+    refusal = bearer_refusal(request.app.state.settings.api_token, authorization)
+    if refusal is not None:
+        raise HTTPException(*refusal, headers={"WWW-Authenticate": "Bearer"} if refusal[0] == 401 else None)
 
 
 Auth = Depends(_auth)
@@ -74,27 +109,39 @@ models = APIRouter(tags=["models"])
 telemetry = APIRouter(tags=["telemetry"])
 
 
-@health.get("/health")
-def get_health():
-    return {"status": "ok"}
+class HealthResponse(BaseModel):
+    """The loop thread's liveness (no auth): 200 while it beats, 503 when it is stuck or dead."""
+
+    status: Literal["ok", "loop-stuck", "loop-dead"]
+    ok: bool
+    loop_heartbeat_age_s: float = Field(description="seconds since the loop thread last beat")
+    heartbeat_timeout_s: float = Field(description="older than this, the loop is stuck (LOWFC_HEARTBEAT_TIMEOUT_S)")
+    daemon_epoch: int = Field(description="this daemon run's boot id, the daemon_epoch of its commands")
 
 
-@health.get("/status")
+@health.get("/health", response_model=HealthResponse,
+            responses={**_errors(), 503: {"model": HealthResponse, "description": "the loop thread is stuck or dead"}})
+def get_health(svc: Service):
+    doc = svc.daemon.health()
+    return doc if doc["ok"] else JSONResponse(doc, status_code=503)
+
+
+@health.get("/status", responses=_errors())
 def get_status(svc: Service):
     return svc.status()
 
 
-@loop.put("/loop", dependencies=[Auth])
+@loop.put("/loop", dependencies=[Auth], responses=_errors(*MUTATING))
 def put_loop(body: LoopBody, svc: Service):
     return svc.set_loop(body.state)
 
 
-@loop.post("/loop/reset", dependencies=[Auth])
+@loop.post("/loop/reset", dependencies=[Auth], responses=_errors(*MUTATING))
 def post_reset(svc: Service):
     return svc.reset()
 
 
-@loop.put("/gains", dependencies=[Auth])
+@loop.put("/gains", dependencies=[Auth], responses=_errors(*MUTATING))
 def put_gains(body: GainsBody, svc: Service):
     return svc.set_gains(body.gain, body.leak)
 
@@ -111,11 +158,9 @@ def _load(svc, name: str):
         raise HTTPException(409, f"model {name!r} refused, the running estimator is unchanged: {e}") from None
 
 
-@estimator.put("/estimator", dependencies=[Auth])
+@estimator.put("/estimator", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409))
 def put_estimator(body: EstimatorBody, svc: Service):
-    if body.model is not None:
-        if body.algorithm not in ("td", "hybrid"):
-            raise HTTPException(422, "a model is given with algorithm 'td' or 'hybrid' only")
+    if body.model is not None:  # with td or hybrid only: EstimatorBody says so (422)
         _load(svc, body.model)
     if body.algorithm in ("td", "hybrid") and "td" not in svc.pipeline.estimators:
         raise HTTPException(409, f"{body.algorithm} needs a Tokyo Drift model and none is loaded: POST /models/load, "
@@ -132,12 +177,12 @@ def put_estimator(body: EstimatorBody, svc: Service):
     return svc.set_algorithm(body.algorithm)
 
 
-@models.get("/models")
+@models.get("/models", responses=_errors())
 def get_models(svc: Service):
     return {"models": svc.models()}
 
 
-@models.post("/models/load", dependencies=[Auth])
+@models.post("/models/load", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409))
 def post_model_load(body: ModelBody, svc: Service):
     return _load(svc, body.name)
 
@@ -145,7 +190,7 @@ def post_model_load(body: ModelBody, svc: Service):
 KEEPALIVE_S = 15.0
 
 
-@telemetry.get("/telemetry/stream")
+@telemetry.get("/telemetry/stream", responses=_errors())
 async def get_stream(request: Request, svc: Service,
                      telemetry_hz: float = Query(20.0, ge=0, le=200,
                                                  description="most telemetry documents a second (the latest "
@@ -229,6 +274,7 @@ def create_app(settings: Settings | None = None, service: CorrectionService | No
     app = FastAPI(title="lowfc control plane", version="0.1.0", lifespan=lifespan,
                   description="Low-order wavefront control: loop state, algorithm, gains, models, telemetry.")
     app.state.settings = settings
+    app.add_middleware(RequestGuard, settings=settings)  # outside the routes: refusals before any body is read
     for r in (health, loop, estimator, models, telemetry, dashboard):
         app.include_router(r)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")

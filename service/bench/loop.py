@@ -14,7 +14,9 @@ coronagraph, 2F2F behind NIRC2's corona100 in K, TD with the shipped model
   on the same two cores) does not cap what is measured, this phase replays a ring of
   ``RING_FRAMES`` frames rendered at its start, each tagged with the latest command id: the
   daemon does the same work per frame (decode, validate, estimate, control, publish), though
-  the estimates no longer describe the replayed frames. ``frames_per_s`` is commands out per second, ``dropped`` the frames the latest-wins mailbox
+  the estimates no longer describe the replayed frames (so the two watchdogs that a replay defeats, the
+  DM-response and DM-lag checks, and the innovation ceiling are off; every other plausibility check runs and
+  is timed). ``frames_per_s`` is commands out per second, ``dropped`` the frames the latest-wins mailbox
   replaced, and the daemon process's resident memory at the start and the end of this phase
   (after the warm-up of the latency phase) says whether it stayed flat.
 """
@@ -153,6 +155,7 @@ def _rss_mb() -> float:
 
 def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frames: int = 300, echo_n: int = 300,
              offer_hz: float = OFFER_HZ) -> dict:
+    from ..control.limits import LoopLimits
     from ..control.pipeline import LoopState
     from ..daemon.build import build_daemon
     from ..daemon.zenoh_config import declare_loop_publisher, make_config
@@ -167,8 +170,10 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
         from ..learning.model_dir import load_td_estimator
 
         extra["td"] = load_td_estimator(TD_MODEL, inst)
+    # a replayed ring of frames does not follow the DM: the checks that need it to are off, the others run
+    limits = LoopLimits(max_windup_ratio=None, dm_timeout_s=None, max_estimate_jump_rad=None)
     daemon = build_daemon("bench", inst, make_config(listen=[endpoint], connect=[]), algorithm=algorithm,
-                          extra_estimators=extra)
+                          extra_estimators=extra, limits=limits)
     daemon.pipeline.controller.monitor.frames = 10**9  # a benchmark measures; it never trips the interlock
     daemon.start()
     echo_pub = declare_loop_publisher(daemon.session, "lowfc/bench/echo/pong")

@@ -5,7 +5,15 @@ residual in the current frame, the leaky integrator is
 
     command_next = leak * command - gain * estimate
 
-clipped to the DM's per-mode and total strokes. While the estimator cannot resolve the
+where, when the frame was taken under an older command than the latest (the DM applies commands
+later than the camera sees them, or the camera repeats frames), the estimate is first carried to
+the latest command: residual under it = estimate + (command - command in effect). Without that a
+measurement of an old DM state is integrated once per frame that shows it, and the loop
+overshoots; with it, a stale frame asks for no more than the correction still missing.
+
+clipped to the DM's per-mode and total strokes, and, with ``max_step_rad``, the change from the
+previous command scaled down to at most that rms (a rate limit: no single frame, however wrong,
+moves the DM further). While the estimator cannot resolve the
 even-mode signs (the first frame), a smaller ``first_step_gain`` applies: a cautious first
 step is the cheapest way to stay in range when the even sign was guessed wrong, and its even
 part is the diversity that resolves the sign on the next frame.
@@ -35,6 +43,7 @@ class ControlStep:
     gain_used: float
     stroke: StrokeReport
     diverging: bool
+    step_limited: bool = False  # the change was scaled down to max_step_rad
 
 
 class DivergenceMonitor:
@@ -73,11 +82,16 @@ class IntegratorController:
     first_step_gain : float in (0, 1]
         Gain while the estimate's even signs are unresolved.
     divergence_frames, divergence_floor_rad : see ``DivergenceMonitor``.
+    max_step_rad : float or None
+        The largest change of the command in one update (rms over the modes, rad); None: no limit.
     """
 
     def __init__(self, dm: ModalDM, gain: float = 0.5, leak: float = 1.0, first_step_gain: float = 0.2,
-                 divergence_frames: int = 5, divergence_floor_rad: float = 0.3):
+                 divergence_frames: int = 5, divergence_floor_rad: float = 0.3, max_step_rad: float | None = None):
         self.dm = dm
+        if max_step_rad is not None and not max_step_rad > 0:
+            raise ValueError(f"max_step_rad must be positive (None: no limit), got {max_step_rad}")
+        self.max_step_rad = None if max_step_rad is None else float(max_step_rad)
         self.set_gains(gain, leak, first_step_gain)
         self.monitor = DivergenceMonitor(divergence_frames, divergence_floor_rad)
         self.command_rad = np.zeros(dm.num_modes)
@@ -96,18 +110,28 @@ class IntegratorController:
         self.command_rad = np.zeros(self.dm.num_modes) if command_rad is None else self.dm.clip(command_rad)[0]
         self.monitor.reset()
 
-    def update(self, estimate) -> ControlStep:
-        """Integrate one ModalEstimate into the next absolute command."""
+    def update(self, estimate, command_in_effect=None) -> ControlStep:
+        """Integrate one ModalEstimate into the next absolute command.
+
+        ``command_in_effect``: the command during the frame the estimate measured (None: the latest).
+        """
         c = np.asarray(estimate.coefficients_rad, dtype=np.float64)
         if c.shape != (self.dm.num_modes,) or not np.all(np.isfinite(c)):
             raise ValueError(f"an estimate has {self.dm.num_modes} finite coefficients, got shape {c.shape}")
+        if command_in_effect is not None:
+            c = c + (self.command_rad - np.asarray(command_in_effect, dtype=np.float64))
         gain = self.gain if estimate.sign_resolved else min(self.gain, self.first_step_gain)
         target = self.leak * self.command_rad - gain * c
         if estimate.probe_rad is not None:
             target = target + np.asarray(estimate.probe_rad, dtype=np.float64)
         command, report = self.dm.clip(target)
         delta = command - self.command_rad
+        size = float(np.sqrt(delta @ delta))
+        limited = self.max_step_rad is not None and size > self.max_step_rad
+        if limited:  # both ends lie within the strokes (a convex set), so does every point between
+            delta = delta * (self.max_step_rad / size)
+            command = self.command_rad + delta
         self.command_rad = command
         # a probe (no measurement) says nothing about divergence
         diverging = False if estimate.probe_rad is not None else self.monitor.update(estimate.residual_rms_rad)
-        return ControlStep(command, delta, gain, report, diverging)
+        return ControlStep(command, delta, gain, report, diverging, limited)

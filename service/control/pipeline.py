@@ -11,21 +11,31 @@ The diversity given to the estimator is the difference of the commands in effect
 two frames, so a frame taken before the latest command took effect is never paired with the
 wrong diversity.
 
-Faults: a bad frame is rejected with a reason and changes nothing (no estimate, no command,
-state and history kept); an estimator exception opens the loop; a divergence trip opens the
-loop and holds the last good offset.
+Faults: a bad or implausible frame, or an implausible estimate, is refused with a reason and
+changes nothing (no command; state and history kept); an estimator exception is refused too and
+opens the loop; a divergence trip, ``max_refusals`` consecutive refusals, and a DM that does not
+follow each open the loop and hold the offset. The limits and watchdogs are ``LoopLimits``
+(service/control/limits.py); the DM change per frame is rate-limited by ``max_step_rad``.
+
+Identity: a frame_id increases within a ``camera_epoch`` (a new epoch is a camera restart);
+the daemon's ``epoch`` tells its commands from those of the daemon before a restart, whose last
+offset ``restore`` takes over so that a restart is bumpless.
+
+Accounting: every frame given to ``step`` or ``reject_undecodable`` is counted in ``frames_in``
+and ends either accepted or refused with exactly one reason.
 """
 
 from __future__ import annotations
 
 from collections import Counter, OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from enum import Enum
 
 import numpy as np
 
 from ..estimators import Estimator, FrameCalibration, FrameError, ModalEstimate, validate_frame
 from .controller import IntegratorController
+from .limits import DmResponse, EstimateGate, FrameReference, FrameSequence, LoopLimits, Refusal, check_time_window
 
 __all__ = ["LoopState", "Pipeline", "PipelineEvent", "StepResult"]
 
@@ -69,17 +79,20 @@ class Pipeline:
     algorithm : str
         The active one.
     controller : IntegratorController
+        Its step limit is set from ``limits.max_step_rad``.
     calibration : FrameCalibration
-        ADU -> pixel power, and the saturation level.
+        ADU -> pixel power, the saturation level and the detector noise.
     accepted_dtypes : tuple of str
         Camera dtypes accepted.
     max_saturated_fraction : float
         A frame with more saturated pixels than this is rejected.
+    limits : LoopLimits
+        Plausibility limits and watchdogs (default: the safe defaults; ``LoopLimits.off()``: none).
     """
 
     def __init__(self, estimators: dict[str, Estimator], algorithm: str, controller: IntegratorController,
                  calibration: FrameCalibration, accepted_dtypes=("uint16", "int32", "float32", "float64"),
-                 max_saturated_fraction: float = 0.25):
+                 max_saturated_fraction: float = 0.25, limits: LoopLimits | None = None):
         if not estimators:
             raise ValueError("a pipeline needs at least one estimator")
         shapes = {e.frame_shape for e in estimators.values()}
@@ -89,28 +102,45 @@ class Pipeline:
         self.estimators = dict(estimators)
         self.frame_shape = shapes.pop()
         self.num_modes = modes.pop()
+        self.limits = limits = LoopLimits() if limits is None else limits
         self.controller = controller
+        controller.max_step_rad = limits.max_step_rad
         self.calibration = calibration
         self.accepted_dtypes = tuple(accepted_dtypes)
         self.max_saturated_fraction = float(max_saturated_fraction)
         self._algorithm = None
         self.set_algorithm(algorithm)
         self.state = LoopState.OPEN
+        self.epoch = None  # the daemon's boot id, set by the daemon: its commands' daemon_epoch
         self.frames_in = 0
         self.commands_out = 0
         self.rejected: Counter = Counter()
         self.last_estimate: ModalEstimate | None = None
-        self._commands: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._commands: OrderedDict[int, tuple[np.ndarray, int | None]] = OrderedDict()  # id -> (command, mono ns)
         self._next_command_id = 1
         self._last_command_id: int | None = None
-        self._last_frame_id: int | None = None
-        self._last_t_acq_ns: int | None = None
-        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # power, command, mask
+        self._restored: tuple[object, int | None, np.ndarray] | None = None  # (epoch, command_id, offset) taken over
+        # The pairing: the latest accepted frame, and the latest before it taken under another command
+        # (power, command in effect, mask). A frame under the same command as the latest pairs with the
+        # one before: a camera faster than the DM repeats a DM state, and two frames of one state have
+        # no diversity.
+        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self._before: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
         # A camera that names the command in effect (dm_command_id) and restarts names none until it
         # has one again: its DM may have restarted too, so the command is unknown until then. (A
         # camera that never names one is assumed to see the last published command.)
         self._names_commands = False
         self._restarted = False
+        self.sequence = FrameSequence(limits.max_frame_rate_hz, limits.max_refusals)
+        self.reference = FrameReference(limits.flux_ratio, limits.reference_frames, calibration.pixel_noise,
+                                        int(np.prod(self.frame_shape)))
+        self.gate = EstimateGate(self.num_modes, limits.max_estimate_rms_rad, limits.min_fit_quality,
+                                 limits.max_estimate_jump_rad)
+        self.response = DmResponse(limits.max_windup_ratio, limits.windup_motion_rad, limits.windup_frames)
+        self._refusals = 0  # consecutive
+        self._last_arrival_ns: int | None = None
+        self._last_exposure_s = 0.0
+        self.camera_stalled = False
 
     # -- configuration -------------------------------------------------------------------
     @property
@@ -121,6 +151,8 @@ class Pipeline:
         if name not in self.estimators:
             raise ValueError(f"unknown algorithm {name!r}; available: {', '.join(sorted(self.estimators))}")
         old, self._algorithm = self._algorithm, name
+        if old is not None and old != name:
+            self._forget_references()  # another estimator, other biases: predictions start again
         return PipelineEvent("algorithm", f"algorithm {old} -> {name}, from the next frame", {"algorithm": name})
 
     def install_estimator(self, name: str, estimator: Estimator, description: str = "") -> PipelineEvent:
@@ -140,27 +172,63 @@ class Pipeline:
         old, self.state = self.state, new
         if new is not LoopState.CLOSED:
             self.controller.monitor.reset()
+        self.response.forget()
+        self._refusals = 0
         if new is LoopState.PAUSED:
-            self._previous = None  # no stale pairing across a pause
+            self._forget_pairing()  # no stale pairing across a pause
+            self.gate.forget()
         return PipelineEvent("loop", f"loop {old.value} -> {new.value}", {"state": new.value})
 
-    def reset(self) -> StepResult:
-        """Zero the low-order offset (returned for publication) and forget the history."""
+    def _forget_references(self) -> None:
+        self.reference.forget()
+        self.gate.forget()
+        self.response.forget()
+
+    def reset(self, mono_ns: int | None = None) -> StepResult:
+        """Zero the low-order offset (returned for publication) and forget the history: the pairing,
+        the frame ids (a camera locked out by an outlier frame is taken again), the plausibility
+        references and the refusal count."""
         self.controller.reset()
-        self._previous = None
-        cid = self._register(self.controller.command_rad)
+        self._forget_pairing()
+        self._restored = None
+        self.sequence.forget()
+        self._forget_references()
+        self._refusals = 0
+        cid = self._register(self.controller.command_rad, mono_ns)
         return StepResult(None, True, command_id=cid, command_rad=self.controller.command_rad.copy(),
                           events=(PipelineEvent("reset", "low-order offset zeroed, history forgotten"),))
+
+    def restore(self, command_rad, epoch=None, command_id: int | None = None) -> PipelineEvent:
+        """Take over the DM offset of the daemon before a restart (not published: the DM holds it).
+
+        The integrator continues from it, so closing the loop again is bumpless; frames that name
+        that daemon's ``command_id`` (with its ``epoch``) are paired with it, and a camera that names
+        no command is assumed to see it.
+        """
+        self.controller.reset(command_rad)
+        command = self.controller.command_rad.copy()
+        self._restored = (epoch, None if command_id is None else int(command_id), command)
+        rms = float(np.sqrt(command @ command))
+        return PipelineEvent("restore", f"DM offset of the previous run taken over ({rms:.3f} rad rms, command "
+                                        f"{command_id} of epoch {epoch}): the loop continues from it when closed",
+                             {"rms_rad": rms, "command_id": command_id, "epoch": epoch})
+
+    def offset(self) -> tuple[object, int | None, np.ndarray]:
+        """(daemon epoch, command_id, command): the DM offset now in effect, to persist for a restart; the
+        offset taken over by ``restore`` until this run publishes one."""
+        if self._last_command_id is None and self._restored is not None:
+            return self._restored[0], self._restored[1], self._restored[2].copy()
+        return self.epoch, self._last_command_id, self.controller.command_rad.copy()
 
     # -- frames --------------------------------------------------------------------------
     @property
     def command_rad(self) -> np.ndarray:
         return self.controller.command_rad.copy()
 
-    def _register(self, command: np.ndarray) -> int:
+    def _register(self, command: np.ndarray, mono_ns: int | None) -> int:
         cid = self._next_command_id
         self._next_command_id += 1
-        self._commands[cid] = np.array(command, dtype=np.float64)
+        self._commands[cid] = (np.array(command, dtype=np.float64), mono_ns)
         while len(self._commands) > _KEPT_COMMANDS:
             self._commands.popitem(last=False)
         self._last_command_id = cid
@@ -172,105 +240,247 @@ class Pipeline:
         self.frames_in += 1
         return self._reject(None, reason, message)
 
-    def _reject(self, frame_id, reason: str, message: str, events=()) -> StepResult:
+    def _reject(self, frame_id, reason: str, message: str, events=(), data: dict | None = None) -> StepResult:
         self.rejected[reason] += 1
-        return StepResult(frame_id, False, reason, message, events=(PipelineEvent("reject", message,
-                                                                                  {"reason": reason}),) + tuple(events))
+        events = (PipelineEvent("reject", message, {"reason": reason, **(data or {})}),) + tuple(events)
+        self._refusals += 1
+        n = self.limits.max_refusals
+        if n is not None and self._refusals >= n:
+            self._refusals = 0
+            self._forget_references()  # learnt again from the next frames
+            if self.state is LoopState.CLOSED:
+                events += (self.set_state(LoopState.OPEN),
+                           PipelineEvent("refusals", f"{n} consecutive frames refused (the last: {reason}): loop "
+                                                     "opened, offset held; the plausibility references are learnt "
+                                                     "again", {"refusals": n, "reason": reason}))
+        return StepResult(frame_id, False, reason, message, events=events)
 
-    def _command_in_effect(self, dm_command_id: int | None) -> np.ndarray | None:
+    def _refuse(self, frame_id, refusal: Refusal, events=()) -> StepResult:
+        return self._reject(frame_id, refusal.reason, refusal.message, events, refusal.data)
+
+    def _command_in_effect(self, dm_command_id: int | None, dm_command_epoch) -> np.ndarray | None:
         """The command during the exposure, or None where it is not known (no pairing then)."""
+        restored = self._restored
         if dm_command_id is not None:
             self._names_commands, self._restarted = True, False
-        elif self._restarted and self._names_commands:
+            if restored is not None and dm_command_id == restored[1] and dm_command_epoch in (None, restored[0]) \
+                    and (dm_command_epoch is not None or dm_command_id not in self._commands):
+                return restored[2]  # the previous daemon's last command, which the DM still holds
+            if dm_command_epoch is not None and dm_command_epoch != self.epoch:
+                return None  # a command of another daemon run
+            entry = self._commands.get(dm_command_id)
+            return None if entry is None else entry[0]
+        if self._restarted and self._names_commands:
             return None  # a restarted camera (and maybe DM) that names no command yet: unknown
-        else:
-            dm_command_id = self._last_command_id
-        if dm_command_id is None:
-            return np.zeros(self.num_modes)  # nothing published yet: the DM is at its zero offset
-        return self._commands.get(dm_command_id)
+        if self._last_command_id is None:  # nothing published yet: the DM is at the offset taken over, or zero
+            return np.zeros(self.num_modes) if restored is None else restored[2]
+        entry = self._commands.get(self._last_command_id)
+        return None if entry is None else entry[0]
+
+    def _timeout_s(self, limit: float | None) -> float | None:
+        """A watchdog time, never shorter than three exposures of the camera."""
+        return None if limit is None else max(limit, 3.0 * self._last_exposure_s)
+
+    def _dm_lag(self, dm_command_id: int | None, dm_command_epoch, mono_ns: int | None) -> PipelineEvent | None:
+        """The DM is not following: the frame names a command older than one published dm_timeout_s ago."""
+        timeout = self._timeout_s(self.limits.dm_timeout_s)
+        if (timeout is None or mono_ns is None or dm_command_id is None or self._last_command_id is None
+                or dm_command_epoch not in (None, self.epoch) or dm_command_id >= self._last_command_id):
+            return None
+        # the next command after the named one, or (when that is no longer kept) the oldest kept, published later
+        entry = self._commands.get(dm_command_id + 1) or next(iter(self._commands.values()))
+        if entry[1] is None:
+            return None
+        lag_s = (mono_ns - entry[1]) / 1e9
+        if lag_s <= timeout:
+            return None
+        return PipelineEvent("dm-not-following", f"frames still name DM command {dm_command_id} although command "
+                                                 f"{dm_command_id + 1} was published {lag_s:.1f} s ago (timeout "
+                                                 f"{timeout:g} s, LOWFC_DM_TIMEOUT_S): the DM does not apply the "
+                                                 "commands; loop opened, offset held",
+                             {"dm_command_id": dm_command_id, "last_command_id": self._last_command_id,
+                              "lag_s": lag_s, "timeout_s": timeout})
+
+    def watch(self, mono_ns: int) -> tuple[PipelineEvent, ...]:
+        """The camera watchdog, called by the daemon while no frame comes: a camera silent for longer
+        than ``camera_timeout_s`` (or three exposures) is stalled: an event, the pairing forgotten."""
+        timeout = self._timeout_s(self.limits.camera_timeout_s)
+        if timeout is None or self._last_arrival_ns is None or self.camera_stalled:
+            return ()
+        age_s = (mono_ns - self._last_arrival_ns) / 1e9
+        if age_s <= timeout:
+            return ()
+        self.camera_stalled = True
+        self._forget_pairing()
+        self.gate.forget()
+        self.response.forget()
+        return (PipelineEvent("camera-stalled", f"no frame for {age_s:.1f} s (timeout {timeout:g} s, "
+                                                "LOWFC_CAMERA_TIMEOUT_S): camera stalled, no command until frames "
+                                                "return; the pairing history is forgotten",
+                              {"frame_age_s": age_s, "timeout_s": timeout, "state": self.state.value}),)
+
+    def _arrived(self, mono_ns: int | None, exposure_s: float | None) -> tuple[PipelineEvent, ...]:
+        events = ()
+        if mono_ns is not None:
+            if self.camera_stalled:
+                age_s = (mono_ns - self._last_arrival_ns) / 1e9
+                events = (PipelineEvent("camera-resumed", f"frames again after {age_s:.1f} s",
+                                        {"silent_s": age_s}),)
+            self._last_arrival_ns = mono_ns
+        self.camera_stalled = False
+        if exposure_s is not None and np.isfinite(exposure_s) and exposure_s >= 0:
+            self._last_exposure_s = float(exposure_s)
+        return events
 
     def step(self, image: np.ndarray, frame_id: int, dm_command_id: int | None = None,
-             t_acq_ns: int | None = None) -> StepResult:
+             t_acq_ns: int | None = None, *, camera_epoch=None, dm_command_epoch=None,
+             exposure_s: float | None = None, wall_ns: int | None = None, mono_ns: int | None = None) -> StepResult:
         """Process one decoded frame (camera ADU, its dtype) and say what to publish.
 
-        A frame_id that does not increase is a duplicate or out of order, and rejected, unless
-        its acquisition time is later than the last frame's: then the camera restarted and
-        counts again from the start; the frame is taken and the pairing history forgotten.
+        ``wall_ns`` (the daemon's clock, for the acquisition-time window) and ``mono_ns`` (a
+        monotonic clock at arrival, for the watchdogs) come from the daemon; without them those
+        checks are skipped. A frame_id that does not increase within a ``camera_epoch`` is refused
+        (a duplicate or out of order); a new epoch is a camera restart: the frame is taken and the
+        pairing history forgotten.
         """
         self.frames_in += 1
-        a = np.asarray(image)
+        arrived = self._arrived(mono_ns, exposure_s)
+        what = f"frame {frame_id}"
+        checked = self._check_frame(np.asarray(image), frame_id, t_acq_ns, camera_epoch, wall_ns, what)
+        if isinstance(checked, Refusal):
+            return self._refuse(frame_id, checked, arrived)
+        power, stats, mask, restart = checked
+        events = arrived + self._restart_events(restart, frame_id, camera_epoch)
+        self.sequence.accept(frame_id, t_acq_ns, camera_epoch)
+        in_effect = self._command_in_effect(dm_command_id, dm_command_epoch)
+        if self.state is LoopState.PAUSED:
+            return self._accept(frame_id, stats, events)
+        est = self._estimate(power, in_effect, mask, frame_id, what)
+        if isinstance(est, tuple):  # (refusal, the events it brings)
+            return self._refuse(frame_id, est[0], events + est[1])
+        self.last_estimate = est
+        if self.state is not LoopState.CLOSED:
+            return self._accept(frame_id, stats, events, est)
+        trip = self._dm_lag(dm_command_id, dm_command_epoch, mono_ns)
+        response = self.response.update(est, in_effect)
+        if trip is None and response is not None:
+            trip = PipelineEvent(response.reason, response.message + "; loop opened, offset held", response.data)
+        if trip is not None:
+            return self._accept(frame_id, stats, events + (self.set_state(LoopState.OPEN), trip), est)
+        held = self.controller.command_rad.copy()
+        step = self.controller.update(est, in_effect)
+        if step.diverging:
+            self.controller.reset(held)
+            events += (self.set_state(LoopState.OPEN),
+                       PipelineEvent("interlock", f"estimated residual grew for {self.controller.monitor.frames} "
+                                                  f"frames to {est.residual_rms_rad:.3f} rad: loop opened, offset held",
+                                     {"residual_rms_rad": est.residual_rms_rad}))
+            return self._accept(frame_id, stats, events, est)
+        cid = self._register(step.command_rad, mono_ns)
+        return self._accept(frame_id, stats, events, est, cid, step.command_rad.copy())
+
+    def _check_frame(self, a: np.ndarray, frame_id: int, t_acq_ns, camera_epoch, wall_ns, what: str):
+        """A Refusal, or (power, flux statistics, saturation mask, restart) of a frame that may be used."""
         if a.dtype.name not in self.accepted_dtypes:
-            return self._reject(frame_id, "dtype", f"frame dtype {a.dtype.name} is not accepted "
-                                                   f"({', '.join(self.accepted_dtypes)})")
-        restart = ()
-        if self._last_frame_id is not None and frame_id <= self._last_frame_id:
-            if t_acq_ns is not None and self._last_t_acq_ns is not None and t_acq_ns > self._last_t_acq_ns:
-                self._previous = None
-                self._restarted = True
-                restart = (PipelineEvent("camera-restart", f"frame_id went back from {self._last_frame_id} to "
-                                                           f"{frame_id} with a later acquisition time: camera "
-                                                           "restarted, pairing history forgotten"),)
-            else:
-                reason = "duplicate" if frame_id == self._last_frame_id else "out-of-order"
-                return self._reject(frame_id, reason, f"frame_id {frame_id} after {self._last_frame_id}: {reason}")
+            return Refusal("dtype", f"frame dtype {a.dtype.name} is not accepted ({', '.join(self.accepted_dtypes)})")
+        refusal = check_time_window(t_acq_ns, wall_ns, self.limits.frame_time_window_s, what)
+        if refusal is not None:
+            return refusal
+        refusal, restart = self.sequence.check(frame_id, t_acq_ns, camera_epoch)
+        if refusal is not None:
+            return refusal
         try:
-            validate_frame(a, self.frame_shape, f"frame {frame_id}")
+            validate_frame(a, self.frame_shape, what)
         except FrameError as e:
-            return self._reject(frame_id, e.reason, str(e))
+            return Refusal(e.reason, str(e))
         saturated = self.calibration.saturated(a)
         if saturated.mean() > self.max_saturated_fraction:
-            return self._reject(frame_id, "saturated", f"frame {frame_id}: {saturated.mean():.0%} of the pixels are "
-                                                       f"saturated (limit {self.max_saturated_fraction:.0%})")
-        in_effect = self._command_in_effect(dm_command_id)
-        self._last_frame_id = frame_id
-        self._last_t_acq_ns = t_acq_ns
+            return Refusal("saturated", f"{what}: {saturated.mean():.0%} of the pixels are saturated (limit "
+                                        f"{self.max_saturated_fraction:.0%})", {"fraction": float(saturated.mean())})
         power = self.calibration.to_power(a)
-        mask = saturated if saturated.any() else None
-        if self.state is LoopState.PAUSED:
-            return StepResult(frame_id, True, events=restart)
+        stats = None if self.reference.ratio is None else FrameReference.statistics(power)
+        refusal = self.reference.check(stats, what)
+        if refusal is not None:
+            return refusal
+        return power, stats, (saturated if saturated.any() else None), restart
+
+    def _estimate(self, power: np.ndarray, in_effect: np.ndarray | None, mask, frame_id: int, what: str):
+        """The active estimator's estimate, checked; or (Refusal, events). The frame becomes the pairing's."""
         known = in_effect is not None
-        if not known:  # a command we no longer (or never) knew: no pairing for this frame, nor with it
-            prev = None
-        else:
-            prev = self._previous
+        prev = self._pairing(in_effect) if known else None  # an unknown command: no pairing for it, nor with it
         previous, change, prev_mask = (None, None, None) if prev is None else (prev[0], in_effect - prev[1], prev[2])
         both = mask if prev_mask is None else (prev_mask if mask is None else mask | prev_mask)
         estimator = self.estimators[self._algorithm]
         try:
             est = estimator.estimate(power, previous, change, mask=both)
         except FrameError as e:
-            return self._reject(frame_id, e.reason, str(e))
+            return Refusal(e.reason, str(e)), ()
         except Exception as e:  # an estimator bug must not take the daemon down
-            events = (self.set_state(LoopState.OPEN),
-                      PipelineEvent("estimator-error", f"{self._algorithm} failed on frame {frame_id}: {e!r}; "
-                                                       "loop opened", {"algorithm": self._algorithm}))
-            self._previous = None
-            return StepResult(frame_id, True, events=events)
-        self._previous = (power, in_effect, mask) if known else None
-        self.last_estimate = est
-        if self.state is not LoopState.CLOSED:
-            return StepResult(frame_id, True, estimate=est, events=restart)
-        held = self.controller.command_rad.copy()
-        step = self.controller.update(est)
-        if step.diverging:
-            self.controller.reset(held)
-            events = (self.set_state(LoopState.OPEN),
-                      PipelineEvent("interlock", f"estimated residual grew for {self.controller.monitor.frames} "
-                                                 f"frames to {est.residual_rms_rad:.3f} rad: loop opened, offset held",
-                                    {"residual_rms_rad": est.residual_rms_rad}))
-            return StepResult(frame_id, True, estimate=est, events=events)
-        cid = self._register(step.command_rad)
-        return StepResult(frame_id, True, estimate=est, command_id=cid, command_rad=step.command_rad.copy(),
-                          events=restart)
+            self._forget_pairing()
+            opened = (self.set_state(LoopState.OPEN),) if self.state is LoopState.CLOSED else ()
+            message = f"{self._algorithm} failed on {what}: {e!r}; loop opened"
+            return (Refusal("estimator-fault", message),
+                    opened + (PipelineEvent("estimator-error", message, {"algorithm": self._algorithm}),))
+        refusal = self.gate.check(est, in_effect, getattr(estimator, "quality_is_fit", False), what)
+        if refusal is not None:
+            return refusal, ()
+        self.gate.accept(est, in_effect)
+        self._remember(power, in_effect, mask) if known else self._forget_pairing()
+        return est
 
-    def status(self) -> dict:
+    def _forget_pairing(self) -> None:
+        self._previous = self._before = None
+
+    def _pairing(self, in_effect: np.ndarray):
+        """The frame to pair with: the latest, or, under the latest's command, the one before it."""
+        p = self._previous
+        return p if p is None or not np.array_equal(p[1], in_effect) else self._before
+
+    def _remember(self, power: np.ndarray, in_effect: np.ndarray, mask) -> None:
+        p = self._previous
+        if p is not None and not np.array_equal(p[1], in_effect):
+            self._before = p
+        self._previous = (power, in_effect, mask)
+
+    def _accept(self, frame_id, stats, events, est=None, command_id=None, command_rad=None) -> StepResult:
+        self._refusals = 0
+        if stats is not None:
+            self.reference.add(stats)
+        return StepResult(frame_id, True, estimate=est, command_id=command_id, command_rad=command_rad,
+                          events=events)
+
+    def _restart_events(self, restart: str | None, frame_id: int, camera_epoch) -> tuple[PipelineEvent, ...]:
+        if restart is None:
+            return ()
+        self._forget_pairing()
+        self._restarted = True
+        self.gate.forget()
+        self.response.forget()
+        last = self.sequence.last_id
+        if restart == "epoch":
+            message = (f"camera epoch {self.sequence.epoch} -> {camera_epoch} (frame_id {last} -> {frame_id}): camera "
+                       "restarted, pairing history forgotten")
+        else:
+            message = (f"{self.limits.max_refusals} consecutive frames counted up to frame_id {frame_id} while the "
+                       f"sequence stood at {last}: following the camera from there (frame {last} was an outlier, or "
+                       "the camera restarted without a new camera_epoch); pairing history forgotten")
+        return (PipelineEvent("camera-restart", message, {"frame_id": frame_id, "last_frame_id": last,
+                                                          "camera_epoch": camera_epoch, "why": restart}),)
+
+    def status(self, mono_ns: int | None = None) -> dict:
         td = self.estimators.get("td")
+        age = None if mono_ns is None or self._last_arrival_ns is None else (mono_ns - self._last_arrival_ns) / 1e9
+        camera = "waiting" if self._last_arrival_ns is None else ("stalled" if self.camera_stalled else "ok")
         return {"state": self.state.value, "algorithm": self._algorithm, "gain": self.controller.gain,
                 "model": getattr(td, "model_name", None), "td_precision": getattr(td, "precision", None),
                 "td_views": getattr(td, "views_used", None),
-                "leak": self.controller.leak, "frames_in": self.frames_in, "commands_out": self.commands_out,
-                "rejected": dict(self.rejected), "last_frame_id": self._last_frame_id,
-                "last_command_id": self._last_command_id,
+                "leak": self.controller.leak, "frames_in": self.frames_in,
+                "frames_accepted": self.frames_in - sum(self.rejected.values()), "commands_out": self.commands_out,
+                "rejected": dict(self.rejected), "last_frame_id": self.sequence.last_id,
+                "last_command_id": self._last_command_id, "daemon_epoch": self.epoch,
+                "camera": {"state": camera, "frame_age_s": age, "epoch": self.sequence.epoch,
+                           "timeout_s": self._timeout_s(self.limits.camera_timeout_s)},
+                "limits": asdict(self.limits),
                 "last_estimate": None if self.last_estimate is None else {
                     "coefficients_rad": self.last_estimate.coefficients_rad.tolist(),
                     "residual_rms_rad": self.last_estimate.residual_rms_rad,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..control import IntegratorController
+from ..control.limits import LoopLimits
 from ..control.pipeline import Pipeline
 from ..estimators import FrameCalibration, make_estimator
 from ..optics.instrument import Instrument
@@ -33,8 +34,10 @@ def selectable_algorithms(pipeline: Pipeline) -> list[str]:
 
 
 def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: float = 0.5, leak: float = 1.0,
-                   first_step_gain: float = 0.2, extra_estimators: dict | None = None) -> Pipeline:
-    """The loop for an instrument: its training-free estimators plus ``extra_estimators`` (a loaded TD)."""
+                   first_step_gain: float = 0.2, extra_estimators: dict | None = None,
+                   limits: LoopLimits | None = None) -> Pipeline:
+    """The loop for an instrument: its training-free estimators plus ``extra_estimators`` (a loaded TD), with
+    the plausibility limits and watchdogs ``limits`` (default: the safe defaults)."""
     algs = available_algorithms(instrument)
     estimators = {a: make_estimator(a, instrument) for a in algs}
     estimators.update(extra_estimators or {})
@@ -46,10 +49,11 @@ def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: f
         algorithm = None  # e.g. a saved 'td' whose model is gone: the first available one
     ctl = IntegratorController(instrument.dm, gain=gain, leak=leak, first_step_gain=first_step_gain)
     return Pipeline(estimators, algorithm or algs[0], ctl, FrameCalibration.from_detector_config(instrument.config.detector),
-                    accepted_dtypes=("uint16", "int32", "float32", "float64"))
+                    accepted_dtypes=("uint16", "int32", "float32", "float64"), limits=limits)
 
 
-def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, **pipeline_options) -> Daemon:
+def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, heartbeat_timeout_s: float = 5.0,
+                 **pipeline_options) -> Daemon:
     pipeline = build_pipeline(instrument, **pipeline_options)
     cfg = instrument.config
 
@@ -60,4 +64,4 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, **p
                 "algorithms": selectable_algorithms(pipeline)}
 
     return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, first_noll=instrument.first_noll,
-                  frame_peak=instrument.unocculted_peak)
+                  frame_peak=instrument.unocculted_peak, heartbeat_timeout_s=heartbeat_timeout_s)

@@ -1,17 +1,22 @@
 """The Zenoh wire format of ../shared/design/interfaces.md: frames in, DM commands out.
 
 A frame is the raw image bytes (C order, little-endian) with a UTF-8 JSON attachment:
-``frame_id`` (int, increasing), ``shape`` [ny, nx], ``dtype`` ("uint16", "int32", "float32",
-"float64"), ``t_acq_ns`` (int), ``exposure_s``, optional ``dm_command_id`` (the command in
-effect during the exposure) and ``camera``.
+``frame_id`` (int, increasing within a camera epoch), ``shape`` [ny, nx], ``dtype`` ("uint16",
+"int32", "float32", "float64"), ``t_acq_ns`` (int, ns since the Unix epoch), ``exposure_s``,
+optional ``dm_command_id`` (the command in effect during the exposure) with ``dm_command_epoch``
+(the ``daemon_epoch`` of that command), ``camera_epoch`` (the camera's boot id: a new one is a
+restart, frame_id may count from 1 again) and ``camera``.
 
-A DM command is float64 little-endian modal coefficients with the attachment ``command_id``,
-``frame_id`` (the frame it answers), ``basis`` ("zernike-noll"), ``first_noll``, ``units``
-("rad"), ``kind`` ("absolute": the whole low-order offset, so a lost message heals itself),
-``algorithm``, ``gain``, ``t_pub_ns``.
+A DM command is float64 little-endian modal coefficients with the attachment ``command_id``
+(increasing within a daemon epoch), ``daemon_epoch`` (the daemon's boot id), ``frame_id`` (the
+frame it answers), ``basis`` ("zernike-noll"), ``first_noll``, ``units`` ("rad"), ``kind``
+("absolute": the whole low-order offset, so a lost message heals itself), ``algorithm``,
+``gain``, ``t_pub_ns``.
 
-Decoding never trusts its input: every defect raises ``WireError`` with a short ``reason`` code
-(counted by the daemon) and a message that says what is wrong.
+Decoding never trusts its input: every defect, whatever the bytes, raises ``WireError`` (and
+nothing else) with a short ``reason`` code (counted by the daemon) and a message that says what
+is wrong. Integers are signed 64-bit and ids, times and epochs not negative; an attachment is at
+most ``MAX_ATTACHMENT_BYTES``.
 """
 
 from __future__ import annotations
@@ -21,11 +26,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["WireError", "FrameMessage", "CommandMessage", "FRAME_DTYPES", "encode_frame", "decode_frame",
-           "encode_command", "decode_command"]
+__all__ = ["WireError", "FrameMessage", "CommandMessage", "FRAME_DTYPES", "MAX_ATTACHMENT_BYTES", "encode_frame",
+           "decode_frame", "encode_command", "decode_command"]
 
 FRAME_DTYPES = {"uint16": "<u2", "int32": "<i4", "float32": "<f4", "float64": "<f8"}
+MAX_ATTACHMENT_BYTES = 65536
 _MAX_SIDE = 4096
+_INT64_MAX = 2**63 - 1
+_MAX_TEXT = 256
 
 
 class WireError(ValueError):
@@ -39,35 +47,68 @@ class WireError(ValueError):
 def _attachment(raw: bytes | None, what: str) -> dict:
     if raw is None or len(raw) == 0:
         raise WireError("attachment-missing", f"{what} has no attachment (UTF-8 JSON metadata expected)")
+    if len(raw) > MAX_ATTACHMENT_BYTES:
+        raise WireError("attachment-too-large", f"{what} attachment has {len(raw)} bytes; at most "
+                                                f"{MAX_ATTACHMENT_BYTES} are read")
     try:
         meta = json.loads(bytes(raw).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise WireError("attachment-malformed", f"{what} attachment is not UTF-8 JSON: {e}") from None
+    except Exception as e:  # UnicodeDecodeError, JSONDecodeError, RecursionError (deep nesting), int digit limits
+        raise WireError("attachment-malformed", f"{what} attachment is not UTF-8 JSON: "
+                                                f"{type(e).__name__}: {_short(e)}") from None
     if not isinstance(meta, dict):
         raise WireError("attachment-malformed", f"{what} attachment must be a JSON object, got {type(meta).__name__}")
     return meta
 
 
+def _short(value, limit: int = 80) -> str:
+    """A value for an error message, cut to ``limit`` characters."""
+    text = repr(value) if not isinstance(value, BaseException) else str(value)
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"
+
+
+def _field(meta: dict, key: str, what: str, required: bool):
+    v = meta.get(key)
+    if v is None and required:
+        raise WireError("attachment-malformed", f"{what} attachment lacks {key!r}")
+    return v
+
+
 def _int(meta: dict, key: str, what: str, required: bool = True) -> int | None:
-    if key not in meta or meta[key] is None:
-        if required:
-            raise WireError("attachment-malformed", f"{what} attachment lacks {key!r}")
+    """A required or optional integer in 0 .. 2^63-1."""
+    v = _field(meta, key, what, required)
+    if v is None:
         return None
-    v = meta[key]
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise WireError("attachment-malformed", f"{what} attachment field {key!r} must be an integer, got {v!r}")
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= _INT64_MAX:
+        raise WireError("attachment-malformed", f"{what} attachment field {key!r} must be an integer in 0 .. 2^63-1, "
+                                                f"got {_short(v)}")
     return v
 
 
 def _float(meta: dict, key: str, what: str, required: bool = True) -> float | None:
-    if key not in meta or meta[key] is None:
-        if required:
-            raise WireError("attachment-malformed", f"{what} attachment lacks {key!r}")
+    """A required or optional finite number >= 0."""
+    v = _field(meta, key, what, required)
+    if v is None:
         return None
-    v = meta[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-        raise WireError("attachment-malformed", f"{what} attachment field {key!r} must be a finite number, got {v!r}")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(float(v)) or v < 0:
+        raise WireError("attachment-malformed", f"{what} attachment field {key!r} must be a finite number >= 0, "
+                                                f"got {_short(v)}")
     return float(v)
+
+
+def _text(meta: dict, key: str, what: str) -> str | None:
+    v = meta.get(key)
+    if v is None:
+        return None
+    if not isinstance(v, str) or len(v) > _MAX_TEXT:
+        raise WireError("attachment-malformed", f"{what} attachment field {key!r} must be a string of at most "
+                                                f"{_MAX_TEXT} characters, got {_short(v)}")
+    return v
+
+
+def _epoch(meta: dict, key: str, what: str) -> int | str | None:
+    """An optional epoch (a boot id): an integer in 0 .. 2^63-1 or a short string."""
+    v = meta.get(key)
+    return _text(meta, key, what) if isinstance(v, str) else _int(meta, key, what, required=False)
 
 
 @dataclass(frozen=True)
@@ -78,10 +119,13 @@ class FrameMessage:
     exposure_s: float
     dm_command_id: int | None = None
     camera: str | None = None
+    camera_epoch: int | str | None = None
+    dm_command_epoch: int | str | None = None
 
 
 def encode_frame(image: np.ndarray, frame_id: int, t_acq_ns: int, exposure_s: float,
-                 dm_command_id: int | None = None, camera: str | None = None) -> tuple[bytes, bytes]:
+                 dm_command_id: int | None = None, camera: str | None = None, camera_epoch: int | str | None = None,
+                 dm_command_epoch: int | str | None = None) -> tuple[bytes, bytes]:
     """(payload, attachment) of a camera frame."""
     a = np.asarray(image)
     name = next((k for k, v in FRAME_DTYPES.items() if np.dtype(v) == a.dtype.newbyteorder("<")), None)
@@ -93,6 +137,9 @@ def encode_frame(image: np.ndarray, frame_id: int, t_acq_ns: int, exposure_s: fl
         meta["dm_command_id"] = int(dm_command_id)
     if camera is not None:
         meta["camera"] = str(camera)
+    for k, v in (("camera_epoch", camera_epoch), ("dm_command_epoch", dm_command_epoch)):
+        if v is not None:
+            meta[k] = v
     return np.ascontiguousarray(a, dtype=FRAME_DTYPES[name]).tobytes(), json.dumps(meta).encode()
 
 
@@ -102,20 +149,22 @@ def decode_frame(payload: bytes, attachment: bytes | None) -> FrameMessage:
     meta = _attachment(attachment, what)
     frame_id = _int(meta, "frame_id", what)
     dtype = meta.get("dtype")
-    if dtype not in FRAME_DTYPES:
-        raise WireError("dtype", f"frame dtype {dtype!r} is not one of {', '.join(FRAME_DTYPES)}")
+    if not isinstance(dtype, str) or dtype not in FRAME_DTYPES:
+        raise WireError("dtype", f"frame dtype {_short(dtype)} is not one of {', '.join(FRAME_DTYPES)}")
     shape = meta.get("shape")
     if (not isinstance(shape, list) or len(shape) != 2 or not all(isinstance(n, int) and not isinstance(n, bool)
                                                                    for n in shape)
             or not all(0 < n <= _MAX_SIDE for n in shape)):
-        raise WireError("shape", f"frame shape must be [ny, nx] with 1..{_MAX_SIDE} pixels a side, got {shape!r}")
+        raise WireError("shape", f"frame shape must be [ny, nx] with 1..{_MAX_SIDE} pixels a side, got {_short(shape)}")
     expected = shape[0] * shape[1] * np.dtype(FRAME_DTYPES[dtype]).itemsize
     if len(payload) != expected:
         raise WireError("size", f"frame payload has {len(payload)} bytes; shape {shape} of {dtype} needs {expected}")
+    t_acq_ns, exposure_s = _int(meta, "t_acq_ns", what), _float(meta, "exposure_s", what)
+    dm_command_id = _int(meta, "dm_command_id", what, required=False)
+    camera, camera_epoch = _text(meta, "camera", what), _epoch(meta, "camera_epoch", what)
+    dm_command_epoch = _epoch(meta, "dm_command_epoch", what)
     image = np.frombuffer(payload, dtype=FRAME_DTYPES[dtype]).reshape(shape).astype(np.dtype(dtype))
-    camera = meta.get("camera")
-    return FrameMessage(frame_id, image, _int(meta, "t_acq_ns", what), _float(meta, "exposure_s", what),
-                        _int(meta, "dm_command_id", what, required=False), None if camera is None else str(camera))
+    return FrameMessage(frame_id, image, t_acq_ns, exposure_s, dm_command_id, camera, camera_epoch, dm_command_epoch)
 
 
 @dataclass(frozen=True)
@@ -127,6 +176,7 @@ class CommandMessage:
     algorithm: str
     gain: float
     t_pub_ns: int
+    daemon_epoch: int | str | None = None
     basis: str = "zernike-noll"
     units: str = "rad"
     kind: str = "absolute"
@@ -134,7 +184,8 @@ class CommandMessage:
 
 def encode_command(msg: CommandMessage) -> tuple[bytes, bytes]:
     c = np.ascontiguousarray(msg.coefficients_rad, dtype="<f8")
-    meta = {"command_id": int(msg.command_id), "frame_id": None if msg.frame_id is None else int(msg.frame_id),
+    meta = {"command_id": int(msg.command_id), "daemon_epoch": msg.daemon_epoch,
+            "frame_id": None if msg.frame_id is None else int(msg.frame_id),
             "basis": msg.basis, "first_noll": int(msg.first_noll), "units": msg.units, "kind": msg.kind,
             "algorithm": msg.algorithm, "gain": float(msg.gain), "t_pub_ns": int(msg.t_pub_ns),
             "num_modes": int(c.size)}
@@ -147,9 +198,11 @@ def decode_command(payload: bytes, attachment: bytes | None) -> CommandMessage:
     if len(payload) % 8:
         raise WireError("size", f"a DM command is float64 coefficients; {len(payload)} bytes is not a multiple of 8")
     c = np.frombuffer(payload, dtype="<f8").astype(np.float64)
+    if not np.all(np.isfinite(c)):
+        raise WireError("non-finite", "a DM command has NaN or infinite coefficients")
     for key, want in (("basis", "zernike-noll"), ("units", "rad"), ("kind", "absolute")):
         if meta.get(key) != want:
-            raise WireError("attachment-malformed", f"DM command {key!r} must be {want!r}, got {meta.get(key)!r}")
+            raise WireError("attachment-malformed", f"DM command {key!r} must be {want!r}, got {_short(meta.get(key))}")
     return CommandMessage(_int(meta, "command_id", what), _int(meta, "frame_id", what, required=False), c,
-                          _int(meta, "first_noll", what), str(meta.get("algorithm", "")), _float(meta, "gain", what),
-                          _int(meta, "t_pub_ns", what))
+                          _int(meta, "first_noll", what), _text(meta, "algorithm", what) or "",
+                          _float(meta, "gain", what), _int(meta, "t_pub_ns", what), _epoch(meta, "daemon_epoch", what))

@@ -8,6 +8,15 @@
   ``telemetry`` and ``events`` (JSON);
 * answers the ``status`` queryable and holds the ``alive/daemon`` liveliness token;
 * ``stop()`` (SIGTERM/SIGINT in ``run_forever``) ends the thread and closes the session.
+
+The loop thread cannot die: whatever a message holds, every exception in decoding,
+validation, estimation, control and publication is caught per frame and becomes a refusal
+with a reason (or a counted fault). It beats a heartbeat; a supervisor thread feeds systemd's
+watchdog (``WATCHDOG=1``) only while the heartbeat is fresh, so a stuck loop is restarted, and
+runs the periodic hooks (the service persists the DM offset there). Every frame received is
+accounted for: ``frames_received = frames_in + dropped + frames_pending``, where ``frames_in``
+is accepted plus rejected (by reason) and ``frames_pending`` (0 to 2) are in the mailbox or
+being processed.
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ import numpy as np
 import zenoh
 
 from ..control.pipeline import Pipeline, PipelineEvent, StepResult
+from . import systemd
 from .codec import CommandMessage, WireError, decode_frame, encode_command
 from .zenoh_config import close_session, declare_loop_publisher, key
 
@@ -51,16 +61,23 @@ def frame_document(power: np.ndarray, frame_id: int, peak: float | None, floor: 
 
 
 class LatestSlot:
-    """A one-sample mailbox: put overwrites (counting what it drops), take blocks."""
+    """A one-sample mailbox: put overwrites (counting what it drops), take blocks.
+
+    ``received``, ``dropped`` and ``taken`` change under one lock: received = dropped + taken +
+    (1 if an item waits else 0), always.
+    """
 
     def __init__(self):
         self._cv = threading.Condition()
         self._item = None
+        self.received = 0
         self.dropped = 0
+        self.taken = 0
         self._closed = False
 
     def put(self, item) -> None:
         with self._cv:
+            self.received += 1
             if self._item is not None:
                 self.dropped += 1
             self._item = item
@@ -71,7 +88,14 @@ class LatestSlot:
             if self._item is None and not self._closed:
                 self._cv.wait(timeout)
             item, self._item = self._item, None
+            if item is not None:
+                self.taken += 1
             return item
+
+    def counts(self) -> tuple[int, int, int]:
+        """(received, dropped, taken), one consistent reading."""
+        with self._cv:
+            return self.received, self.dropped, self.taken
 
     def close(self) -> None:
         with self._cv:
@@ -106,12 +130,25 @@ class Daemon:
     zenoh_config : zenoh.Config
     describe : callable returning a dict
         Static part of the status document (instrument, preset, modes...).
+    heartbeat_timeout_s : float
+        The loop thread is stuck when its heartbeat is older than this: /health answers 503 and
+        systemd's watchdog is no longer fed.
     """
 
+    TICK_S = 0.5  # the supervisor's period (or half systemd's watchdog period, if shorter)
+
     def __init__(self, instrument: str, pipeline: Pipeline, zenoh_config, describe=None, first_noll: int = 2,
-                 frame_peak: float | None = None, frame_interval_s: float = 0.25):
+                 frame_peak: float | None = None, frame_interval_s: float = 0.25, heartbeat_timeout_s: float = 5.0):
         self.instrument = instrument
         self.pipeline = pipeline
+        self.epoch = time.time_ns()  # this run's boot id: the daemon_epoch of its commands
+        pipeline.epoch = self.epoch
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self._heartbeat_ns = time.monotonic_ns()
+        self._supervisor: threading.Thread | None = None
+        self._ticks: list = []
+        self.faults = 0  # exceptions caught on the loop thread outside the pipeline (publication, telemetry)
+        self.last_fault: str | None = None
         self.first_noll = int(first_noll)
         self._config = zenoh_config
         self._describe = describe or (lambda: {})
@@ -149,16 +186,24 @@ class Daemon:
         self._sub = s.declare_subscriber(k("camera/frame"), self._on_frame)
         self._queryable = s.declare_queryable(k("status"), self._on_status)
         self._token = s.liveliness().declare_token(k("alive/daemon"))
+        self._heartbeat_ns = time.monotonic_ns()
         self._thread = threading.Thread(target=self._loop, name="lowfc-loop", daemon=True)
         self._thread.start()
-        self.emit(PipelineEvent("daemon", f"daemon started for instrument {self.instrument}"))
+        self._supervisor = threading.Thread(target=self._supervise, name="lowfc-supervisor", daemon=True)
+        self._supervisor.start()
+        self.emit(PipelineEvent("daemon", f"daemon started for instrument {self.instrument} (epoch {self.epoch})",
+                                {"daemon_epoch": self.epoch}))
+        systemd.notify("READY=1")
         return self
 
     def stop(self) -> None:
+        systemd.notify("STOPPING=1")
         self._stop.set()
         self._slot.close()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        for t in (self._thread, self._supervisor):
+            if t is not None:
+                t.join(timeout=2.0)
+        self._run_ticks()  # the last state, e.g. the DM offset, persisted once more
         if self._session is not None:
             close_session(self._session, (self._token, self._queryable, self._sub, self._pub_cmd, self._pub_tel,
                                           self._pub_evt))
@@ -179,13 +224,55 @@ class Daemon:
             while not done.wait(0.2):
                 pass
 
+    # -- supervision ---------------------------------------------------------------------
+    def add_tick(self, fn) -> None:
+        """fn() every supervisor period and once at stop, off the loop thread (exceptions are counted)."""
+        self._ticks.append(fn)
+
+    def _run_ticks(self) -> None:
+        for fn in list(self._ticks):
+            try:
+                fn()
+            except Exception as e:
+                self._fault("tick", e)
+
+    def heartbeat_age_s(self) -> float:
+        return (time.monotonic_ns() - self._heartbeat_ns) / 1e9
+
+    def health(self) -> dict:
+        """Is the loop thread alive and beating? (``ok`` false: /health answers 503)"""
+        alive = self._thread is not None and self._thread.is_alive()
+        age = self.heartbeat_age_s()
+        ok = alive and age <= self.heartbeat_timeout_s
+        return {"status": "ok" if ok else ("loop-stuck" if alive else "loop-dead"), "ok": ok,
+                "loop_heartbeat_age_s": age, "heartbeat_timeout_s": self.heartbeat_timeout_s, "daemon_epoch": self.epoch}
+
+    def _supervise(self) -> None:
+        period = min(self.TICK_S, systemd.watchdog_interval_s() or self.TICK_S)
+        while not self._stop.wait(period):
+            if self.health()["ok"]:
+                systemd.notify("WATCHDOG=1")  # a stuck loop stops feeding it: systemd restarts the daemon
+            self._run_ticks()
+
+    def _fault(self, where: str, e: BaseException) -> None:
+        self.faults += 1
+        self.last_fault = f"{where}: {e!r}"[:500]
+
     # -- I/O -----------------------------------------------------------------------------
     def _on_frame(self, sample) -> None:
-        att = sample.attachment
-        self._slot.put((sample.payload.to_bytes(), None if att is None else att.to_bytes(), time.perf_counter_ns()))
+        try:
+            att = sample.attachment
+            item = (sample.payload.to_bytes(), None if att is None else att.to_bytes(), time.perf_counter_ns())
+        except Exception as e:  # Zenoh's thread: nothing may escape, but the frame is still counted
+            item = (b"", None, time.perf_counter_ns())
+            self._fault("receive", e)
+        self._slot.put(item)
 
     def _on_status(self, query) -> None:
-        query.reply(query.key_expr, json.dumps(self.status()).encode())
+        try:
+            query.reply(query.key_expr, json.dumps(self.status()).encode())
+        except Exception as e:  # Zenoh's thread: a failed reply is counted, never raised
+            self._fault("status", e)
 
     def add_listener(self, fn) -> None:
         """fn(kind, document) for every telemetry and event document (the SSE stream uses it)."""
@@ -205,7 +292,7 @@ class Daemon:
 
     def publish_command(self, result: StepResult) -> None:
         msg = CommandMessage(result.command_id, result.frame_id, result.command_rad, self.first_noll,
-                             self.pipeline.algorithm, self.pipeline.controller.gain, time.time_ns())
+                             self.pipeline.algorithm, self.pipeline.controller.gain, time.time_ns(), self.epoch)
         payload, att = encode_command(msg)
         self._pub_cmd.put(payload, attachment=att)
 
@@ -214,34 +301,76 @@ class Daemon:
 
         with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one thread is fastest
             while not self._stop.is_set():
-                item = self._slot.take(timeout=0.2)
-                if item is None:
-                    continue
-                payload, att, t_in = item
-                self._process(payload, att, t_in)
+                self._heartbeat_ns = time.monotonic_ns()
+                try:
+                    item = self._slot.take(timeout=0.2)
+                    if item is None:
+                        self._watch()
+                        continue
+                    self._process(*item)
+                except Exception as e:  # nothing ends the loop thread
+                    self._fault("loop", e)
+
+    def _watch(self) -> None:
+        """The camera watchdog while no frame comes."""
+        with self.lock:
+            events = self.pipeline.watch(time.monotonic_ns())
+        for ev in events:
+            self.emit(ev)
 
     def _process(self, payload: bytes, att: bytes | None, t_in_ns: int) -> None:
+        """One message: decoded, stepped, published. Every exception becomes a refusal or a fault."""
+        counted = self.pipeline.frames_in
         try:
             msg = decode_frame(payload, att)
         except WireError as e:
             with self.lock:
                 result = self.pipeline.reject_undecodable(e.reason, str(e))
-            for ev in result.events:
-                self.emit(ev)
+            self._emit_all(result.events)
             return
-        with self.lock:
-            result = self.pipeline.step(msg.image, msg.frame_id, msg.dm_command_id, msg.t_acq_ns)
+        except Exception as e:  # decode_frame raises WireError only: a bug, still one refused frame
+            with self.lock:
+                result = self.pipeline.reject_undecodable("internal-error", f"frame decoding failed: {e!r}")
+            self._emit_all(result.events)
+            return
+        try:
+            with self.lock:
+                counted = self.pipeline.frames_in
+                result = self.pipeline.step(msg.image, msg.frame_id, msg.dm_command_id, msg.t_acq_ns,
+                                            camera_epoch=msg.camera_epoch, dm_command_epoch=msg.dm_command_epoch,
+                                            exposure_s=msg.exposure_s, wall_ns=time.time_ns(),
+                                            mono_ns=time.monotonic_ns())
+        except Exception as e:  # a pipeline bug: the frame is refused, nothing is commanded
+            with self.lock:
+                if self.pipeline.frames_in == counted:
+                    result = self.pipeline.reject_undecodable("internal-error", f"frame {msg.frame_id}: {e!r}")
+                else:
+                    result = None
+            self._fault("step", e)
+            if result is not None:
+                self._emit_all(result.events)
+            return
+        try:
+            self._publish(msg, result, t_in_ns)
+        except Exception as e:
+            self._fault("publish", e)
+
+    def _emit_all(self, events) -> None:
+        for ev in events:
+            self.emit(ev)
+
+    def _publish(self, msg, result: StepResult, t_in_ns: int) -> None:
         if result.command_id is not None:
             self.publish_command(result)
         latency_ms = (time.perf_counter_ns() - t_in_ns) / 1e6
         self.latency.add(latency_ms)
-        for ev in result.events:
-            self.emit(ev)
+        self._emit_all(result.events)
         if self._listeners and result.accepted:
             self._maybe_frame_doc(msg)
         est = result.estimate
         self._send(self._pub_tel, "telemetry", {
-            "frame_id": msg.frame_id, "command_id": result.command_id, "algorithm": self.pipeline.algorithm,
+            "frame_id": msg.frame_id, "command_id": result.command_id, "daemon_epoch": self.epoch,
+            "algorithm": self.pipeline.algorithm,
             "state": self.pipeline.state.value, "accepted": result.accepted, "reject_reason": result.reject_reason,
             "estimate_rad": None if est is None else est.coefficients_rad.tolist(),
             "residual_rms_rad": None if est is None or est.probe_rad is not None else est.residual_rms_rad,
@@ -268,7 +397,11 @@ class Daemon:
 
     def status(self) -> dict:
         with self.lock:
-            st = self.pipeline.status()
-        st["dropped"] = self.dropped
+            st = self.pipeline.status(time.monotonic_ns())
+            received, dropped, taken = self._slot.counts()
+        st["dropped"] = dropped
+        st["frames_received"] = received
+        st["frames_pending"] = received - dropped - st["frames_in"]  # in the mailbox, or being processed
         st["latency"] = self.latency.percentiles()
+        st["loop"] = {**self.health(), "faults": self.faults, "last_fault": self.last_fault}
         return {**self._describe(), **st}

@@ -55,12 +55,15 @@ class FrameCalibration:
     """Camera ADU -> pixel power: (ADU * gain - background) / photons per frame.
 
     ``saturation_adu``: pixels at or above it are flagged as saturated (None: never).
+    ``read_noise_e``: the camera's read noise (electrons rms), for the noise floor of the loop's
+    plausibility checks.
     """
 
     photons_per_frame: float
     gain_e_per_adu: float = 1.0
     background_e_per_px: float = 0.0
     saturation_adu: float | None = None
+    read_noise_e: float = 0.0
 
     @classmethod
     def from_detector_config(cls, det) -> "FrameCalibration":
@@ -70,7 +73,13 @@ class FrameCalibration:
         if det.dtype == "uint16":
             sat = min(sat, 65535.0) if sat is not None else 65535.0
         return cls(det.photons_per_frame, det.gain_e_per_adu, det.background_e_per_px,
-                   None if sat is None else 0.999 * sat)
+                   None if sat is None else 0.999 * sat, det.read_noise_e)
+
+    @property
+    def pixel_noise(self) -> float:
+        """One pixel's noise without signal, in pixel power: read noise, background and one electron of
+        quantisation, over the photons per frame."""
+        return float(np.sqrt(self.read_noise_e**2 + self.background_e_per_px + 1.0) / self.photons_per_frame)
 
     def to_power(self, frame_adu: np.ndarray) -> np.ndarray:
         a = np.asarray(frame_adu, dtype=np.float64)
@@ -122,6 +131,9 @@ class Estimator(ABC):
     """Common interface of the sequential wavefront estimators."""
 
     name: str = "estimator"
+    #: True where ``ModalEstimate.quality`` is the fraction of the frame the estimator's model explains
+    #: (the loop refuses estimates below its ``min_fit_quality``); False where it is a confidence.
+    quality_is_fit: bool = False
 
     def __init__(self, frame_shape: tuple[int, int], num_modes: int, first_noll: int = 2):
         self.frame_shape = tuple(int(n) for n in frame_shape)

@@ -32,6 +32,7 @@ class FastAndFurious(Estimator):
     """Classic F&F over a linear field model (no coronagraph: X = A)."""
 
     name = "ff"
+    quality_is_fit = True  # the fraction of the frame the linear field model explains
 
     def __init__(self, model: LinearFieldModel, regularisation: float = 1e-3, sign_threshold: float = 0.05,
                  first_step: str = "sign-of-x"):

@@ -33,6 +33,7 @@ class TwoFastTwoFurious(Estimator):
     """2F2F over a linear field model of a symmetric amplitude coronagraph."""
 
     name = "2f2f"
+    quality_is_fit = True  # the fraction of the frame the linear field model explains
 
     def __init__(self, model: LinearFieldModel, *, fit_iterations: int = 3, even_iterations: int = 4,
                  sign_threshold: float = 0.05, first_step: str = "fit"):

@@ -45,6 +45,10 @@ def _pivot(rows: list[dict], key: str = "algorithm",
 
 
 def markdown_table(doc: dict) -> str:
+    if doc.get("benchmark") == "soak":
+        from ..bench.soak import markdown_table as soak_table
+
+        return soak_table(doc)
     rows = doc["rows"]
     cols = [c for c in _LABELS if c in rows[0]]
     h = doc["header"]

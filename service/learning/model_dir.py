@@ -6,6 +6,9 @@ the exact command that retrains it, the campaign metrics, and the SHA-256 of bot
 Loading checks the hashes (a corrupted or truncated file is refused) and, through
 ``check_matches``, that the card fits the running instrument, naming the field that differs.
 Weights are safetensors (never a pickle); the loop runs the ONNX export through ONNX Runtime.
+Every file read from a model directory must resolve (symbolic links followed) inside that
+directory, and ``list_models`` lists an entry of the models directory that resolves outside it
+as refused (with an ``error``), never reading it.
 """
 
 from __future__ import annotations
@@ -113,15 +116,36 @@ def write_card(directory, card: dict) -> dict:
     return card
 
 
+def _inside(directory: Path, name: str) -> Path:
+    """``directory / name`` resolved, refused (ModelDirectoryError) where it resolves outside ``directory``."""
+    try:
+        base = Path(directory).resolve(strict=True)
+        p = (Path(directory) / name).resolve(strict=True)
+    except FileNotFoundError:
+        raise ModelDirectoryError(f"{directory}: {name} is missing") from None
+    except (OSError, RuntimeError) as e:  # a loop of links, a name too long, no permission
+        raise ModelDirectoryError(f"{directory}: {name} cannot be resolved: {e}") from None
+    if not p.is_relative_to(base):
+        raise ModelDirectoryError(f"{directory}: {name} resolves outside the model directory (a symbolic link "
+                                  "out of it): refused")
+    return p
+
+
 def load_card(directory) -> dict:
     d = Path(directory)
-    p = d / CARD
-    if not p.exists():
+    try:
+        present = (d / CARD).exists()
+    except OSError as e:
+        raise ModelDirectoryError(f"{d} cannot be read: {e}") from None
+    if not present:
         raise ModelDirectoryError(f"{d} is not a model directory: {CARD} is missing")
+    p = _inside(d, CARD)
     try:
         card = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ModelDirectoryError(f"{p} is not valid JSON: {e}") from None
+    except OSError as e:
+        raise ModelDirectoryError(f"{p} cannot be read: {e}") from None
     if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
         raise ModelDirectoryError(f"{p}: format is {card.get('format') if isinstance(card, dict) else None!r}, "
                                   f"expected {CARD_FORMAT!r}")
@@ -132,13 +156,16 @@ def load_card(directory) -> dict:
 
 
 def _verified(directory: Path, card: dict, name: str) -> Path:
-    p = directory / name
-    if not p.exists():
-        raise ModelDirectoryError(f"{directory}: {name} is missing")
+    """The file ``name`` of the model directory, resolved inside it, its SHA-256 the card's."""
+    p = _inside(directory, name)
     want = card["files"].get(name, {}).get("sha256")
     if want is None:
         raise ModelDirectoryError(f"{directory}: the card gives no sha256 for {name}")
-    if _sha256(p) != want:
+    try:
+        have = _sha256(p)
+    except OSError as e:
+        raise ModelDirectoryError(f"{directory}: {name} cannot be read: {e}") from None
+    if have != want:
         raise ModelDirectoryError(f"{directory}: {name} does not match the sha256 in its card (corrupted or replaced)")
     return p
 
@@ -147,7 +174,11 @@ def read_model(directory) -> tuple[dict, bytes]:
     """(card, ONNX bytes) of a model directory, the ONNX file checked against its hash."""
     d = Path(directory)
     card = load_card(d)
-    return card, _verified(d, card, ONNX).read_bytes()
+    p = _verified(d, card, ONNX)
+    try:
+        return card, p.read_bytes()
+    except OSError as e:
+        raise ModelDirectoryError(f"{d}: {ONNX} cannot be read: {e}") from None
 
 
 def load_network(directory) -> tuple[dict, TokyoDriftNet]:
@@ -206,12 +237,26 @@ def check_matches(card: dict, instrument) -> None:
 
 
 def list_models(models_dir) -> list[dict]:
-    """Summaries of the model directories under ``models_dir`` (unreadable ones say why)."""
+    """Summaries of the model directories under ``models_dir`` (unreadable ones say why, in ``error``);
+    an entry that resolves outside ``models_dir`` (a symbolic link out) is listed as refused, unread."""
     out = []
     root = Path(models_dir)
-    if not root.is_dir():
+    try:
+        if not root.is_dir():
+            return out
+        base = root.resolve(strict=True)
+        entries = sorted(p for p in root.iterdir() if p.is_dir())
+    except OSError:
         return out
-    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+    for d in entries:
+        try:
+            inside = d.resolve(strict=True).is_relative_to(base)
+        except (OSError, RuntimeError):
+            inside = False
+        if not inside:
+            out.append({"name": d.name, "error": f"{d.name} resolves outside the models directory (a symbolic link "
+                                                 "out of it): refused"})
+            continue
         try:
             c = load_card(d)
             out.append({"name": d.name, "preset": c["preset"], "modes": c["modes"], "frame_shape": c["frame_shape"],

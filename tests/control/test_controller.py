@@ -58,3 +58,30 @@ def test_controller_reports_divergence():
     ctl = IntegratorController(ModalDM(10, 3.0, 6.0), divergence_frames=3, divergence_floor_rad=0.1)
     flags = [ctl.update(est(np.full(10, a))).diverging for a in (0.1, 0.2, 0.3)]
     assert flags == [False, False, True]
+
+
+def test_the_step_limit_scales_a_large_change_and_keeps_its_direction():
+    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), gain=1.0, max_step_rad=0.5)
+    step = ctl.update(est(np.r_[1.5, 2.0, np.zeros(8)]))  # asks for a 2.5 rad move
+    assert step.step_limited and np.isclose(np.linalg.norm(step.delta_rad), 0.5)
+    np.testing.assert_allclose(step.command_rad[:2], [-0.3, -0.4])
+    small = ctl.update(est(np.full(10, 0.01)))
+    assert not small.step_limited and np.isclose(np.linalg.norm(small.delta_rad), 0.01 * np.sqrt(10))
+    with pytest.raises(ValueError, match="max_step_rad must be positive"):
+        IntegratorController(ModalDM(10, 3.0, 6.0), max_step_rad=0.0)
+
+
+def test_a_frame_under_an_older_command_asks_only_for_the_correction_still_missing():
+    """The residual measured under command C_eff, carried to the latest command C: e + (C - C_eff)."""
+    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.5)
+    aberration = np.full(10, 0.2)
+    c_eff = ctl.command_rad.copy()
+    e = aberration + c_eff  # the residual in a frame taken under c_eff
+    ctl.update(est(e), c_eff)
+    for _ in range(20):  # the camera keeps showing the old DM state: the command goes to -aberration, no further
+        ctl.update(est(e), c_eff)
+    np.testing.assert_allclose(ctl.command_rad, -aberration, atol=1e-5)
+    plain = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.5)
+    for _ in range(21):
+        plain.update(est(e))
+    assert np.linalg.norm(plain.command_rad + aberration) > 1.0  # integrated 21 times: far past the correction

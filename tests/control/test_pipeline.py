@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from service.control import IntegratorController
+from service.control.limits import LoopLimits
 from service.control.pipeline import LoopState, Pipeline
 from service.estimators import FrameCalibration, make_estimator
 from service.files import apply_overrides
@@ -79,15 +80,45 @@ def test_out_of_order_and_duplicate_frames_are_rejected(pipeline, instrument):
     assert pipeline.step(f, 5, t_acq_ns=500).accepted
     assert pipeline.step(f, 5, t_acq_ns=500).reject_reason == "duplicate"
     assert pipeline.step(f, 4, t_acq_ns=400).reject_reason == "out-of-order"
-    assert pipeline.step(f, 4).reject_reason == "out-of-order"  # no time: cannot be a restart
+    assert pipeline.step(f, 4).reject_reason == "out-of-order"
+    # a later acquisition time does not make an older id a restart: only a new camera epoch does
+    assert pipeline.step(f, 3, t_acq_ns=10_000).reject_reason == "out-of-order"
+    assert pipeline.step(f, 5, t_acq_ns=10_000).reject_reason == "duplicate"
+    assert pipeline.step(f, 6, t_acq_ns=10_001).accepted
 
 
-def test_a_camera_restart_is_followed(pipeline, instrument):
+def test_a_new_camera_epoch_is_a_restart(pipeline, instrument):
     f = instrument.frame()
-    assert pipeline.step(f, 900, t_acq_ns=1_000).accepted
-    res = pipeline.step(f, 1, t_acq_ns=2_000)  # counts from 1 again, later in time
+    assert pipeline.step(f, 900, t_acq_ns=1_000, camera_epoch=7).accepted
+    res = pipeline.step(f, 1, t_acq_ns=2_000, camera_epoch=8)  # counts from 1 again, in a new epoch
     assert res.accepted and [e.kind for e in res.events] == ["camera-restart"]
-    assert pipeline.step(f, 2, t_acq_ns=3_000).accepted
+    assert "epoch 7 -> 8" in res.events[0].message
+    assert pipeline.step(f, 2, t_acq_ns=3_000, camera_epoch=8).accepted
+    assert pipeline.step(f, 2, t_acq_ns=4_000, camera_epoch=8).reject_reason == "duplicate"
+
+
+def test_a_camera_that_restarts_without_an_epoch_is_followed_after_max_refusals(pipeline, instrument):
+    f = instrument.frame()
+    n = pipeline.limits.max_refusals
+    assert pipeline.step(f, 900, t_acq_ns=1_000).accepted
+    results = [pipeline.step(f, k, t_acq_ns=1_000 + k) for k in range(1, n + 1)]
+    assert [r.reject_reason for r in results[:-1]] == ["out-of-order"] * (n - 1)
+    assert results[-1].accepted and [e.kind for e in results[-1].events] == ["camera-restart"]
+    assert pipeline.step(f, n + 1, t_acq_ns=2_000).accepted
+
+
+def test_an_outlier_frame_id_or_time_locks_nobody_out(pipeline, instrument):
+    f = instrument.frame()
+    now = 1_700_000_000 * 10**9
+    assert pipeline.step(f, 1, t_acq_ns=now, wall_ns=now).accepted
+    far = pipeline.step(f, 2**62, t_acq_ns=2**63 - 1, wall_ns=now + 10**6)
+    assert far.reject_reason == "time-window" and "ahead of" in far.reject_message
+    jump = pipeline.step(f, 10**15, t_acq_ns=now + 10**7, wall_ns=now + 10**7)  # 1e15 frames in 10 ms
+    assert jump.reject_reason == "frame-id-jump" and jump.events[0].data["allowed"] <= 2000
+    assert pipeline.step(f, 2, t_acq_ns=now + 2 * 10**7, wall_ns=now + 2 * 10**7).accepted  # the camera goes on
+    old = pipeline.step(f, 3, t_acq_ns=now - 11 * 10**9, wall_ns=now + 3 * 10**7)
+    assert old.reject_reason == "time-window" and "behind" in old.reject_message
+    assert pipeline.status()["rejected"] == {"time-window": 2, "frame-id-jump": 1}
 
 
 class Spy:
@@ -106,7 +137,9 @@ class Spy:
 
 def _spied(pipeline, instrument):
     spy = Spy(pipeline)
-    pipe = Pipeline({"spy": spy}, "spy", IntegratorController(instrument.dm, gain=0.5), pipeline.calibration)
+    # a constant estimate does not follow the DM: no plausibility limits or watchdogs for this fake
+    pipe = Pipeline({"spy": spy}, "spy", IntegratorController(instrument.dm, gain=0.5), pipeline.calibration,
+                    limits=LoopLimits.off())
     pipe.set_state("closed")
     return spy, pipe
 
@@ -117,24 +150,23 @@ def test_a_restarted_camera_that_names_commands_is_not_paired_until_it_names_one
     there), nor used to pair the next one."""
     spy, pipe = _spied(pipeline, instrument)
     f = instrument.frame()
-    r1 = pipe.step(f, 1, None, t_acq_ns=1)
-    pipe.step(f, 2, r1.command_id, t_acq_ns=2)
-    restart = pipe.step(f, 1, None, t_acq_ns=3)  # the camera counts from 1 again
+    r1 = pipe.step(f, 1, None, t_acq_ns=1, camera_epoch=1)
+    pipe.step(f, 2, r1.command_id, t_acq_ns=2, camera_epoch=1)
+    restart = pipe.step(f, 1, None, t_acq_ns=3, camera_epoch=2)  # the camera counts from 1 again
     assert [e.kind for e in restart.events] == ["camera-restart"] and restart.command_id is not None
-    pipe.step(f, 2, None, t_acq_ns=4)  # still no command applied over there
-    pipe.step(f, 3, restart.command_id, t_acq_ns=5)  # now one: known, but nothing to pair with
-    pipe.step(f, 4, restart.command_id, t_acq_ns=6)
-    assert [c is None for c in spy.changes] == [True, False, True, True, True, False]
-    np.testing.assert_allclose(spy.changes[-1], 0.0)  # both under the same command
+    pipe.step(f, 2, None, t_acq_ns=4, camera_epoch=2)  # still no command applied over there
+    pipe.step(f, 3, restart.command_id, t_acq_ns=5, camera_epoch=2)  # now one: known, but nothing to pair with
+    pipe.step(f, 4, restart.command_id, t_acq_ns=6, camera_epoch=2)  # the same DM state: no diversity to pair with
+    assert [c is None for c in spy.changes] == [True, False, True, True, True, True]
 
 
 def test_a_restarted_camera_that_never_names_commands_sees_the_last_one(pipeline, instrument):
     spy, pipe = _spied(pipeline, instrument)
     f = instrument.frame()
     for k in range(1, 4):
-        pipe.step(f, k, None, t_acq_ns=k)
-    pipe.step(f, 1, None, t_acq_ns=10)  # a restart
-    pipe.step(f, 2, None, t_acq_ns=11)
+        pipe.step(f, k, None, t_acq_ns=k, camera_epoch="a")
+    pipe.step(f, 1, None, t_acq_ns=10, camera_epoch="b")  # a restart
+    pipe.step(f, 2, None, t_acq_ns=11, camera_epoch="b")
     assert [c is None for c in spy.changes] == [True, False, False, True, False]
     np.testing.assert_allclose(spy.changes[-1], -0.05)  # the last command published, as before the restart
 
@@ -145,10 +177,14 @@ def test_a_frame_is_paired_with_the_command_in_effect_during_it(pipeline, instru
     r1 = pipe.step(f, 1)  # command 1 = -0.05 in every mode
     r2 = pipe.step(f, 2, dm_command_id=r1.command_id)  # taken under command 1
     r3 = pipe.step(f, 3, dm_command_id=r1.command_id)  # late: still taken under command 1, not command 2
+    r4 = pipe.step(f, 4, dm_command_id=r3.command_id)
     assert spy.changes[0] is None
     np.testing.assert_allclose(spy.changes[1], -0.05)  # command 1 - zero
-    np.testing.assert_allclose(spy.changes[2], 0.0)  # both frames under command 1: no diversity
-    assert r3.command_id == 3 and r2.command_id == 2
+    # under command 1 again: frame 2 shows the same DM state, so the pair is frame 1's (zero), with diversity
+    np.testing.assert_allclose(spy.changes[2], -0.05)
+    # command 3 is -0.125: frame 3 measured command 1's state, carried to command 2's (-0.1) before integrating
+    np.testing.assert_allclose(spy.changes[3], -0.075)  # command 3 against command 1 (-0.05)
+    assert r3.command_id == 3 and r2.command_id == 2 and r4.command_id == 4
 
 
 def test_an_estimator_exception_opens_the_loop(pipeline, instrument):
@@ -162,7 +198,9 @@ def test_an_estimator_exception_opens_the_loop(pipeline, instrument):
     pipe.set_state("closed")
     res = pipe.step(instrument.frame(), 1)
     assert res.command_id is None and pipe.state is LoopState.OPEN
-    assert [e.kind for e in res.events] == ["loop", "estimator-error"] and "boom" in res.events[1].message
+    assert not res.accepted and res.reject_reason == "estimator-fault" and "boom" in res.reject_message
+    assert [e.kind for e in res.events] == ["reject", "loop", "estimator-error"] and "boom" in res.events[2].message
+    assert pipe.status()["rejected"] == {"estimator-fault": 1} and pipe.status()["frames_accepted"] == 0
 
 
 def test_divergence_opens_the_loop_and_holds_the_last_good_offset(instrument, pipeline):
@@ -177,7 +215,8 @@ def test_divergence_opens_the_loop_and_holds_the_last_good_offset(instrument, pi
             return ModalEstimate(np.full(self.num_modes, -0.05 * Growing.k), 1.0, True, "growing")
 
     ctl = IntegratorController(instrument.dm, gain=0.5, divergence_frames=4, divergence_floor_rad=0.1)
-    pipe = Pipeline({"g": Growing()}, "g", ctl, pipeline.calibration)
+    # the fake's estimate runs against the DM's moves, which the DM-response watchdog would catch first
+    pipe = Pipeline({"g": Growing()}, "g", ctl, pipeline.calibration, limits=LoopLimits(max_windup_ratio=None))
     pipe.set_state("closed")
     results = [pipe.step(instrument.frame(), k + 1) for k in range(6)]
     tripped = next(i for i, r in enumerate(results) if any(e.kind == "interlock" for e in r.events))

@@ -62,3 +62,30 @@ def test_commands_round_trip():
         decode_command(payload[:-1], att)
     with pytest.raises(WireError, match="'kind' must be 'absolute'"):
         decode_command(payload, json.dumps({**meta, "kind": "delta"}).encode())
+
+
+def test_epochs_travel_with_frames_and_commands():
+    payload, att = encode_frame(np.ones((2, 2), np.uint16), 3, 10, 0.1, dm_command_id=7, camera_epoch=11,
+                                dm_command_epoch="run-b")
+    msg = decode_frame(payload, att)
+    assert (msg.camera_epoch, msg.dm_command_epoch, msg.dm_command_id) == (11, "run-b", 7)
+    cmd = CommandMessage(4, 3, np.zeros(3), 2, "2f2f", 0.5, 99, daemon_epoch=12345)
+    back = decode_command(*encode_command(cmd))
+    assert back.daemon_epoch == 12345 and json.loads(encode_command(cmd)[1])["daemon_epoch"] == 12345
+
+
+@pytest.mark.parametrize("att,reason,says", [
+    (b"[" * 100_000, "attachment-too-large", "at most 65536"),
+    (b"[" * 30_000 + b"]" * 30_000, "attachment-malformed", "RecursionError"),
+    (_att(dtype=["uint16"]), "dtype", "is not one of"),
+    (b'{"frame_id": ' + b"9" * 5000 + b"}", "attachment-malformed", "Exceeds the limit"),
+    (_att(frame_id=2**63), "attachment-malformed", "0 .. 2^63-1"),
+    (_att(frame_id=-1), "attachment-malformed", "0 .. 2^63-1"),
+    (_att(exposure_s=-0.1), "attachment-malformed", ">= 0"),
+    (_att(camera="x" * 300), "attachment-malformed", "at most 256"),
+    (_att(camera_epoch=[1]), "attachment-malformed", "camera_epoch"),
+])
+def test_hostile_attachments_are_wire_errors_with_short_messages(att, reason, says):
+    with pytest.raises(WireError) as e:
+        decode_frame(b"\0" * 8, att)
+    assert e.value.reason == reason and says in str(e.value) and len(str(e.value)) < 300

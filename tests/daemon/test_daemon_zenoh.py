@@ -65,8 +65,8 @@ def test_status_queryable_liveliness_and_bad_frames(setup):
             pub = s.declare_publisher("lowfc/t/camera/frame")
             bad = [(b"\x00" * 10, None),  # no attachment
                    (b"\x00" * 10, b"{oops"),  # malformed attachment
-                   encode_frame(np.zeros((64, 64), np.uint16), 1, 0, 0.1),  # all zero: no light
-                   encode_frame(np.ones((32, 32), np.uint16), 2, 0, 0.1)]  # wrong shape
+                   encode_frame(np.zeros((64, 64), np.uint16), 1, time.time_ns(), 0.1),  # all zero: no light
+                   encode_frame(np.ones((32, 32), np.uint16), 2, time.time_ns(), 0.1)]  # wrong shape
             for n, (payload, att) in enumerate(bad, start=1):  # one at a time: latest wins would drop them
                 pub.put(payload, attachment=att) if att is not None else pub.put(payload)
                 assert wait_for(lambda: daemon.status()["frames_in"] >= n, timeout=10), daemon.status()
@@ -89,7 +89,7 @@ def test_latest_frame_wins_and_stale_frames_are_counted(setup):
             frame = inst.frame()
             with daemon.lock:  # hold the loop thread so that frames pile up behind it
                 for k in range(1, 30):
-                    payload, att = encode_frame(frame, k, 0, 0.1)
+                    payload, att = encode_frame(frame, k, time.time_ns(), 0.1)
                     pub.put(payload, attachment=att)
                 time.sleep(0.5)
             assert wait_for(lambda: daemon.status()["last_frame_id"] == 29, timeout=10)
@@ -185,3 +185,32 @@ def test_simulator_bursts_move_the_aberration():
                    seed=1) as sim:
         assert wait_for(lambda: sim.bursts >= 2, timeout=10)
     assert np.linalg.norm(inst.aberration_rad - before) > 0.1
+
+
+def test_the_watchdog_is_fed_only_while_the_loop_thread_beats(setup, tmp_path, monkeypatch):
+    import socket
+
+    daemon, _, _ = setup
+    daemon.heartbeat_timeout_s = 0.5
+    path = tmp_path / "notify"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.bind(str(path))
+        sock.settimeout(0.1)
+        monkeypatch.setenv("NOTIFY_SOCKET", str(path))
+
+        def received(seconds):
+            got, t0 = [], time.monotonic()
+            while time.monotonic() - t0 < seconds:
+                try:
+                    got.append(sock.recv(64).decode())
+                except TimeoutError:
+                    pass
+            return got
+
+        with daemon:
+            assert "READY=1" in received(1.0)
+            with daemon.lock:  # a stuck loop thread
+                time.sleep(0.8)
+                stuck = received(1.5)
+            resumed = received(1.5)
+    assert "WATCHDOG=1" not in stuck and resumed.count("WATCHDOG=1") >= 2, (stuck, resumed)

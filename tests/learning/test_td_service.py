@@ -87,7 +87,7 @@ def test_model_and_hybrid_over_rest_close_the_loop_over_zenoh(service_settings):
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(4)))
     with TestClient(create_app(settings)) as c:
         r = c.put("/estimator", json={"algorithm": "model", "model": "tiny-vortex"}, headers=AUTH)
-        assert r.status_code == 422 and "'td' or 'hybrid'" in r.json()["detail"]
+        assert r.status_code == 422 and any("'td' or 'hybrid'" in e["msg"] for e in r.json()["detail"])
         st = c.put("/estimator", json={"algorithm": "model"}, headers=AUTH).json()
         assert st["algorithm"] == "model" and "model" in st["algorithms"]
         assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"

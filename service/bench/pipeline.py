@@ -1,0 +1,100 @@
+"""``lowfc bench pipeline``: what the loop's plausibility limits and watchdogs cost per frame.
+
+``Pipeline.step`` (validation, estimate, control) on closed loops of the Instrument, timed with
+the service's default ``LoopLimits`` and with every limit off (``LoopLimits.off()``: the pipeline
+of before they existed), in one run, taking turns a block of frames at a time (each first every
+other round: the first block of a round runs slower) so that a shared machine's slow spell is not
+one row's. One BLAS thread. Frames are rendered outside the timer;
+each loop starts from 0.3 rad rms and the DM follows every command.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .common import machine_info, write_json
+
+__all__ = ["run", "ALGORITHMS"]
+
+ALGORITHMS = ("ff", "2f2f")
+
+
+def _pipeline(algorithm: str, frame_px: int, limits):
+    from ..control.pipeline import LoopState
+    from ..daemon.build import build_pipeline
+    from ..evaluation.campaigns import ff_config
+    from ..files import apply_overrides
+    from ..optics.instrument import Instrument
+    from ..optics.presets import get_preset
+
+    base = ff_config() if algorithm == "ff" else get_preset("keck-nirc2-k")
+    inst = Instrument(apply_overrides(base, [f"detector.num_px={frame_px}", "detector.photons_per_frame=1e8"]), seed=0)
+    inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(0)))
+    pipe = build_pipeline(inst, algorithm=algorithm, limits=limits)
+    pipe.set_state(LoopState.CLOSED)
+    return inst, pipe
+
+
+def _block(inst, pipe, state: dict, frames: int) -> list[float]:
+    """``frames`` more frames of the closed loop; the step times in microseconds."""
+    times = []
+    for _ in range(frames):
+        state["k"] += 1
+        frame = inst.frame(pipe.command_rad)
+        now = time.time_ns()
+        t0 = time.perf_counter()
+        res = pipe.step(frame, state["k"], state["cid"], now, camera_epoch=1, exposure_s=0.001, wall_ns=now,
+                        mono_ns=time.monotonic_ns())
+        times.append((time.perf_counter() - t0) * 1e6)
+        if res.command_id is not None:
+            state["cid"] = res.command_id
+        state["refused"] += not res.accepted
+    return times
+
+
+def run_case(algorithm: str, frame_px: int, frames: int = 600, block: int = 50) -> list[dict]:
+    from ..control.limits import LoopLimits
+
+    cases = {"limits on (default)": LoopLimits(), "limits off": LoopLimits.off()}
+    loops = {name: _pipeline(algorithm, frame_px, limits) for name, limits in cases.items()}
+    state = {name: {"k": 0, "cid": None, "refused": 0} for name in cases}
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    order = list(loops)
+    while min(len(t) for t in times.values()) < frames:
+        for name in order:  # the first block of a round runs a little slower: each goes first every other round
+            times[name] += _block(*loops[name], state[name], block)
+        order.reverse()
+    rows = []
+    for name, (inst, pipe) in loops.items():
+        t = np.asarray(times[name][block:])  # the first block warms up
+        rows.append({"algorithm": algorithm, "frame_px": frame_px, "limits": name, "frames": int(t.size),
+                     "median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
+                     "refused": state[name]["refused"], "residual_rms_rad": inst.residual_rms_rad})
+    return rows
+
+
+def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64,), repeats: int = 600, console=None) -> dict:
+    from rich.console import Console
+    from rich.table import Table
+    from threadpoolctl import threadpool_limits
+
+    console = console or Console()
+    rows = []
+    with threadpool_limits(limits=1, user_api="blas"):
+        for alg in algorithms:
+            for n in frames:
+                with console.status(f"pipeline: {alg}, {n}x{n}"):
+                    rows.extend(run_case(alg, n, repeats))
+    result = {"benchmark": "pipeline", "machine": machine_info(),
+              "settings": {"frames_per_case": repeats, "blas_threads": 1, "start_rms_rad": 0.3}, "rows": rows}
+    table = Table(title="lowfc bench pipeline: Pipeline.step per frame, closed loop")
+    for col in ("algorithm", "frame px", "limits", "median us", "p99 us", "refused", "residual rad"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(r["algorithm"], str(r["frame_px"]), r["limits"], f"{r['median_us']:.0f}", f"{r['p99_us']:.0f}",
+                      str(r["refused"]), f"{r['residual_rms_rad']:.4f}")
+    console.print(table)
+    write_json(result, json_path, console)
+    return result
