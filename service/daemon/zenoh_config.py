@@ -21,7 +21,10 @@ def make_config(listen: list[str] | None = None, connect: list[str] | None = Non
                 config_file: str | None = None) -> "zenoh.Config":
     """A session's configuration. ``mode`` None: the config file's mode if a file is given; otherwise
     ``client`` for a session that only connects (a router or a listening peer routes for it: two
-    connect-only peers behind a router would not reach each other) and ``peer`` for one that listens."""
+    connect-only peers behind a router would not reach each other) and ``peer`` for one that listens.
+    Endpoints given replace the file's (``listen=[]``: the session does not listen); over a file an
+    empty ``connect`` keeps the file's (an unset ``LOWFC_ZENOH_CONNECT`` leaves a session file's router
+    in place)."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if mode is None and not config_file:
         mode = "client" if not listen and connect else "peer"
@@ -29,7 +32,7 @@ def make_config(listen: list[str] | None = None, connect: list[str] | None = Non
         conf.insert_json5("mode", json.dumps(mode))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect is not None:
+    if connect is not None and (connect or not config_file):
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
