@@ -79,6 +79,8 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
             page.wait_for_function("Number(document.body.dataset.frames || 0) >= 2", timeout=30_000)
             page.wait_for_function("document.getElementById('conn').dataset.ok === 'true'", timeout=10_000)
             assert page.inner_text("#v-algorithm") == "2f2f" and page.inner_text("#state") == "open"
+            page.wait_for_function("document.getElementById('v-camera').textContent.startsWith('ok')", timeout=10_000)
+            assert "last frame" in page.inner_text("#v-camera")  # the camera watchdog's view: state and frame age
             assert errors == [], errors  # the page loads and draws with no console error
             # a wrong token: the refusal is shown, the loop stays open
             page.fill("#token", "wrong")

@@ -171,6 +171,9 @@ function showStatus(st) {
   $("v-model").textContent = st.model || "none";
   $("v-gains").textContent = `${st.gain} / ${st.leak}`;
   $("v-counts").textContent = `${st.frames_in} / ${st.commands_out}`;
+  const cam = st.camera || {};
+  $("v-camera").textContent = cam.state ? `${cam.state}${cam.frame_age_s != null ? ` · last frame ${cam.frame_age_s.toFixed(1)} s ago` : ""}` : "-";
+  $("v-camera").className = cam.state === "stalled" ? "bad" : "";
   $("v-dropped").textContent = String(st.dropped);
   const rej = Object.entries(st.rejected || {});
   $("v-rejected").textContent = rej.length ? rej.map(([k, v]) => `${k} ${v}`).join(", ") : "0";
