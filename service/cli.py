@@ -192,29 +192,45 @@ def serve(
     from .api.guard import H11_MAX_HEADER_BYTES, guarded_h11_protocol, is_loopback_host
     from .config import Settings
 
+    import zenoh
+    from pydantic import ValidationError
+
+    from .runtime import CorrectionService
+
     given = {k: v for k, v in dict(preset=preset, overrides=set_, instrument=instrument, api_host=host,
                                    api_port=port, model=model, models_dir=models_dir,
                                    td_precision=td_precision, td_views=td_views).items() if v}
     try:
         settings = Settings(**given)
+        settings.loop_limits()  # the limits' own checks (e.g. LOWFC_FLUX_RATIO above 1)
+    except ValidationError as e:
+        _fail("; ".join(f"LOWFC_{'_'.join(map(str, err['loc'])).upper()}: {err['msg']} (got {err.get('input')!r})"
+                        for err in e.errors()))
     except (ValueError, LookupError) as e:
         _fail(str(e))
     if not settings.api_token and not is_loopback_host(settings.api_host):
         _fail(f"LOWFC_API_HOST={settings.api_host} is reachable from other machines: set LOWFC_API_TOKEN (the bearer "
               "token of mutating requests), or bind to 127.0.0.1")
-    try:
-        app_ = create_app(settings)
-    except (ValueError, LookupError) as e:
+    try:  # built and started here, so that a bad instrument, model or Zenoh login ends on one line
+        service = CorrectionService(settings)
+        service.start()
+    except (ValueError, LookupError, OSError) as e:
         _fail(str(e))
+    except zenoh.ZError as e:
+        _fail(f"Zenoh ({', '.join(settings.zenoh_connect + settings.zenoh_listen) or settings.zenoh_config}): {e}")
+    app_ = create_app(settings, service)
     typer.echo(f"lowfc serve: instrument {settings.instrument}, preset {settings.preset}; Zenoh listens on "
                f"{', '.join(settings.zenoh_listen) or '-'}; dashboard http://{settings.api_host}:{settings.api_port}/, "
                f"API http://{settings.api_host}:{settings.api_port}/docs")
     # an open dashboard stream never ends by itself: give it 2 s, then stop (daemon, Zenoh) all the same.
     # h11 (never httptools) with a deadline on each request's line and headers, and a cap on their size;
     # body size, body time, Host and Origin are create_app's RequestGuard
-    uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning", timeout_graceful_shutdown=2,
-                http=guarded_h11_protocol(settings.api_header_timeout_s),
-                h11_max_incomplete_event_size=H11_MAX_HEADER_BYTES)
+    try:
+        uvicorn.run(app_, host=settings.api_host, port=settings.api_port, log_level="warning",
+                    timeout_graceful_shutdown=2, http=guarded_h11_protocol(settings.api_header_timeout_s),
+                    h11_max_incomplete_event_size=H11_MAX_HEADER_BYTES)
+    finally:
+        service.stop()  # (the lifespan stopped it already, unless uvicorn never started: a port in use)
 
 
 @app.command()

@@ -41,6 +41,7 @@ class CorrectionService:
         self.settings = settings
         self.instrument = instrument_from_spec(settings.preset, settings.overrides)
         saved = self._load_state()
+        self._running = False
         self._start_events: list[PipelineEvent] = []
         zconf = make_config(listen=settings.zenoh_listen, connect=settings.zenoh_connect,
                             config_file=settings.zenoh_config)
@@ -129,12 +130,19 @@ class CorrectionService:
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
+        """Start the daemon (once: a second call does nothing)."""
+        if self._running:
+            return
         self.daemon.start()
+        self._running = True
         for ev in self._start_events:
             self.daemon.emit(ev)
 
     def stop(self) -> None:
-        self.daemon.stop()
+        """Stop the daemon (the state persisted once more); a second call does nothing."""
+        if self._running:
+            self._running = False
+            self.daemon.stop()
 
     # -- control -------------------------------------------------------------------------
     def status(self) -> dict:

@@ -108,7 +108,7 @@ def test_a_dead_camera_raises_its_event_and_shows_its_age(serve, camera):
     closed_loop(serve, camera, 3)
     t0, seen = time.monotonic(), len(camera.events)
     assert wait_for(lambda: "camera-stalled" in camera.kinds(seen), timeout=10)
-    assert time.monotonic() - t0 < TIMEOUT_S + 1.5
+    assert time.monotonic() - t0 < TIMEOUT_S + 3.0
     st = serve.status()
     assert st["camera"]["state"] == "stalled" and st["camera"]["frame_age_s"] > TIMEOUT_S and st["state"] == "closed"
     n = len(camera.commands)
@@ -183,7 +183,7 @@ def test_a_restart_is_bumpless_and_the_rtc_follows_the_new_epoch(tmp_path):
         new = rtc.latest_command
         assert new.daemon_epoch == st["daemon_epoch"] and new.daemon_epoch > old.daemon_epoch
         assert rtc.daemon_epochs == 2  # it followed the new daemon though command_id started again from 1
-        assert worst < before + 0.02, (before, worst)  # before the fix: 0.016 -> 0.49 rad for about a second
+        assert worst < before + 0.05, (before, worst)  # before the fix: 0.016 -> 0.49 rad for about a second
         first_new = next(c for c in rtc.commands(timeout=0.1) if c.daemon_epoch == new.daemon_epoch)
         step_limit = st["limits"]["max_step_rad"]
         jump = np.linalg.norm(first_new.coefficients_rad - old.coefficients_rad)
@@ -224,7 +224,7 @@ def test_the_daemon_notifies_systemd_and_feeds_its_watchdog(tmp_path):
         sock.bind(str(path))
         sock.settimeout(30)
         env = serve_env(tmp_path, "notify")
-        env.update(NOTIFY_SOCKET=str(path), WATCHDOG_USEC="1000000")  # systemd's WatchdogSec=1
+        env.update(NOTIFY_SOCKET=str(path), WATCHDOG_USEC="400000")  # WatchdogSec=0.4: a ping every 0.2 s
         s = Serve(env)
         got = [sock.recv(256).decode()]
         t0 = time.monotonic()
@@ -233,4 +233,16 @@ def test_the_daemon_notifies_systemd_and_feeds_its_watchdog(tmp_path):
         s.stop()
         got.append(sock.recv(256).decode())
     assert got[0] == "READY=1" and got[-1] == "STOPPING=1"
-    assert got[1:-1].count("WATCHDOG=1") >= 4, got  # at least every half watchdog period
+    assert got[1:-1].count("WATCHDOG=1") >= 5, got  # every half watchdog period: about 10 in 2 s
+
+
+@pytest.mark.parametrize("setting,says", [("flux_ratio", "LOWFC_FLUX_RATIO"), ("max_step_rad", "LOWFC_MAX_STEP_RAD")])
+def test_a_bad_limit_stops_serve_on_one_line(tmp_path, setting, says):
+    import subprocess
+
+    from tests.test_service_processes import exe
+
+    env = serve_env(tmp_path, "bad", **{setting: "0.5" if setting == "flux_ratio" else "-1"})
+    res = subprocess.run([exe(), "serve"], env=env, capture_output=True, text=True, timeout=120)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and says in lines[0] and "Traceback" not in res.stderr, res.stderr

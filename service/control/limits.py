@@ -98,11 +98,12 @@ class LoopLimits:
         for f in fields(self):
             v = getattr(self, f.name)
             if v is not None and (not np.isfinite(v) or v < 0):
-                raise ValueError(f"loop limit {f.name} must be a finite number >= 0 (0 or None: off), got {v}")
+                raise ValueError(f"loop limit {f.name} (LOWFC_{f.name.upper()}) must be a finite number >= 0 (0 or "
+                                 f"None: off), got {v}")
             if v == 0 and f.name in _OFF_AT_ZERO:
                 object.__setattr__(self, f.name, None)
         if self.flux_ratio is not None and self.flux_ratio <= 1:
-            raise ValueError(f"flux_ratio must be above 1, got {self.flux_ratio}")
+            raise ValueError(f"flux_ratio (LOWFC_FLUX_RATIO) must be above 1 (0: off), got {self.flux_ratio}")
         if self.reference_frames < 1 or self.windup_frames < 2 or self.windup_motion_rad <= 0:
             raise ValueError("reference_frames >= 1, windup_frames >= 2 and windup_motion_rad > 0")
 

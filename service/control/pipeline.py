@@ -238,9 +238,11 @@ class Pipeline:
     def reject_undecodable(self, reason: str, message: str) -> StepResult:
         """Count a message that never became a frame (bad attachment, size...): nothing else changes."""
         self.frames_in += 1
-        return self._reject(None, reason, message)
+        return self.refuse(None, reason, message)
 
-    def _reject(self, frame_id, reason: str, message: str, events=(), data: dict | None = None) -> StepResult:
+    def refuse(self, frame_id, reason: str, message: str, events=(), data: dict | None = None) -> StepResult:
+        """Refuse a frame already counted in ``frames_in`` (the daemon's too, for a step that raised): the
+        reason counted, the consecutive refusals too (``max_refusals`` of them open the loop)."""
         self.rejected[reason] += 1
         events = (PipelineEvent("reject", message, {"reason": reason, **(data or {})}),) + tuple(events)
         self._refusals += 1
@@ -256,7 +258,7 @@ class Pipeline:
         return StepResult(frame_id, False, reason, message, events=events)
 
     def _refuse(self, frame_id, refusal: Refusal, events=()) -> StepResult:
-        return self._reject(frame_id, refusal.reason, refusal.message, events, refusal.data)
+        return self.refuse(frame_id, refusal.reason, refusal.message, events, refusal.data)
 
     def _command_in_effect(self, dm_command_id: int | None, dm_command_epoch) -> np.ndarray | None:
         """The command during the exposure, or None where it is not known (no pairing then)."""

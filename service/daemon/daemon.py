@@ -320,7 +320,6 @@ class Daemon:
 
     def _process(self, payload: bytes, att: bytes | None, t_in_ns: int) -> None:
         """One message: decoded, stepped, published. Every exception becomes a refusal or a fault."""
-        counted = self.pipeline.frames_in
         try:
             msg = decode_frame(payload, att)
         except WireError as e:
@@ -340,15 +339,14 @@ class Daemon:
                                             camera_epoch=msg.camera_epoch, dm_command_epoch=msg.dm_command_epoch,
                                             exposure_s=msg.exposure_s, wall_ns=time.time_ns(),
                                             mono_ns=time.monotonic_ns())
-        except Exception as e:  # a pipeline bug: the frame is refused, nothing is commanded
+        except Exception as e:  # a pipeline bug: the frame is refused (counted once), nothing is commanded
             with self.lock:
-                if self.pipeline.frames_in == counted:
-                    result = self.pipeline.reject_undecodable("internal-error", f"frame {msg.frame_id}: {e!r}")
-                else:
-                    result = None
+                message = f"frame {msg.frame_id}: {e!r}"
+                result = (self.pipeline.reject_undecodable("internal-error", message)
+                          if self.pipeline.frames_in == counted else
+                          self.pipeline.refuse(msg.frame_id, "internal-error", message))
             self._fault("step", e)
-            if result is not None:
-                self._emit_all(result.events)
+            self._emit_all(result.events)
             return
         try:
             self._publish(msg, result, t_in_ns)

@@ -210,7 +210,28 @@ def test_the_watchdog_is_fed_only_while_the_loop_thread_beats(setup, tmp_path, m
         with daemon:
             assert "READY=1" in received(1.0)
             with daemon.lock:  # a stuck loop thread
-                time.sleep(0.8)
+                assert wait_for(lambda: not daemon.health()["ok"], timeout=5)
+                received(0.3)  # what was sent before the heartbeat went stale
                 stuck = received(1.5)
             resumed = received(1.5)
     assert "WATCHDOG=1" not in stuck and resumed.count("WATCHDOG=1") >= 2, (stuck, resumed)
+
+
+def test_a_bug_deep_in_the_pipeline_refuses_the_frame_once_and_the_loop_lives_on(setup):
+    daemon, _, _ = setup
+    inst = Instrument(apply_overrides(get_preset("keck-nirc2-k"), ["detector.photons_per_frame=1e8"]), seed=5)
+
+    def broken(*a, **k):
+        raise ZeroDivisionError("a controller bug")
+
+    with daemon:
+        with daemon.lock:
+            daemon.pipeline.set_state(LoopState.CLOSED)
+            daemon.pipeline.controller.update = broken
+        for k in (1, 2):
+            daemon._slot.put((*encode_frame(inst.frame(), k, time.time_ns(), 0.1), time.perf_counter_ns()))
+            assert wait_for(lambda: daemon.status()["frames_in"] >= k, timeout=10)
+        st = daemon.status()
+        assert st["rejected"] == {"internal-error": 2} and st["frames_accepted"] == 0 and st["commands_out"] == 0
+        assert st["loop"]["faults"] == 2 and "a controller bug" in st["loop"]["last_fault"]
+        assert daemon.health()["ok"] and daemon._thread.is_alive()
