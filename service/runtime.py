@@ -98,6 +98,9 @@ class CorrectionService:
             c = np.asarray(c, dtype=np.float64)
             if c.shape != (self.pipeline.num_modes,) or not np.all(np.isfinite(c)):
                 raise ValueError(f"{c.shape} coefficients")
+            if dm.get("first_noll", self.instrument.first_noll) != self.instrument.first_noll:
+                raise ValueError(f"modes from Noll {dm.get('first_noll')}, this instrument's from "
+                                 f"{self.instrument.first_noll}")
         except (TypeError, ValueError) as e:
             self._start_events.append(PipelineEvent("restore", f"the state file's DM offset is not usable ({e}): "
                                                                "starting from zero"))

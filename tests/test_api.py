@@ -130,3 +130,25 @@ def test_health_answers_503_while_the_loop_thread_is_stuck(settings):
         assert wait_for(lambda: c.get("/health").status_code == 200, timeout=5)
         schema = c.get("/openapi.json").json()["paths"]["/health"]["get"]["responses"]
         assert {"200", "503"} <= set(schema)
+
+
+def test_the_state_file_keeps_the_dm_offset_and_a_bad_one_is_ignored(settings):
+    import json
+
+    import numpy as np
+
+    with TestClient(create_app(settings)) as c:
+        svc = c.app.state.service
+        with svc.daemon.lock:
+            svc.pipeline.restore(np.full(20, 0.01), "run-a", 7)
+        svc.save_state()
+    saved = json.loads(settings.state_file.read_text())["dm"]
+    assert saved["epoch"] == "run-a" and saved["command_id"] == 7 and np.allclose(saved["command_rad"], 0.01)
+    with TestClient(create_app(settings)) as c:  # a restart takes it over (not published)
+        assert np.allclose(c.app.state.service.pipeline.command_rad, 0.01)
+        assert c.get("/status").json()["commands_out"] == 0
+    doc = json.loads(settings.state_file.read_text())
+    doc["dm"]["command_rad"] = [float("nan")] * 20
+    settings.state_file.write_text(json.dumps(doc))
+    with TestClient(create_app(settings)) as c:  # an unusable offset: zero, and an event says why
+        assert not np.any(c.app.state.service.pipeline.command_rad)
