@@ -1,6 +1,6 @@
 """A Python client of the REST control plane (what `lowfc ctl` uses).
 
-    from clients.control import ControlClient
+    from lowfc.clients.control import ControlClient
     with ControlClient("http://127.0.0.1:8000", token="...") as ctl:
         ctl.set_loop("closed"); ctl.set_gains(0.4, 0.99); print(ctl.status()["last_estimate"])
 """

@@ -1,13 +1,13 @@
 """What an observatory RTC embeds: publish camera frames, receive DM commands.
 
-    from clients.rtc import RtcClient
+    from lowfc.clients.rtc import RtcClient
 
     with RtcClient("nirc2", connect=["tcp/rtc-host:7447"]) as rtc:
         rtc.on_command(lambda cmd: dm.set_low_order(cmd.coefficients_rad))   # or: for cmd in rtc.commands(): ...
         while True:
             rtc.publish_frame(camera.read())    # frame_id and the command in effect are filled in
 
-The client speaks the wire format of the README (``service.daemon.codec``): frames as raw
+The client speaks the wire format of the README (``lowfc.daemon.codec``): frames as raw
 little-endian bytes with a JSON attachment, commands as float64 coefficients (absolute
 offsets: applying the latest one is always right, a lost one heals itself).
 
@@ -28,8 +28,8 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import zenoh
 
-from service.daemon.codec import CommandMessage, WireError, decode_command, encode_frame
-from service.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, declare_loop_publisher, key, make_config
+from lowfc.daemon.codec import CommandMessage, WireError, decode_command, encode_frame
+from lowfc.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, declare_loop_publisher, key, make_config
 
 __all__ = ["RtcClient"]
 

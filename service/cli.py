@@ -255,7 +255,7 @@ def sim(
     import numpy as np
     import zenoh
 
-    from clients.simulator import Simulator
+    from .simulator import Simulator
 
     from .files import instrument_from_spec
 
@@ -333,7 +333,7 @@ def record(
     import time
     from pathlib import Path
 
-    from clients.recorder import Recorder
+    from .recorder import Recorder
 
     from .files import instrument_from_spec
     from .files.telemetry_files import write_aot, write_fits
@@ -793,7 +793,7 @@ def presets_show(name: Annotated[str, typer.Argument(help="preset name or instru
 
 
 def _ctl(url: str, token: str | None, call):
-    from clients.control import ControlClient, ControlError
+    from .clients.control import ControlClient, ControlError
 
     try:
         with ControlClient(url, token) as c:

@@ -32,7 +32,7 @@ def run_demo(preset: str = "keck-nirc2-k", overrides: list[str] | None = None, r
     import uvicorn
     from rich.console import Console
 
-    from clients.simulator import Simulator
+    from .simulator import Simulator
 
     from .api import create_app
     from .config import Settings

@@ -13,9 +13,9 @@ import httpx
 import numpy as np
 import zenoh
 
-from service.daemon.codec import decode_command, encode_frame
-from service.daemon.zenoh_config import make_config
-from service.files import instrument_from_spec
+from lowfc.daemon.codec import decode_command, encode_frame
+from lowfc.daemon.zenoh_config import make_config
+from lowfc.files import instrument_from_spec
 from tests.net import free_port, wait_for
 from tests.test_service_processes import exe
 

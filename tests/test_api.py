@@ -4,8 +4,8 @@
 import pytest
 from fastapi.testclient import TestClient
 
-from service.api import create_app
-from service.config import Settings
+from lowfc.api import create_app
+from lowfc.config import Settings
 from tests.net import free_endpoint
 
 
@@ -85,7 +85,7 @@ def test_a_broken_state_file_does_not_stop_the_service(settings):
 
 
 def test_the_dashboard_is_served_with_nothing_from_outside(settings):
-    from service.api.app import STATIC
+    from lowfc.api.app import STATIC
 
     with TestClient(create_app(settings)) as c:
         r = c.get("/")
@@ -103,7 +103,7 @@ def test_frame_documents_are_8_bit_log_contrast():
 
     import numpy as np
 
-    from service.daemon.daemon import frame_document
+    from lowfc.daemon.daemon import frame_document
 
     power = np.full((64, 64), 1e-6)
     power[32, 32] = 1e-2

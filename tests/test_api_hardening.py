@@ -299,8 +299,8 @@ def test_the_guard_refuses_changes_from_off_loopback_without_a_token_and_checks_
     """The middleware alone, in-process: client addresses a loopback test server cannot have."""
     import asyncio
 
-    from service.api.guard import RequestGuard
-    from service.config import Settings
+    from lowfc.api.guard import RequestGuard
+    from lowfc.config import Settings
 
     seen = []
 

@@ -62,7 +62,7 @@ def test_presets_show_is_a_loadable_instrument_file(tmp_path):
     assert res.returncode == 0, res.stderr
     path = tmp_path / "inst.yaml"
     path.write_text(res.stdout)
-    from service.files import load_instrument_file
+    from lowfc.files import load_instrument_file
 
     assert load_instrument_file(path).wavelength_um == pytest.approx(0.750)
 

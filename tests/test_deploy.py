@@ -14,13 +14,13 @@ import yaml
 import zenoh
 from fastapi.testclient import TestClient
 
-from clients.simulator import Simulator
-from service.api import create_app
-from service.config import Settings
-from service.daemon.zenoh_config import make_config, router_config
-from service.files import apply_overrides, instrument_from_spec
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.simulator import Simulator
+from lowfc.api import create_app
+from lowfc.config import Settings
+from lowfc.daemon.zenoh_config import make_config, router_config
+from lowfc.files import apply_overrides, instrument_from_spec
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 from tests.net import free_endpoint, wait_for
 from tests.test_service_processes import exe
 

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients.recorder import Recorder
-from clients.simulator import Simulator
-from service.control.pipeline import LoopState
-from service.daemon.build import build_daemon
-from service.daemon.zenoh_config import declare_loop_publisher, make_config, router_config
-from service.files import apply_overrides
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.recorder import Recorder
+from lowfc.simulator import Simulator
+from lowfc.control.pipeline import LoopState
+from lowfc.daemon.build import build_daemon
+from lowfc.daemon.zenoh_config import declare_loop_publisher, make_config, router_config
+from lowfc.files import apply_overrides
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 from tests.net import free_endpoint, free_port, wait_for
 from tests.test_deploy import INSTALLED, ROLES, SMALL, ZENOH, install_zenoh, role_user, running_router
 from tests.test_service_processes import exe

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from service.bench.soak import IMPLAUSIBLE, MALFORMED
+from lowfc.bench.soak import IMPLAUSIBLE, MALFORMED
 from tests.net import wait_for
 from tests.safety import Camera, Serve, closed_loop, instrument, serve_env, step
 
@@ -153,7 +153,7 @@ def test_a_dm_that_stops_taking_commands_is_caught_by_the_ids_frames_name(serve,
 
 def test_a_restart_is_bumpless_and_the_rtc_follows_the_new_epoch(tmp_path):
     """The daemon restarts under a converged loop; the RTC and its DM stay. Re-closing does not jump."""
-    from clients.rtc import RtcClient
+    from lowfc.clients.rtc import RtcClient
 
     env = serve_env(tmp_path, "bump")
     inst = instrument(0.4, seed=3)

@@ -8,11 +8,11 @@ import pytest
 from astropy.io import fits
 from fastapi.testclient import TestClient
 
-from clients.recorder import Recorder
-from service.api import create_app
-from service.config import Settings
-from service.daemon.zenoh_config import make_config
-from service.files.telemetry_files import write_aot, write_fits
+from lowfc.recorder import Recorder
+from lowfc.api import create_app
+from lowfc.config import Settings
+from lowfc.daemon.zenoh_config import make_config
+from lowfc.files.telemetry_files import write_aot, write_fits
 from tests.net import free_endpoint, wait_for
 from tests.test_deploy import SMALL, _simulator
 from tests.test_service_processes import exe
@@ -44,7 +44,7 @@ def test_a_closed_loop_is_recorded_and_read_back(tmp_path):
         assert tel["accepted"].sum() >= 15 and set(tel["algorithm"]) == {"2f2f"}
         est = h["ESTIMATE"].data
         assert est.shape == (len(record.telemetry), 20) and np.isfinite(est[tel["accepted"]]).all()
-    from service.files import instrument_from_spec
+    from lowfc.files import instrument_from_spec
 
     aot = write_aot(record, tmp_path / "session.aot.fits", instrument_from_spec("keck-nirc2-k", SMALL).config)
     back = aotpy.AOSystem.read_from_file(str(aot))
@@ -61,7 +61,7 @@ def test_lowfc_record_refuses_bad_options_and_an_empty_record_still_writes(tmp_p
     assert res.returncode == 2 and "cannot reach" in res.stderr  # no daemon or router there
     res = subprocess.run([exe(), "record", str(tmp_path / "x"), "--seconds", "0"], capture_output=True, text=True)
     assert res.returncode == 2 and "--seconds must be positive" in res.stderr
-    from service.files.telemetry_files import LoopRecord
+    from lowfc.files.telemetry_files import LoopRecord
 
     empty = LoopRecord("quiet", {"frame_shape": [32, 32], "modes": {"count": 20}})
     with fits.open(write_fits(empty, tmp_path / "empty.fits")) as h:

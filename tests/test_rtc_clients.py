@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients.rtc import RtcClient
-from service.control.pipeline import LoopState
-from service.daemon.build import build_daemon
-from service.daemon.zenoh_config import make_config
-from service.files import apply_overrides
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.clients.rtc import RtcClient
+from lowfc.control.pipeline import LoopState
+from lowfc.daemon.build import build_daemon
+from lowfc.daemon.zenoh_config import make_config
+from lowfc.files import apply_overrides
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 from tests.net import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,7 +105,7 @@ def test_the_example_bridge_runs():
     with d:
         with d.lock:
             d.pipeline.set_state(LoopState.CLOSED)
-        res = subprocess.run([sys.executable, "-m", "clients.examples.rtc_bridge", "--connect", ep, "--instrument",
+        res = subprocess.run([sys.executable, "-m", "lowfc.clients.examples.rtc_bridge", "--connect", ep, "--instrument",
                               "rtc", "--count", "25", "--rate", "25"], cwd=ROOT, capture_output=True, text=True,
                              timeout=120)
         assert res.returncode == 0, res.stderr

@@ -2,11 +2,12 @@
 
 Run against a running daemon (``lowfc serve``)::
 
-    python -m clients.examples.rtc_bridge --connect tcp/127.0.0.1:7447 --frames-dir ./frames
+    python -m lowfc.clients.examples.rtc_bridge --connect tcp/127.0.0.1:7447 --frames-dir ./frames
 
 A real bridge replaces ``read_camera`` with the camera SDK and ``write_dm`` with the RTC's
-low-order offset channel; everything else stays. Without ``--frames-dir`` it loops over
-frames of the keck-nirc2-k Instrument, so it runs anywhere.
+low-order offset channel; everything else stays (the client library alone: ``pip install lowfc``).
+Without ``--frames-dir`` it renders frames of the keck-nirc2-k Instrument, applying the commands,
+so it runs anywhere: that stand-in camera needs the service's optics (``lowfc[service]``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.rtc import RtcClient
+from lowfc.clients.rtc import RtcClient
 
 
 def main(connect: list[str], instrument: str, frames_dir: str | None, rate_hz: float, count: int) -> int:
@@ -29,7 +30,7 @@ def main(connect: list[str], instrument: str, frames_dir: str | None, rate_hz: f
         def read_camera(k: int) -> np.ndarray:
             return np.load(files[k % len(files)])
     else:
-        from service.optics import Instrument, get_preset
+        from lowfc.optics import Instrument, get_preset
 
         inst = Instrument(get_preset("keck-nirc2-k"), seed=0)
         inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(0)))

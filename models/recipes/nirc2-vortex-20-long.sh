@@ -47,7 +47,7 @@ rounds() {
 mean_of_last() {
   python -c "
 import sys
-from service.learning.workflow import average_models
+from lowfc.learning.workflow import average_models
 work, rounds, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 average_models([f'{work}/r{k}' for k in range(rounds - 4, rounds + 1)], out)
 " "$1" "$2" "$3"

@@ -53,7 +53,7 @@ for k in $(seq 1 "$LOW_FLUX_ROUNDS"); do
 done
 [ -f "$LOW/mean/card.json" ] || python -c "
 import sys
-from service.learning.workflow import average_models
+from lowfc.learning.workflow import average_models
 average_models([f'{sys.argv[1]}/r{k}' for k in range(1, int(sys.argv[2]) + 1)], sys.argv[1] + '/mean')
 " "$LOW" "$LOW_FLUX_ROUNDS"
 loops=()

@@ -1,6 +1,6 @@
 """``lowfc bench train``: training throughput of a Tokyo Drift network, in samples per second.
 
-It times the optimiser step that ``lowfc train`` runs (``service.learning.train.training_step``:
+It times the optimiser step that ``lowfc train`` runs (``lowfc.learning.train.training_step``:
 forward, magnitude and sign loss, backward, AdamW) on random inputs of a model's shape (its
 card's network: frame size, channels, layers), in both memory layouts of the conv tensors,
 the default (NCHW) and channels-last (NHWC), which ``lowfc train`` uses, and channels-last with the

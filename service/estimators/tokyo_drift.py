@@ -1,7 +1,7 @@
 """Tokyo Drift (the paper's section 3): a network over the last two frames and the DM change.
 
 For any coronagraph (the vortex included) and errors well beyond 1 rad rms. The network
-(``service.learning.network``) predicts each mode's magnitude and sign in the current frame
+(``lowfc.learning.network``) predicts each mode's magnitude and sign in the current frame
 from the current and the previous frame (normalised as its model card says) and the DM
 command change between them. Inference runs through ONNX Runtime (one thread by default:
 the loop's frames are small); torch stays the training tool.
@@ -31,7 +31,7 @@ they are most of the network's time, bound by reading their weights).
 ``model_dir.load_td_estimator(..., precision=...)`` makes the graph and the estimator together.
 
 The estimator is built from the card and the ONNX bytes (no file access here:
-``service.learning.model_dir.read_model`` reads and verifies a model directory).
+``lowfc.learning.model_dir.read_model`` reads and verifies a model directory).
 """
 
 from __future__ import annotations

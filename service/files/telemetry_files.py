@@ -1,6 +1,6 @@
 """A recorded loop session written to the files an observatory keeps: FITS, and AOT through aotpy.
 
-``LoopRecord`` holds what a recorder heard on Zenoh (``clients.recorder``): the camera frames,
+``LoopRecord`` holds what a recorder heard on Zenoh (``lowfc.recorder``): the camera frames,
 the DM commands, the daemon's per-frame telemetry and its status document.
 
 ``write_fits``: one multi-extension FITS file.

@@ -20,7 +20,7 @@ saturation at a full well;
 bandwidth; Lyot-stop shifts and rotations and pupil shifts. A fraction ``ideal_fraction`` of the
 samples gets none of it (the nominal instrument: noise-free, monochromatic, aligned, no higher
 orders, no jitter), so that a randomised network still sees the unperturbed instrument often;
-the ``mixed`` recipe of ``service.learning.workflow`` is the randomised one with a quarter ideal.
+the ``mixed`` recipe of ``lowfc.learning.workflow`` is the randomised one with a quarter ideal.
 
 On-policy data (``Generator.closed_loop_sample``): the same instruments and initial errors, but the
 pairs are the steps of closed loops that a trained model steers (its estimate times a loop gain
@@ -28,7 +28,7 @@ is the next DM change), so that fine-tuning sees the states where that model's l
 
 Frames are stored as log10 of the pixel power over the unocculted, unaberrated peak (floored at
 ``log_floor``): the network's normalisation (``network.InputNormalisation``) maps them linearly.
-Pure computation: ``service.learning.dataset`` writes the shards.
+Pure computation: ``lowfc.learning.dataset`` writes the shards.
 """
 
 from __future__ import annotations

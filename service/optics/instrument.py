@@ -2,7 +2,7 @@
 
 This is the object the simulator client, the evaluation campaigns and the training-data
 generator all use. It is pure computation: no clock, no network, no file I/O (a user pupil
-arrives as an array, see ``service.files.read_pupil_file``).
+arrives as an array, see ``lowfc.files.read_pupil_file``).
 
 Sign convention: the residual phase is ``aberration + dm_command`` (both Zernike
 coefficients in rad rms at lambda_0), so the perfect correction is ``-aberration``.

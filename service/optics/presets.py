@@ -1,7 +1,7 @@
 """Instrument configurations: validated pydantic models and the named presets.
 
 A configuration is plain data. It can be written in YAML or JSON with the same field names
-(``service.files.load_instrument_file`` reads one; the optics layer does no file I/O), and
+(``lowfc.files.load_instrument_file`` reads one; the optics layer does no file I/O), and
 every field is checked with a message that names it.
 
 Units: wavelengths in micrometres, angles on the sky in milliarcseconds (mas), focal-plane

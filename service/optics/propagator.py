@@ -1,6 +1,6 @@
 """Batched Fraunhofer / coronagraph propagation in torch (float32, many screens at once).
 
-The same physics as ``service.optics.reference`` (hcipy, one wavefront at a time):
+The same physics as ``lowfc.optics.reference`` (hcipy, one wavefront at a time):
 
 * camera:  E_cam(k) = (1 / (i s)) sum_x E(x) exp(-2 pi i k.x / s) dA_pupil, pixel power
   |E_cam|^2 dA_camera, with s = lambda / lambda_0 and the camera grid in lambda_0/D;

@@ -2,7 +2,7 @@
 
 Every builder returns a float64 array of transmissions in [0, 1], flattened in C order
 like hcipy fields. A user pupil arrives as an array (read from FITS or .npy by
-``service.files``; the optics layer does no file I/O) and is resampled to the grid.
+``lowfc.files``; the optics layer does no file I/O) and is resampled to the grid.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spi
         return _evaluate(make_subaru_aperture(normalized=True), pupil_grid)
     if kind == "user":
         if user_array is None:
-            raise ValueError("pupil kind 'user' needs the pupil array (read it with service.files.read_pupil_file)")
+            raise ValueError("pupil kind 'user' needs the pupil array (read it with lowfc.files.read_pupil_file)")
         return resample_pupil_array(user_array, pupil_grid.shape[0])
     raise ValueError(f"unknown pupil kind {kind!r}; expected circular, obstructed, keck, subaru or user")
 

@@ -1,9 +1,9 @@
 """The optical system: everything a propagator needs, as plain arrays.
 
 ``OpticalSystem`` is the one description that both propagators read: the hcipy reference
-(``service.optics.reference``, one wavefront at a time) and the batched torch propagator
-(``service.optics.propagator``). Build it from an instrument configuration with
-``service.optics.presets.build_optical_system``.
+(``lowfc.optics.reference``, one wavefront at a time) and the batched torch propagator
+(``lowfc.optics.propagator``). Build it from an instrument configuration with
+``lowfc.optics.presets.build_optical_system``.
 """
 
 from __future__ import annotations

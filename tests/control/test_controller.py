@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from service.control import DivergenceMonitor, IntegratorController
-from service.estimators import ModalEstimate
-from service.optics.dm import ModalDM
+from lowfc.control import DivergenceMonitor, IntegratorController
+from lowfc.estimators import ModalEstimate
+from lowfc.optics.dm import ModalDM
 
 
 def est(c, resolved=True):

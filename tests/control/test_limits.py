@@ -4,8 +4,8 @@ tests/test_loop_safety.py)."""
 import numpy as np
 import pytest
 
-from service.control.limits import DmResponse, EstimateGate, FrameReference, FrameSequence, LoopLimits
-from service.estimators import ModalEstimate
+from lowfc.control.limits import DmResponse, EstimateGate, FrameReference, FrameSequence, LoopLimits
+from lowfc.estimators import ModalEstimate
 
 
 def est(c, quality=1.0, resolved=True, probe=None):

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from service.control import IntegratorController
-from service.control.limits import LoopLimits
-from service.control.pipeline import LoopState, Pipeline
-from service.estimators import FrameCalibration, make_estimator
-from service.files import apply_overrides
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.control import IntegratorController
+from lowfc.control.limits import LoopLimits
+from lowfc.control.pipeline import LoopState, Pipeline
+from lowfc.estimators import FrameCalibration, make_estimator
+from lowfc.files import apply_overrides
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 
 
 @pytest.fixture(scope="module")
@@ -129,7 +129,7 @@ class Spy:
         self.changes = []
 
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None):
-        from service.estimators import ModalEstimate
+        from lowfc.estimators import ModalEstimate
 
         self.changes.append(None if dm_change_rad is None else dm_change_rad.copy())
         return ModalEstimate(np.full(self.num_modes, 0.1), 1.0, True, "spy")
@@ -209,7 +209,7 @@ def test_divergence_opens_the_loop_and_holds_the_last_good_offset(instrument, pi
         k = 0
 
         def estimate(self, *a, **kw):
-            from service.estimators import ModalEstimate
+            from lowfc.estimators import ModalEstimate
 
             Growing.k += 1
             return ModalEstimate(np.full(self.num_modes, -0.05 * Growing.k), 1.0, True, "growing")

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from service.daemon.codec import (
+from lowfc.daemon.codec import (
     CommandMessage,
     WireError,
     decode_command,

@@ -9,14 +9,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.bench.soak import MALFORMED
-from service.control.pipeline import LoopState
-from service.daemon.build import build_daemon
-from service.daemon.codec import FRAME_DTYPES, FrameMessage, WireError, decode_frame, encode_frame
-from service.daemon.zenoh_config import make_config
-from service.files import apply_overrides
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.bench.soak import MALFORMED
+from lowfc.control.pipeline import LoopState
+from lowfc.daemon.build import build_daemon
+from lowfc.daemon.codec import FRAME_DTYPES, FrameMessage, WireError, decode_frame, encode_frame
+from lowfc.daemon.zenoh_config import make_config
+from lowfc.files import apply_overrides
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 from tests.net import free_endpoint, wait_for
 
 KEYS = ["frame_id", "shape", "dtype", "t_acq_ns", "exposure_s", "dm_command_id", "dm_command_epoch", "camera",

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from clients.simulator import Simulator
-from service.control.pipeline import LoopState
-from service.daemon.build import build_daemon
-from service.daemon.codec import encode_frame
-from service.daemon.zenoh_config import make_config
-from service.files import apply_overrides
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.simulator import Simulator
+from lowfc.control.pipeline import LoopState
+from lowfc.daemon.build import build_daemon
+from lowfc.daemon.codec import encode_frame
+from lowfc.daemon.zenoh_config import make_config
+from lowfc.files import apply_overrides
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 from tests.net import free_endpoint, wait_for
 
 

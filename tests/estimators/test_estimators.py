@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from service.estimators import FrameCalibration, FrameError, TwoFastTwoFurious, build_linear_model, make_estimator
-from service.evaluation.campaigns import ff_config
-from service.evaluation.closed_loop import LoopSettings, run_trials
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.estimators import FrameCalibration, FrameError, TwoFastTwoFurious, build_linear_model, make_estimator
+from lowfc.evaluation.campaigns import ff_config
+from lowfc.evaluation.closed_loop import LoopSettings, run_trials
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 
 
 @pytest.fixture(scope="module")

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from service.estimators import FrameError, Hybrid, ModelBased, build_field_operator, make_estimator
-from service.evaluation.closed_loop import LoopSettings, run_trials
-from service.files import apply_overrides
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
-from service.optics.zernike import make_zernike_modes
+from lowfc.estimators import FrameError, Hybrid, ModelBased, build_field_operator, make_estimator
+from lowfc.evaluation.closed_loop import LoopSettings, run_trials
+from lowfc.files import apply_overrides
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
+from lowfc.optics.zernike import make_zernike_modes
 from tests.learning.conftest import tiny_config
 
 
@@ -147,7 +147,7 @@ class _Fixed:
         self.c = np.asarray(coefficients, float)
 
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None):
-        from service.estimators import ModalEstimate
+        from lowfc.estimators import ModalEstimate
 
         if previous is None:
             return ModalEstimate(np.zeros(20), 0.0, False, "td", {}, probe_rad=np.full(20, 0.02))

@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from service.evaluation import run_campaign
-from service.evaluation.campaigns import mask_config
-from service.optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS
+from lowfc.evaluation import run_campaign
+from lowfc.evaluation.campaigns import mask_config
+from lowfc.optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS
 
 ROW_KEYS = {"x", "trials", "converged_fraction", "final_rms_mean", "final_rms_sem", "final_rms_median"}
 
@@ -26,7 +26,7 @@ def test_2f2f_variants_reduced(tmp_path):
 
 
 def test_report_renders_the_tables(tmp_path):
-    from service.evaluation.report import report
+    from lowfc.evaluation.report import report
 
     run_campaign("2f2f-variants", tmp_path, trials=2, iterations=2)
     text = report(tmp_path)
@@ -37,7 +37,7 @@ def test_report_renders_the_tables(tmp_path):
 
 
 def test_report_refreshes_the_table_blocks_of_a_document(tmp_path):
-    from service.evaluation.report import update_markdown
+    from lowfc.evaluation.report import update_markdown
 
     run_campaign("2f2f-variants", tmp_path, trials=2, iterations=2)
     md = tmp_path / "results.md"
@@ -109,10 +109,10 @@ def test_the_higher_orders_follow_the_corrected_modes_and_every_sibling_builds()
     preset's classical Lyot sibling (F&F and 2F2F beside TD) matches its modes and band."""
     from types import SimpleNamespace
 
-    from service.files.instrument_files import apply_overrides
-    from service.evaluation.campaigns import LINEAR_SIBLINGS, higher_order_noll
-    from service.optics.instrument import Instrument
-    from service.optics.presets import get_preset
+    from lowfc.files.instrument_files import apply_overrides
+    from lowfc.evaluation.campaigns import LINEAR_SIBLINGS, higher_order_noll
+    from lowfc.optics.instrument import Instrument
+    from lowfc.optics.presets import get_preset
 
     assert higher_order_noll(SimpleNamespace(first_noll=2, num_modes=20)) == (22, 45)
     assert higher_order_noll(SimpleNamespace(first_noll=2, num_modes=35)) == (37, 60)
@@ -127,7 +127,7 @@ def test_the_higher_orders_follow_the_corrected_modes_and_every_sibling_builds()
 
 
 def test_mode_response_measures_slope_correlation_and_sign():
-    from service.evaluation.campaigns import mode_response
+    from lowfc.evaluation.campaigns import mode_response
 
     rng = np.random.default_rng(0)
     truth = rng.normal(size=(2000, 3))

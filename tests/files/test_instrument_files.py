@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 import yaml
 
-from service.files import (
+from lowfc.files import (
     apply_overrides,
     instrument_from_spec,
     load_instrument_file,
     read_pupil_file,
     resolve_instrument_config,
 )
-from service.files.instrument_files import InstrumentFileError
-from service.optics.presets import get_preset
+from lowfc.files.instrument_files import InstrumentFileError
+from lowfc.optics.presets import get_preset
 
 
 @pytest.mark.parametrize("suffix", [".yaml", ".json"])

@@ -2,13 +2,13 @@
 
 import pytest
 
-from service.files import apply_overrides
-from service.learning.dataset import DatasetSpec, generate
-from service.learning.network import InputNormalisation, NetworkConfig
-from service.learning.recipe import DataRecipe
-from service.learning.train import TrainSettings
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.files import apply_overrides
+from lowfc.learning.dataset import DatasetSpec, generate
+from lowfc.learning.network import InputNormalisation, NetworkConfig
+from lowfc.learning.recipe import DataRecipe
+from lowfc.learning.train import TrainSettings
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 
 TINY_NET = {"channels": (4, 8), "dense": (32,)}
 
@@ -35,7 +35,7 @@ def tiny_dataset(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory, tiny_dataset):
     """A model directory (card, safetensors, ONNX) trained for two epochs on the tiny dataset."""
-    from service.learning.workflow import train_model
+    from lowfc.learning.workflow import train_model
 
     models = tmp_path_factory.mktemp("models")
     settings = TrainSettings(epochs=2, batch_size=50, learning_rate=3e-3, seed=0, patience=5)

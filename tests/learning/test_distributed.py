@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.learning.train import Ranks
+from lowfc.learning.train import Ranks
 from tests.test_service_processes import exe
 
 ARGS = ["--epochs", "3", "--batch-size", "40", "--learning-rate", "3e-3", "--channels", "4,8", "--dense", "32",

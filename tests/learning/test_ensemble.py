@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from service.cli import app
-from service.estimators import FrameError
-from service.estimators.tokyo_drift import TokyoDriftEnsemble
-from service.learning.model_dir import ModelDirectoryError, load_td, load_td_estimator, td_model_list
-from service.learning.train import TrainSettings
-from service.optics.instrument import Instrument
+from lowfc.cli import app
+from lowfc.estimators import FrameError
+from lowfc.estimators.tokyo_drift import TokyoDriftEnsemble
+from lowfc.learning.model_dir import ModelDirectoryError, load_td, load_td_estimator, td_model_list
+from lowfc.learning.train import TrainSettings
+from lowfc.optics.instrument import Instrument
 
 from .conftest import TINY_NET
 
@@ -21,7 +21,7 @@ SHIPPED = str(Path(__file__).resolve().parents[2] / "models" / "nirc2-vortex-20"
 @pytest.fixture(scope="module")
 def second_model(tmp_path_factory, tiny_dataset):
     """Another tiny model on the same data, trained from another seed: it errs otherwise."""
-    from service.learning.workflow import train_model
+    from lowfc.learning.workflow import train_model
 
     out = tmp_path_factory.mktemp("models") / "tiny-vortex-b"
     settings = TrainSettings(epochs=2, batch_size=50, learning_rate=3e-3, seed=1, patience=5)
@@ -79,7 +79,7 @@ def test_models_that_do_not_fit_the_instrument_or_each_other_are_refused(tiny_mo
     with pytest.raises(ModelDirectoryError, match="frame_shape"):  # the shipped model reads 64 x 64 frames
         load_td([tiny_model, SHIPPED], tiny_instrument)
     tiny = load_td_estimator(tiny_model, tiny_instrument)
-    from service.learning.model_dir import load_card, trained_instrument
+    from lowfc.learning.model_dir import load_card, trained_instrument
 
     shipped = load_td_estimator(SHIPPED, Instrument(trained_instrument(load_card(SHIPPED)), seed=0))
     with pytest.raises(ValueError, match="share them"):

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from service.learning.dataset import DatasetSpec, LoopPolicy, generate, generate_shard, load_arrays, read_spec
-from service.learning.model_dir import WEIGHTS, ModelDirectoryError, load_card, load_network, load_td_estimator
-from service.learning.recipe import DataRecipe, Generator
-from service.learning.train import TrainSettings
+from lowfc.learning.dataset import DatasetSpec, LoopPolicy, generate, generate_shard, load_arrays, read_spec
+from lowfc.learning.model_dir import WEIGHTS, ModelDirectoryError, load_card, load_network, load_td_estimator
+from lowfc.learning.recipe import DataRecipe, Generator
+from lowfc.learning.train import TrainSettings
 
-from service.optics.instrument import Instrument
+from lowfc.optics.instrument import Instrument
 
 from .conftest import tiny_config
 
@@ -118,7 +118,7 @@ def test_on_policy_shards_are_seeded_and_tied_to_the_policy_weights(tiny_model, 
 
 def test_the_policy_function_is_the_estimators_estimate(tiny_model, tiny_instrument):
     """The loops that make the data run the model as the TD estimator does (torch, not ONNX)."""
-    from service.learning.model_dir import load_td_estimator
+    from lowfc.learning.model_dir import load_td_estimator
 
     policy = LoopPolicy.of_model(tiny_model).load(tiny_instrument)
     rng = np.random.default_rng(8)
@@ -134,7 +134,7 @@ def test_the_policy_function_is_the_estimators_estimate(tiny_model, tiny_instrum
 
 
 def test_fine_tuning_starts_from_the_model_and_adds_its_cost(tiny_model, tmp_path):
-    from service.learning.workflow import train_model
+    from lowfc.learning.workflow import train_model
 
     data = tmp_path / "loops"
     spec = DatasetSpec(tiny_config(), DataRecipe.randomised(bandwidth_wavelengths=2), seed=3, shard_size=40,
@@ -197,7 +197,7 @@ def test_cli_on_policy_data_and_fine_tuning(tiny_model, tmp_path):
 
 
 def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tmp_path):
-    from service.learning.workflow import LoopRounds, round_paths, train_with_loop_rounds
+    from lowfc.learning.workflow import LoopRounds, round_paths, train_with_loop_rounds
 
     out = tmp_path / "models" / "tiny-rounds"
     settings = TrainSettings(epochs=1, batch_size=50, learning_rate=3e-3, seed=0)
@@ -272,8 +272,8 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
 
 
 def test_a_policy_for_another_instrument_is_refused_before_any_shard(tiny_model, tmp_path):
-    from service.files import apply_overrides
-    from service.learning.workflow import make_dataset
+    from lowfc.files import apply_overrides
+    from lowfc.learning.workflow import make_dataset
 
     other = apply_overrides(tiny_config(), ["dm.num_modes=12"])
     spec = DatasetSpec(other, DataRecipe(), seed=0, shard_size=20, num_shards=1,
@@ -287,8 +287,8 @@ def test_a_peak_that_differs_in_its_last_float32_digits_still_fine_tunes(tiny_mo
     """The instrument's peak is a float32 sum whose last digits depend on the thread count: a
     fine-tune on data made with other threads keeps the model's normalisation; a real change of
     the input map is still refused."""
-    from service.learning.network import InputNormalisation
-    from service.learning.workflow import _initial_network
+    from lowfc.learning.network import InputNormalisation
+    from lowfc.learning.workflow import _initial_network
 
     card = load_card(tiny_model)
     have = InputNormalisation(**card["normalisation"])
@@ -302,8 +302,8 @@ def test_several_datasets_train_together_and_their_data_is_counted(tiny_model, t
     """The loops of several rounds trained on as one dataset (``lowfc train --data A,B``): the arrays
     are theirs in order, the card lists each and counts the generation of all; another instrument
     or shard size is refused before any training."""
-    from service.files import apply_overrides
-    from service.learning.workflow import datasets, train_model
+    from lowfc.files import apply_overrides
+    from lowfc.learning.workflow import datasets, train_model
 
     made = []
     for seed, recipe in ((3, DataRecipe.randomised(bandwidth_wavelengths=2)), (4, DataRecipe.mixed(bandwidth_wavelengths=2))):

@@ -8,8 +8,8 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from service.learning.dataset import DatasetSpec, generate, generate_shard, load_arrays, read_shards, shard_path
-from service.learning.recipe import DataRecipe, Generator
+from lowfc.learning.dataset import DatasetSpec, generate, generate_shard, load_arrays, read_shards, shard_path
+from lowfc.learning.recipe import DataRecipe, Generator
 
 from .conftest import tiny_config
 
@@ -58,7 +58,7 @@ def test_randomisation_ranges_are_drawn(tiny_instrument):
 def test_the_mixed_recipe_keeps_a_share_of_ideal_samples(tiny_instrument):
     """A quarter of the mixed recipe's samples are the nominal instrument: noise-free, monochromatic,
     aligned, no higher orders and no jitter, their frames exactly the instrument's images."""
-    from service.learning.workflow import load_recipe
+    from lowfc.learning.workflow import load_recipe
 
     r = load_recipe("mixed")
     assert r.ideal_fraction == 0.25 and r.model_dump(exclude={"ideal_fraction"}) == DataRecipe.randomised().model_dump(
@@ -191,7 +191,7 @@ def test_higher_orders_must_stay_outside_the_corrected_modes(tiny_instrument):
 
 
 def test_a_recipe_file_overrides_a_named_base_and_bad_files_are_refused(tmp_path):
-    from service.learning.workflow import load_recipe
+    from lowfc.learning.workflow import load_recipe
 
     f = tmp_path / "r.json"
     f.write_text(json.dumps({"base": "mixed", "higher_order_noll": [37, 60]}))
@@ -216,7 +216,7 @@ def test_the_sign_prior_given_the_actuation(tiny_instrument):
     frame), a network falls back on how often the target's sign is the actuation's. The paper's
     recipe (gains to 1.99 and random actuation flips) makes that 78 %: wrong in any loop that
     corrects (gain below 1). No flips and gains to 1.5 make it about even."""
-    from service.learning.workflow import load_recipe
+    from lowfc.learning.workflow import load_recipe
 
     def agreement(recipe):
         d = Generator(tiny_instrument, recipe).draw_errors(20000, np.random.default_rng(0))

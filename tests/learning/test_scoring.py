@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from service.learning.dataset import DatasetSpec, generate
-from service.learning.model_dir import ModelDirectoryError
-from service.learning.recipe import DataRecipe
-from service.learning.scoring import REGIMES, score_estimates, score_model_on_data
-from service.files import apply_overrides
+from lowfc.learning.dataset import DatasetSpec, generate
+from lowfc.learning.model_dir import ModelDirectoryError
+from lowfc.learning.recipe import DataRecipe
+from lowfc.learning.scoring import REGIMES, score_estimates, score_model_on_data
+from lowfc.files import apply_overrides
 
 from .conftest import tiny_config
 

@@ -4,16 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from service.files import apply_overrides
-from service.learning.dataset import DatasetSpec, LoopPolicy, generate, load_arrays
-from service.learning.model_dir import load_network, load_td_estimator
-from service.learning.network import magnitude_sign_loss, pair_estimate, resolve_sign_flip, reverse_pair
-from service.learning.recipe import DataRecipe
-from service.learning.symmetry import FrameSymmetry, find_symmetries, invisible_sign_flip
-from service.learning.train import TrainSettings, PairData, sign_hits
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
-from service.optics.zernike import noll_parity
+from lowfc.files import apply_overrides
+from lowfc.learning.dataset import DatasetSpec, LoopPolicy, generate, load_arrays
+from lowfc.learning.model_dir import load_network, load_td_estimator
+from lowfc.learning.network import magnitude_sign_loss, pair_estimate, resolve_sign_flip, reverse_pair
+from lowfc.learning.recipe import DataRecipe
+from lowfc.learning.symmetry import FrameSymmetry, find_symmetries, invisible_sign_flip
+from lowfc.learning.train import TrainSettings, PairData, sign_hits
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
+from lowfc.optics.zernike import noll_parity
 
 from .conftest import TINY_NET
 
@@ -129,7 +129,7 @@ def tiny_vvc_data(tmp_path_factory):
 
 
 def test_reversed_batches_take_the_previous_error_as_their_target(tiny_vvc_data, tiny_vvc):
-    from service.learning.network import InputNormalisation
+    from lowfc.learning.network import InputNormalisation
 
     arrays = load_arrays(tiny_vvc_data, keys=("log_contrast", "actuation_rad", "target_rad", "initial_rad"))
     data = PairData(arrays, InputNormalisation(peak=tiny_vvc.unocculted_peak, difference_scale=3e-4))
@@ -148,7 +148,7 @@ def test_reversed_batches_take_the_previous_error_as_their_target(tiny_vvc_data,
 
 def test_a_model_trained_up_to_the_flip_records_its_group_and_every_path_sets_it_alike(tiny_vvc_data, tiny_vvc,
                                                                                        tmp_path):
-    from service.learning.workflow import train_model
+    from lowfc.learning.workflow import train_model
 
     settings = TrainSettings(epochs=1, batch_size=50, seed=0, soft_floor=1e-4, difference_scale=3e-4,
                              resolve_flip=True)
@@ -194,7 +194,7 @@ def test_a_model_trained_up_to_the_flip_records_its_group_and_every_path_sets_it
 
 def test_resolve_flip_is_refused_where_every_sign_shows_and_on_a_model_trained_without(tiny_dataset, tiny_model,
                                                                                       tmp_path):
-    from service.learning.workflow import train_model
+    from lowfc.learning.workflow import train_model
 
     settings = TrainSettings(epochs=1, batch_size=50, seed=0, resolve_flip=True)
     with pytest.raises(ValueError, match="shows in one frame"):
@@ -207,7 +207,7 @@ def test_resolve_flip_is_refused_where_every_sign_shows_and_on_a_model_trained_w
 
 @pytest.fixture(scope="module")
 def tiny_vvc_model(tmp_path_factory, tiny_vvc_data):
-    from service.learning.workflow import train_model
+    from lowfc.learning.workflow import train_model
 
     out = tmp_path_factory.mktemp("vvc-model") / "tiny-vvc"
     train_model(tiny_vvc_data, out, None, TrainSettings(epochs=1, batch_size=50, seed=0, resolve_flip=True), TINY_NET,
@@ -220,7 +220,7 @@ def test_a_card_with_a_bad_sign_flip_group_is_refused_naming_it(tiny_vvc_model, 
     import json
     import shutil
 
-    from service.learning.model_dir import ModelDirectoryError
+    from lowfc.learning.model_dir import ModelDirectoryError
 
     bad = tmp_path / "bad-vvc"
     shutil.copytree(tiny_vvc_model, bad)

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from service.files import apply_overrides
-from service.learning.dataset import DatasetSpec, generate, load_arrays, read_spec
-from service.learning.recipe import DataRecipe
-from service.learning.symmetry import FrameSymmetry, apply_symmetries, find_symmetries
-from service.learning.train import TrainSettings, train
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
+from lowfc.files import apply_overrides
+from lowfc.learning.dataset import DatasetSpec, generate, load_arrays, read_spec
+from lowfc.learning.recipe import DataRecipe
+from lowfc.learning.symmetry import FrameSymmetry, apply_symmetries, find_symmetries
+from lowfc.learning.train import TrainSettings, train
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
 
 from .conftest import tiny_config, tiny_net_config, tiny_norm
 
@@ -104,7 +104,7 @@ def test_a_dataset_file_without_a_later_default_field_is_the_same_data(tmp_path)
 
 
 def test_training_symmetries_follow_the_setting_and_refuse_an_asymmetric_instrument(tiny_instrument):
-    from service.learning.symmetry import training_symmetries
+    from lowfc.learning.symmetry import training_symmetries
 
     assert training_symmetries(tiny_instrument, TrainSettings()) == []
     assert len(training_symmetries(tiny_instrument, TrainSettings(augment=True))) == 3

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from service.evaluation.campaigns import _higher_order_phases
-from service.evaluation.closed_loop import render_frames
-from service.learning.model_dir import load_network, load_td_estimator, read_model, trained_instrument
-from service.learning.network import SymmetryViews, pair_estimate
-from service.learning.symmetry import FrameSymmetry, card_symmetries, symmetry_group
-from service.optics.instrument import Instrument
+from lowfc.evaluation.campaigns import _higher_order_phases
+from lowfc.evaluation.closed_loop import render_frames
+from lowfc.learning.model_dir import load_network, load_td_estimator, read_model, trained_instrument
+from lowfc.learning.network import SymmetryViews, pair_estimate
+from lowfc.learning.symmetry import FrameSymmetry, card_symmetries, symmetry_group
+from lowfc.optics.instrument import Instrument
 
 SHIPPED = "models/nirc2-vortex-20"
 
@@ -131,7 +131,7 @@ def test_the_loop_path_runs_every_view_in_one_batch_as_the_batched_path_and_torc
 
 
 def test_a_card_without_a_group_or_with_a_flip_group_reads_one_view_and_bad_views_are_refused(shipped):
-    from service.estimators.tokyo_drift import TokyoDrift
+    from lowfc.estimators.tokyo_drift import TokyoDrift
 
     card, onnx = read_model(SHIPPED)
     bare = {**card, "training": {k: v for k, v in card["training"].items() if k != "augmentation"}}
@@ -151,7 +151,7 @@ def test_a_card_without_a_group_or_with_a_flip_group_reads_one_view_and_bad_view
 
 
 def test_the_campaigns_run_the_shipped_model_with_its_four_views_by_default(tmp_path):
-    from service.evaluation.campaigns import run_campaign
+    from lowfc.evaluation.campaigns import run_campaign
 
     # the default with TD alone; one view with the hybrid beside it (its TD reads one view too)
     for views, name, algorithms in ((None, "td-robust-ho0.2", ("td",)),

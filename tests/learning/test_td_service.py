@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.simulator import Simulator
-from service.api import create_app
-from service.config import Settings
-from service.daemon.zenoh_config import make_config
-from service.optics.instrument import Instrument
+from lowfc.simulator import Simulator
+from lowfc.api import create_app
+from lowfc.config import Settings
+from lowfc.daemon.zenoh_config import make_config
+from lowfc.optics.instrument import Instrument
 from tests.net import free_endpoint, wait_for
 
 from .conftest import tiny_config
@@ -117,8 +117,8 @@ def test_the_hybrid_needs_a_td_model(tmp_path):
 
 
 def _small_lyot(tmp_path):
-    from service.files import apply_overrides
-    from service.optics.presets import get_preset
+    from lowfc.files import apply_overrides
+    from lowfc.optics.presets import get_preset
 
     path = tmp_path / "small-lyot.json"
     path.write_text(apply_overrides(get_preset("keck-nirc2-k"), ["pupil_px=64", "detector.num_px=32"]).model_dump_json())
@@ -131,7 +131,7 @@ def test_the_shipped_model_runs_the_nirc2_loop_over_zenoh_with_the_views_asked_f
     (LOWFC_TD_VIEWS=group), the pair alone with single; frames in and commands out over real Zenoh."""
     from pathlib import Path
 
-    from service.learning.model_dir import load_card, trained_instrument
+    from lowfc.learning.model_dir import load_card, trained_instrument
 
     endpoint = free_endpoint()
     settings = Settings(instrument="nirc2td", preset="keck-nirc2-lp-vortex", zenoh_listen=[endpoint],

@@ -11,16 +11,16 @@ import numpy as np
 import pytest
 import torch
 
-from service.control import IntegratorController
-from service.estimators import FrameError
-from service.estimators.tokyo_drift import TokyoDrift
-from service.learning.dataset import load_arrays, read_spec
-from service.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
+from lowfc.control import IntegratorController
+from lowfc.estimators import FrameError
+from lowfc.estimators.tokyo_drift import TokyoDrift
+from lowfc.learning.dataset import load_arrays, read_spec
+from lowfc.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
                                         load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
-from service.learning.network import NetworkConfig, TokyoDriftNet
-from service.learning.train import TrainSettings, PairData, evaluate_loss, train, training_step, training_threads
-from service.learning.workflow import load_recipe
-from service.optics.instrument import Instrument
+from lowfc.learning.network import NetworkConfig, TokyoDriftNet
+from lowfc.learning.train import TrainSettings, PairData, evaluate_loss, train, training_step, training_threads
+from lowfc.learning.workflow import load_recipe
+from lowfc.optics.instrument import Instrument
 
 from .conftest import tiny_config, tiny_net_config, tiny_norm
 
@@ -222,7 +222,7 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
 def test_search_runs_tpe_with_hyperband_and_resumes_from_sqlite(tiny_dataset, tmp_path):
     import optuna
 
-    from service.learning.search import run_search
+    from lowfc.learning.search import run_search
 
     db = tmp_path / "study.sqlite"
     settings = TrainSettings(epochs=2, batch_size=100, seed=0, patience=5)
@@ -317,7 +317,7 @@ def test_bad_training_settings_are_refused_naming_the_field():
 
 
 def test_the_soft_floor_squeezes_dark_pixel_noise_and_maps_stored_data_as_frames():
-    from service.learning.network import InputNormalisation
+    from lowfc.learning.network import InputNormalisation
 
     peak = 0.02
     hard, soft = InputNormalisation(peak=peak), InputNormalisation(peak=peak, soft_floor=1e-4)
@@ -382,7 +382,7 @@ def test_stored_frames_map_in_one_pass_to_the_bit_and_in_place_on_request(tiny_d
 
 def test_a_difference_channel_model_trains_and_its_loop_path_matches_the_batch_and_torch(tiny_dataset,
                                                                                          tiny_instrument, tmp_path):
-    from service.learning.workflow import train_model
+    from lowfc.learning.workflow import train_model
 
     from .conftest import TINY_NET
 
@@ -443,8 +443,8 @@ def test_a_normalisation_and_a_network_that_disagree_on_the_channels_are_refused
 
 
 def test_the_trained_instrument_is_the_cards_or_its_preset():
-    from service.learning.model_dir import trained_instrument
-    from service.optics.presets import get_preset
+    from lowfc.learning.model_dir import trained_instrument
+    from lowfc.optics.presets import get_preset
 
     assert trained_instrument({"instrument": tiny_config().model_dump(mode="json")}) == tiny_config()
     assert trained_instrument({"name": "old", "preset": "keck-nirc2-lp-vortex"}) == get_preset("keck-nirc2-lp-vortex")
@@ -457,7 +457,7 @@ def test_the_trained_instrument_is_the_cards_or_its_preset():
 def _shipped_pairs(seed=5):
     """40 pairs of the shipped model's instrument, 8 at each of 0.05-2 rad (the bench's pairs,
     ``bench.estimators._pairs``), the DM change 0.6 of the error's rms."""
-    from service.bench.estimators import _pairs
+    from lowfc.bench.estimators import _pairs
 
     inst = Instrument(trained_instrument(read_model(SHIPPED)[0]), seed=seed)
     pairs = [p for k, rms in enumerate(np.geomspace(0.05, 2.0, 5)) for p in _pairs(inst, seed + k, rms, 0.6 * rms)]

@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from service.optics.grids import make_camera_grid, make_symmetric_pupil_grid
-from service.optics.pupils import make_lyot_stop, make_pupil
-from service.optics.system import OpticalSystem, band_wavelengths
-from service.optics.zernike import make_zernike_modes
+from lowfc.optics.grids import make_camera_grid, make_symmetric_pupil_grid
+from lowfc.optics.pupils import make_lyot_stop, make_pupil
+from lowfc.optics.system import OpticalSystem, band_wavelengths
+from lowfc.optics.zernike import make_zernike_modes
 
 
 def small_system(coronagraph="none", *, pupil="keck", n=64, camera_px=48, px_per_lod=3.0, wavelengths=1,

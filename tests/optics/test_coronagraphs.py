@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from service.optics.propagator import BatchedPropagator
+from lowfc.optics.propagator import BatchedPropagator
 
 from .helpers import small_system
 

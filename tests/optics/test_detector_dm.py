@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from service.optics.detector import Detector
-from service.optics.dm import ModalDM
+from lowfc.optics.detector import Detector
+from lowfc.optics.dm import ModalDM
 
 
 def test_photon_noise_variance_equals_the_mean():

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from service.optics.instrument import Instrument
-from service.optics.presets import get_preset
-from service.optics.reference import HcipyReference
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import get_preset
+from lowfc.optics.reference import HcipyReference
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_aberration_outside_the_corrected_modes_changes_the_image(nirc2):
     nirc2.set_aberration(np.zeros(20))
     nirc2.apply_dm(np.zeros(20))
     clean = nirc2.image()
-    from service.optics.zernike import make_zernike_modes
+    from lowfc.optics.zernike import make_zernike_modes
 
     high = make_zernike_modes(40, nirc2.system.pupil_grid)[-1] * 0.2  # Noll 41
     nirc2.set_aberration(np.zeros(20), extra_phase_rad=high)

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from service.optics.instrument import Instrument
-from service.optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS, PRESETS, InstrumentConfig, get_preset, list_presets
+from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS, PRESETS, InstrumentConfig, get_preset, list_presets
 
 
 def test_the_issue_presets_exist():

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from service.optics.grids import make_camera_grid
-from service.optics.propagator import BatchedPropagator
-from service.optics.reference import HcipyReference
-from service.optics.zernike import make_zernike_modes, noll_parity
+from lowfc.optics.grids import make_camera_grid
+from lowfc.optics.propagator import BatchedPropagator
+from lowfc.optics.reference import HcipyReference
+from lowfc.optics.zernike import make_zernike_modes, noll_parity
 
 from .helpers import random_phases, small_system
 

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from hcipy import evaluate_supersampled, make_circular_aperture
 
-from service.optics.grids import make_symmetric_pupil_grid
-from service.optics.zernike import make_zernike_modes, modal_rms_rad, noll_parity, noll_to_nm
+from lowfc.optics.grids import make_symmetric_pupil_grid
+from lowfc.optics.zernike import make_zernike_modes, modal_rms_rad, noll_parity, noll_to_nm
 
 
 @pytest.mark.parametrize("n", [64, 256])

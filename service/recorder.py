@@ -1,9 +1,9 @@
 """A telemetry recorder as a Zenoh client: what a loop says on the network, kept for the files.
 
-    from clients.recorder import Recorder
+    from lowfc.recorder import Recorder
     with Recorder("nirc2", make_config(listen=[], connect=["tcp/router:7447"])) as rec:
         time.sleep(60)
-    record = rec.record()   # service.files.telemetry_files.LoopRecord: write_fits, write_aot
+    record = rec.record()   # lowfc.files.telemetry_files.LoopRecord: write_fits, write_aot
 
 It subscribes to ``lowfc/<inst>/camera/frame``, ``dm/command`` and ``telemetry`` and queries the
 daemon's ``status`` when it opens. It only listens: it never publishes. A message that does not
@@ -18,9 +18,9 @@ import threading
 
 import zenoh
 
-from service.daemon.codec import WireError, decode_command, decode_frame
-from service.daemon.zenoh_config import close_session, key
-from service.files.telemetry_files import LoopRecord
+from .daemon.codec import WireError, decode_command, decode_frame
+from .daemon.zenoh_config import close_session, key
+from .files.telemetry_files import LoopRecord
 
 __all__ = ["Recorder"]
 

@@ -15,9 +15,9 @@ import time
 import numpy as np
 import zenoh
 
-from service.daemon.codec import WireError, decode_command, encode_frame
-from service.daemon.zenoh_config import close_session, declare_loop_publisher, key
-from service.optics.instrument import Instrument
+from .daemon.codec import WireError, decode_command, encode_frame
+from .daemon.zenoh_config import close_session, declare_loop_publisher, key
+from .optics.instrument import Instrument
 
 __all__ = ["Simulator"]
 
