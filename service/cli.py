@@ -33,6 +33,21 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def _choose(option: str | None, allowed: tuple[str, ...]) -> tuple[str, ...] | None:
+    """A comma-separated choice of estimators among ``allowed`` (the registry's that a command runs); None: all."""
+    if option is None:
+        return None
+    algs = tuple(a.strip() for a in option.split(",") if a.strip())
+    bad = [a for a in algs if a not in allowed]
+    if bad or not algs:
+        _fail(f"unknown algorithm(s) {', '.join(bad) or repr(option)}; choose from {', '.join(allowed)}")
+    return algs
+
+
+AlgorithmsOpt = Annotated[Optional[str], typer.Option(
+    help="comma-separated estimators of the registry (lowfc.estimators.registry); default: every one this runs")]
+
+
 def _client_config(connect: str | None, zenoh_config: str | None):
     """A client session's configuration: the endpoints given, else the session file's, else the local daemon's."""
     import zenoh
@@ -416,7 +431,7 @@ def bench_propagate(
 def bench_estimators(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
     frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64,128",
-    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f,td,model,hybrid")] = "ff,2f2f,td,model,hybrid",
+    algorithms: AlgorithmsOpt = None,
     modes: Annotated[int, typer.Option(help="corrected modes")] = 20,
     repeats: Annotated[int, typer.Option(help="timed estimates per case")] = 200,
     model: Annotated[str, typer.Option(help="td: the model directory (its own instrument and frame size); several "
@@ -426,10 +441,7 @@ def bench_estimators(
     """Per-frame estimate time (median, p99) of each algorithm, one BLAS thread."""
     from .bench import estimators
 
-    algs = tuple(a.strip() for a in algorithms.split(","))
-    bad = [a for a in algs if a not in estimators.ALGORITHMS]
-    if bad:
-        _fail(f"unknown algorithm(s) {bad}; choose from {', '.join(estimators.ALGORITHMS)}")
+    algs = _choose(algorithms, estimators.default_algorithms())
     try:
         estimators.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), modes=modes,
                        repeats=repeats, model=model)
@@ -479,7 +491,7 @@ def bench_data(
 def bench_loop(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
     frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64,128",
-    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f,td (td: 64 px only)")] = "ff,2f2f,td",
+    algorithms: AlgorithmsOpt = None,
     seconds: Annotated[float, typer.Option(help="throughput run per case (s)")] = 60.0,
     latency_frames: Annotated[int, typer.Option(help="frames timed one at a time per case")] = 300,
     offer_hz: Annotated[float, typer.Option(help="frame rate offered in the throughput phase (0: as fast as possible)")] = 1000.0,
@@ -487,10 +499,9 @@ def bench_loop(
     """End-to-end frame -> command latency and throughput through real Zenoh, with the echo floor."""
     from .bench import loop
 
-    algs = tuple(a.strip() for a in algorithms.split(","))
-    if any(a not in loop.ALGORITHMS for a in algs) or seconds <= 0 or latency_frames < 10 or offer_hz < 0:
-        _fail(f"choose algorithms from {', '.join(loop.ALGORITHMS)}, --seconds > 0, --latency-frames >= 10, "
-              "--offer-hz >= 0")
+    algs = _choose(algorithms, loop.default_algorithms())
+    if seconds <= 0 or latency_frames < 10 or offer_hz < 0:
+        _fail("--seconds > 0, --latency-frames >= 10 and --offer-hz >= 0, please")
     try:
         loop.run(json_path, algorithms=algs, frames=tuple(int(f) for f in frames.split(",")), seconds=seconds,
                  latency_frames=latency_frames, offer_hz=offer_hz)
@@ -501,16 +512,16 @@ def bench_loop(
 @bench_app.command("pipeline")
 def bench_pipeline(
     json_path: Annotated[Optional[str], typer.Option("--json", help="write the results to this JSON file")] = None,
-    algorithms: Annotated[str, typer.Option(help="comma-separated: ff,2f2f")] = "ff,2f2f",
+    algorithms: AlgorithmsOpt = None,
     frames: Annotated[str, typer.Option(help="comma-separated frame sizes (px)")] = "64",
     repeats: Annotated[int, typer.Option(help="frames timed per case")] = 600,
 ):
     """Pipeline.step per frame with the loop's plausibility limits and watchdogs on and off, in one run."""
     from .bench import pipeline
 
-    algs = tuple(a.strip() for a in algorithms.split(","))
-    if any(a not in pipeline.ALGORITHMS for a in algs) or repeats < 100:
-        _fail(f"choose algorithms from {', '.join(pipeline.ALGORITHMS)}, --repeats >= 100")
+    algs = _choose(algorithms, pipeline.default_algorithms())
+    if repeats < 100:
+        _fail(f"--repeats must be at least 100, got {repeats}")
     try:
         sizes = tuple(int(f) for f in frames.split(","))
     except ValueError:

@@ -25,11 +25,12 @@ import numpy as np
 
 from .config import Settings
 from .control.pipeline import LoopState, PipelineEvent
-from .daemon.build import MODEL_BASED, build_daemon
+from .estimators import make_estimator, registry
+from .daemon.build import build_daemon
 from .daemon.zenoh_config import make_config
 from .files import instrument_from_spec
 
-__all__ = ["CorrectionService", "ModelNotFound", "MODEL_BASED"]
+__all__ = ["CorrectionService", "ModelNotFound"]
 
 
 class ModelNotFound(LookupError):
@@ -56,9 +57,9 @@ class CorrectionService:
         extra = {} if td is None else {"td": td}
         self._model_based = None
         algorithm = saved.get("algorithm", settings.algorithm)
-        if algorithm in MODEL_BASED:
+        if algorithm in registry.on_request():
             try:
-                extra[algorithm] = self._build_model_based(algorithm, td)
+                extra[algorithm] = self._build_on_request(algorithm, td)
             except ValueError:
                 algorithm = None  # e.g. a saved hybrid whose TD model is gone: the first available one
         self.daemon = build_daemon(settings.instrument, self.instrument, zconf, algorithm=algorithm,
@@ -165,21 +166,24 @@ class CorrectionService:
             self.daemon.emit(ev)
         return self.status()
 
-    def _build_model_based(self, algorithm: str, td):
-        """The 'model' estimator (built once, shared) or a 'hybrid' of ``td`` and it."""
-        from .estimators import Hybrid, make_estimator
-
-        if algorithm == "hybrid" and td is None:
-            raise ValueError("the hybrid needs a Tokyo Drift model: POST /models/load, or give one as 'model'")
-        if self._model_based is None:
-            self._model_based = make_estimator("model", self.instrument)
-        return self._model_based if algorithm == "model" else Hybrid(td, self._model_based)
+    def _build_on_request(self, algorithm: str, td):
+        """An estimator of the registry's built when first selected. The model-based fit ('model', seconds
+        to build) is built once: the hybrid of ``td`` and it shares it."""
+        if registry.spec(algorithm).needs_td_model and td is None:
+            raise ValueError(f"{algorithm} needs a Tokyo Drift model: POST /models/load, or give one as 'model'")
+        if algorithm == "model" and self._model_based is not None:
+            return self._model_based
+        options = {"model_based": self._build_on_request("model", None)} if algorithm == "hybrid" else {}
+        est = make_estimator(algorithm, self.instrument, td=td, **options)
+        if algorithm == "model":
+            self._model_based = est
+        return est
 
     def set_algorithm(self, algorithm: str) -> dict:
-        if algorithm in MODEL_BASED and algorithm not in self.pipeline.estimators:
+        if algorithm in registry.on_request() and algorithm not in self.pipeline.estimators:
             with self.daemon.lock:
                 td = self.pipeline.estimators.get("td")
-            est = self._build_model_based(algorithm, td)  # seconds, outside the lock: the loop runs on
+            est = self._build_on_request(algorithm, td)  # seconds, outside the lock: the loop runs on
             with self.daemon.lock:
                 self.daemon.emit(self.pipeline.install_estimator(algorithm, est, "model-based"))
         with self.daemon.lock:
@@ -260,7 +264,7 @@ class CorrectionService:
         with self.daemon.lock:
             event = self.pipeline.install_estimator("td", est, name)
             if "hybrid" in self.pipeline.estimators:  # the hybrid follows the loaded model
-                self.pipeline.install_estimator("hybrid", self._build_model_based("hybrid", est), name)
+                self.pipeline.install_estimator("hybrid", self._build_on_request("hybrid", est), name)
         self.daemon.emit(event)
         self.save_state()
         return self.status()

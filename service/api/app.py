@@ -19,10 +19,11 @@ from pathlib import Path
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..config import Settings
-from ..runtime import MODEL_BASED, CorrectionService
+from ..estimators import registry
+from ..runtime import CorrectionService
 from .guard import RequestGuard, bearer_refusal
 
 __all__ = ["create_app"]
@@ -38,14 +39,22 @@ MODEL_NAME = dict(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")
 
 class EstimatorBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    algorithm: Literal["ff", "2f2f", "td", "model", "hybrid"]
-    model: str | None = Field(None, description="a model of the models directory to load first (td, hybrid)",
-                              **MODEL_NAME)
+    algorithm: str = Field(..., description="a registered estimator (lowfc.estimators.registry): "
+                                             + ", ".join(registry.names()) + " as shipped")
+    model: str | None = Field(None, description="a Tokyo Drift model of the models directory to load first, with "
+                                                "an algorithm that runs one (td, hybrid)", **MODEL_NAME)
+
+    @field_validator("algorithm")
+    @classmethod
+    def _registered(cls, name: str) -> str:
+        registry.spec(name)  # ValueError naming the registered ones: 422
+        return name
 
     @model_validator(mode="after")
     def _model_needs_td(self):
-        if self.model is not None and self.algorithm not in ("td", "hybrid"):
-            raise ValueError("a model is given with algorithm 'td' or 'hybrid' only")
+        if self.model is not None and not registry.spec(self.algorithm).needs_td_model:
+            runs_one = " or ".join(repr(n) for n in registry.names() if registry.spec(n).needs_td_model)
+            raise ValueError(f"a model is given with algorithm {runs_one} only")
         return self
 
 
@@ -160,12 +169,13 @@ def _load(svc, name: str):
 
 @estimator.put("/estimator", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409))
 def put_estimator(body: EstimatorBody, svc: Service):
-    if body.model is not None:  # with td or hybrid only: EstimatorBody says so (422)
+    spec = registry.spec(body.algorithm)
+    if body.model is not None:  # with an algorithm that runs a TD model only: EstimatorBody says so (422)
         _load(svc, body.model)
-    if body.algorithm in ("td", "hybrid") and "td" not in svc.pipeline.estimators:
+    if spec.needs_td_model and "td" not in svc.pipeline.estimators:
         raise HTTPException(409, f"{body.algorithm} needs a Tokyo Drift model and none is loaded: POST /models/load, "
                                  "or give one here as 'model'")
-    if body.algorithm in MODEL_BASED:
+    if spec.on_request:
         try:
             return svc.set_algorithm(body.algorithm)
         except ValueError as e:
@@ -173,7 +183,7 @@ def put_estimator(body: EstimatorBody, svc: Service):
     if body.algorithm not in svc.pipeline.estimators:
         raise HTTPException(409, f"{body.algorithm} does not apply to this instrument's "
                                  f"{svc.instrument.system.coronagraph} coronagraph; available: "
-                                 f"{', '.join(sorted(svc.pipeline.estimators))}")
+                                 f"{', '.join(registry.selectable(svc.pipeline.estimators, svc.instrument.system.coronagraph))}")
     return svc.set_algorithm(body.algorithm)
 
 

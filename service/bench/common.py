@@ -7,7 +7,23 @@ import platform
 import time
 from collections.abc import Callable
 
-__all__ = ["best_time_s", "machine_info", "set_torch_threads", "write_json"]
+__all__ = ["bench_config", "best_time_s", "machine_info", "set_torch_threads", "write_json"]
+
+
+def bench_config(algorithm: str):
+    """The instrument a benchmark runs an estimator of the registry on: NIRC2 in K behind corona100 for one
+    that applies to a classical Lyot, the Keck pupil without a coronagraph (4 px per lambda/D) for one that
+    needs none, the L' vortex (the shipped Tokyo Drift model's) for any other."""
+    from ..estimators import registry
+    from ..evaluation.campaigns import ff_config
+    from ..optics.presets import get_preset
+
+    kinds = registry.spec(algorithm).coronagraphs or ()
+    if "lyot" in kinds:
+        return get_preset("keck-nirc2-k")
+    if "none" in kinds:
+        return ff_config()
+    return get_preset("keck-nirc2-lp-vortex")
 
 
 def set_torch_threads(threads: int | None) -> int:

@@ -27,22 +27,23 @@ import time
 
 import numpy as np
 
-from ..estimators import make_estimator
-from ..evaluation.campaigns import ff_config
+from ..estimators import make_estimator, registry
 from ..files import apply_overrides
 from ..optics.instrument import Instrument
-from ..optics.presets import get_preset
-from .common import machine_info, write_json
+from .common import bench_config, machine_info, write_json
 
-__all__ = ["run"]
+__all__ = ["default_algorithms", "run"]
 
-ALGORITHMS = ("ff", "2f2f", "td", "model", "hybrid")
 DEFAULT_MODEL = "models/nirc2-vortex-20"
 
 
+def default_algorithms() -> tuple[str, ...]:
+    """Every estimator of the registry."""
+    return registry.names()
+
+
 def _config(algorithm: str, frame_px: int, modes: int):
-    base = ff_config() if algorithm == "ff" else get_preset("keck-nirc2-k")
-    return apply_overrides(base, [f"detector.num_px={frame_px}", f"dm.num_modes={modes}"])
+    return apply_overrides(bench_config(algorithm), [f"detector.num_px={frame_px}", f"dm.num_modes={modes}"])
 
 
 def _pairs(inst, seed: int, rms_rad: float, change_rms_rad: float):
@@ -198,7 +199,7 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
     return rows
 
 
-def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128), modes: int = 20,
+def run(json_path: str | None = None, *, algorithms=None, frames=(64, 128), modes: int = 20,
         repeats: int = 200, model: str = DEFAULT_MODEL, console=None) -> dict:
     from rich.console import Console
     from rich.table import Table
@@ -207,12 +208,13 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128)
     console = console or Console()
     rows, shared = [], {}
     with threadpool_limits(limits=1, user_api="blas"):
-        for alg in algorithms:
-            if alg == "td":
+        for alg in algorithms or default_algorithms():
+            spec = registry.spec(alg)
+            if spec.build is None:  # Tokyo Drift itself: the model directory's network
                 with console.status(f"estimators: td ({model})"):
                     rows += time_td(model, repeats)
                 continue
-            if alg in ("model", "hybrid"):
+            if spec.on_request:  # the model-based fit and the hybrid, on the TD model's instrument
                 with console.status(f"estimators: {alg} (builds its optical model first)"):
                     rows += time_model_based(alg, model, repeats, shared=shared)
                 continue

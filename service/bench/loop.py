@@ -35,20 +35,30 @@ from .common import machine_info, write_json
 
 __all__ = ["run"]
 
-ALGORITHMS = ("ff", "2f2f", "td")
 TD_MODEL = "models/nirc2-vortex-20"
 RING_FRAMES = 32
 OFFER_HZ = 1000.0
 
 
-def _config(algorithm: str, frame_px: int):
-    from ..evaluation.campaigns import ff_config
-    from ..files import apply_overrides
-    from ..optics.presets import get_preset
+def default_algorithms() -> tuple[str, ...]:
+    """The registry's estimators a loop starts with, and Tokyo Drift (the shipped model)."""
+    from ..estimators import registry
 
-    base = {"ff": ff_config, "td": lambda: get_preset("keck-nirc2-lp-vortex")}.get(algorithm,
-                                                                                   lambda: get_preset("keck-nirc2-k"))()
-    return apply_overrides(base, [f"detector.num_px={frame_px}", "detector.photons_per_frame=1e8"])
+    return tuple(n for n in registry.names() if not registry.spec(n).on_request)
+
+
+def _loaded(algorithm: str) -> bool:
+    """Tokyo Drift itself: loaded from the shipped model's directory, not built."""
+    from ..estimators import registry
+
+    return registry.spec(algorithm).build is None
+
+
+def _config(algorithm: str, frame_px: int):
+    from ..files import apply_overrides
+    from .common import bench_config
+
+    return apply_overrides(bench_config(algorithm), [f"detector.num_px={frame_px}", "detector.photons_per_frame=1e8"])
 
 
 def _free_endpoint() -> str:
@@ -166,7 +176,7 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
     endpoint = _free_endpoint()
     inst = Instrument(config)
     extra = {}
-    if algorithm == "td":  # the shipped model, on its own instrument (its frame size only)
+    if _loaded(algorithm):  # the shipped model, on its own instrument (its frame size only)
         from ..learning.model_dir import load_td_estimator
 
         extra["td"] = load_td_estimator(TD_MODEL, inst)
@@ -200,7 +210,7 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
         daemon.stop()
         if proc.is_alive():
             proc.kill()
-    if algorithm == "td":
+    if _loaded(algorithm):
         from .estimators import time_td
 
         est_ms = time_td(TD_MODEL, repeats=100)[0]["median_ms"]  # fp32 with the default views, as the daemon runs
@@ -215,16 +225,16 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
             "throughput_seconds": res["seconds"]}
 
 
-def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64, 128), seconds: float = 60.0,
+def run(json_path: str | None = None, *, algorithms=None, frames=(64, 128), seconds: float = 60.0,
         latency_frames: int = 300, offer_hz: float = OFFER_HZ, console=None) -> dict:
     from rich.console import Console
     from rich.table import Table
 
     console = console or Console()
     rows = []
-    for alg in algorithms:
+    for alg in algorithms or default_algorithms():
         for n in frames:
-            if alg == "td" and n != 64:
+            if _loaded(alg) and n != 64:
                 continue  # the shipped model reads 64 x 64 frames
             with console.status(f"loop: {alg}, {n}x{n}, {seconds:g} s of throughput"):
                 rows.append(run_case(alg, n, seconds, latency_frames, offer_hz=offer_hz))

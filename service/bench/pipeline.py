@@ -16,21 +16,25 @@ import numpy as np
 
 from .common import machine_info, write_json
 
-__all__ = ["run", "ALGORITHMS"]
+__all__ = ["default_algorithms", "run"]
 
-ALGORITHMS = ("ff", "2f2f")
+
+def default_algorithms() -> tuple[str, ...]:
+    """The registry's estimators a loop starts with (no model, not built on request)."""
+    from ..estimators import registry
+
+    return tuple(n for n in registry.names() if (s := registry.spec(n)).build and not (s.needs_td_model or s.on_request))
 
 
 def _pipeline(algorithm: str, frame_px: int, limits):
     from ..control.pipeline import LoopState
     from ..daemon.build import build_pipeline
-    from ..evaluation.campaigns import ff_config
     from ..files import apply_overrides
     from ..optics.instrument import Instrument
-    from ..optics.presets import get_preset
+    from .common import bench_config
 
-    base = ff_config() if algorithm == "ff" else get_preset("keck-nirc2-k")
-    inst = Instrument(apply_overrides(base, [f"detector.num_px={frame_px}", "detector.photons_per_frame=1e8"]), seed=0)
+    inst = Instrument(apply_overrides(bench_config(algorithm), [f"detector.num_px={frame_px}",
+                                                                "detector.photons_per_frame=1e8"]), seed=0)
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(0)))
     pipe = build_pipeline(inst, algorithm=algorithm, limits=limits)
     pipe.set_state(LoopState.CLOSED)
@@ -75,7 +79,7 @@ def run_case(algorithm: str, frame_px: int, frames: int = 600, block: int = 50) 
     return rows
 
 
-def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64,), repeats: int = 600, console=None) -> dict:
+def run(json_path: str | None = None, *, algorithms=None, frames=(64,), repeats: int = 600, console=None) -> dict:
     from rich.console import Console
     from rich.table import Table
     from threadpoolctl import threadpool_limits
@@ -83,7 +87,7 @@ def run(json_path: str | None = None, *, algorithms=ALGORITHMS, frames=(64,), re
     console = console or Console()
     rows = []
     with threadpool_limits(limits=1, user_api="blas"):
-        for alg in algorithms:
+        for alg in algorithms or default_algorithms():
             for n in frames:
                 with console.status(f"pipeline: {alg}, {n}x{n}"):
                     rows.extend(run_case(alg, n, repeats))

@@ -5,32 +5,22 @@ from __future__ import annotations
 from ..control import IntegratorController
 from ..control.limits import LoopLimits
 from ..control.pipeline import Pipeline
-from ..estimators import FrameCalibration, make_estimator
+from ..estimators import FrameCalibration, make_estimator, registry
 from ..optics.instrument import Instrument
 from .daemon import Daemon
 
 __all__ = ["available_algorithms", "build_pipeline", "build_daemon", "selectable_algorithms"]
 
-MODEL_BASED = ("model", "hybrid")
-
-
 def available_algorithms(instrument: Instrument) -> list[str]:
-    """The training-free estimators that apply to this instrument's coronagraph."""
-    kind = instrument.system.coronagraph
-    if kind == "none":
-        return ["ff", "2f2f"]  # 2F2F with no mask is F&F's equations fitted numerically
-    if kind == "lyot":
-        return ["2f2f"]
-    return []  # phase masks need Tokyo Drift
+    """The estimators a loop on this instrument builds when it starts (the registry's: training-free, not
+    built on request, for its coronagraph; a vortex has none and needs Tokyo Drift)."""
+    return registry.at_start(instrument.system.coronagraph)
 
 
-def selectable_algorithms(pipeline: Pipeline) -> list[str]:
-    """What PUT /estimator accepts now: the installed estimators, 'model' (built when first selected, any
-    coronagraph) and 'hybrid' once a Tokyo Drift model is loaded."""
-    algs = set(pipeline.estimators) | {"model"}
-    if "td" in pipeline.estimators:
-        algs.add("hybrid")
-    return sorted(algs)
+def selectable_algorithms(pipeline: Pipeline, instrument: Instrument) -> list[str]:
+    """What PUT /estimator accepts now: the installed estimators, and those built when first selected whose
+    needs are met (the hybrid once a Tokyo Drift model is loaded)."""
+    return registry.selectable(pipeline.estimators, instrument.system.coronagraph)
 
 
 def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: float = 0.5, leak: float = 1.0,
@@ -61,7 +51,7 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, hea
         return {"instrument": instrument_name, "preset": cfg.name, "frame_shape": list(instrument.frame_shape),
                 "dtypes": list(pipeline.accepted_dtypes),
                 "modes": {"basis": "zernike-noll", "first_noll": instrument.first_noll, "count": instrument.num_modes},
-                "algorithms": selectable_algorithms(pipeline)}
+                "algorithms": selectable_algorithms(pipeline, instrument)}
 
     return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, first_noll=instrument.first_noll,
                   frame_peak=instrument.unocculted_peak, heartbeat_timeout_s=heartbeat_timeout_s)

@@ -42,13 +42,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..estimators import make_estimator
+from ..estimators import make_estimator, registry
 from ..files import apply_overrides
 from ..optics.instrument import Instrument
 from ..optics.presets import NIRC2_FOCAL_PLANE_MASKS_MAS, InstrumentConfig, get_preset
 from .closed_loop import CONVERGED_RMS_RAD, LoopSettings, render_frames, run_trials, summarise
 
-MODEL_BASED = ("model", "hybrid")
 
 __all__ = ["CAMPAIGNS", "run_campaign"]
 
@@ -105,7 +104,7 @@ def _rms_sweep(config, algorithm, levels, trials, seed, settings, est_options, p
 
 def _estimator_options(algorithm: str, trials: int, **base) -> dict:
     """Campaign options of an estimator: the model-based ones remember one stream per trial."""
-    return {**base, "streams": trials} if algorithm in MODEL_BASED else base
+    return {**base, "streams": trials} if algorithm in registry.on_request() else base
 
 
 def campaign_2f2f_vs_rms(trials=100, seed=0, photons=None, variant="exact", iterations=20, progress=None,
@@ -300,7 +299,7 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     initial = np.array([inst.random_aberration(r, rng) for r in rms])
     extra = None if not higher_order else _higher_order_phases(inst, higher_order, trials, seed)
     bins = np.round(np.arange(rms_range[0], rms_range[1] + 1e-9, 0.1), 3)
-    linear = [a for a in algorithms if a not in ("td", *MODEL_BASED)]
+    linear = [a for a in algorithms if a != "td" and a not in registry.on_request()]
     if linear and config.name not in LINEAR_SIBLINGS:  # refused before any trial runs
         raise ValueError(f"{', '.join(linear)} beside TD needs a classical Lyot sibling of {config.name!r}; there is "
                          f"one for {', '.join(LINEAR_SIBLINGS)}")
@@ -318,7 +317,7 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
         if alg == "td":
             est = load_td(model, run_inst, precision=td_precision, views=td_views)
             views_used = est.views_used  # what the model allows ("single" for a card without symmetries)
-        elif alg in MODEL_BASED:
+        elif alg in registry.on_request():
             # The estimator's model is the nominal instrument (what it is told, not the bandwidth or the
             # stop shift the frames have); with higher orders present it fits their modes as extra modes.
             opts = _estimator_options(alg, trials, config=td_config(photons, overrides=overrides, model=model),
