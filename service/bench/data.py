@@ -53,7 +53,7 @@ def _mapping_rows(arrays: dict, repeats: int) -> list[dict]:
 
     import torch
 
-    from ..learning.network import InputNormalisation
+    from ..estimators.td_inference import InputNormalisation
     from ..learning.train import PairData
 
     norm = InputNormalisation(peak=1.0, soft_floor=SOFT_FLOOR, difference_scale=DIFFERENCE_SCALE)

@@ -147,7 +147,7 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
 
     from ..learning.model_dir import (WEIGHTS, load_network, load_td_estimator, quantize_dense_int8, read_model,
                                       td_model_list, trained_instrument)
-    from ..learning.network import pair_estimate
+    from ..estimators.td_inference import pair_estimate
 
     dirs = td_model_list(model_dir)
     if len(dirs) > 1:

@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..learning.network import InputNormalisation, SymmetryViews, card_flip_group, pair_estimate, resolve_sign_flip
-from ..learning.symmetry import VIEWS, HiddenSignFlip, card_symmetries, view_symmetries
+from .td_inference import (VIEWS, HiddenSignFlip, InputNormalisation, SymmetryViews, card_flip_group, card_symmetries,
+                           pair_estimate, resolve_sign_flip, view_symmetries)
 from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["PRECISIONS", "VIEWS", "TokyoDrift", "TokyoDriftEnsemble"]

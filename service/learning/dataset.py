@@ -68,7 +68,7 @@ class LoopPolicy(BaseModel):
         import torch
 
         from .model_dir import WEIGHTS, ModelDirectoryError, check_matches, load_network
-        from .network import InputNormalisation, card_flip_group, pair_estimate
+        from ..estimators.td_inference import InputNormalisation, card_flip_group, pair_estimate
 
         card, net = load_network(self.model)
         if card["files"][WEIGHTS]["sha256"] != self.weights_sha256:

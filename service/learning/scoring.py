@@ -67,7 +67,7 @@ def model_estimates(card: dict, net, arrays: dict, batch: int = 2048) -> np.ndar
     """The network's estimates (N, M) rad of the pairs' current errors (``pair_estimate``)."""
     import torch
 
-    from .network import InputNormalisation, card_flip_group, pair_estimate
+    from ..estimators.td_inference import InputNormalisation, card_flip_group, pair_estimate
     from .train import PairData
 
     norm = InputNormalisation(**card["normalisation"])

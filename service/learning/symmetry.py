@@ -19,21 +19,15 @@ Training uses them as augmentation (``train.TrainSettings.augment``); the card l
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-__all__ = ["FrameSymmetry", "find_symmetries", "apply_symmetries", "training_symmetries", "invisible_sign_flip",
-           "training_flip_group", "symmetry_group", "card_symmetries", "HiddenSignFlip", "view_symmetries", "VIEWS"]
+from ..estimators.td_inference import FrameSymmetry
 
+__all__ = ["find_symmetries", "apply_symmetries", "training_symmetries", "invisible_sign_flip",
+           "training_flip_group"]
 
-# TD's views of a pair: its symmetry group's, averaged; the pair and its half turn; or the pair alone
-VIEWS = ("group", "half-turn", "single")
-
-
-class HiddenSignFlip(ValueError):
-    """A set of symmetries whose group holds a sign flip that no frame shows (``symmetry_group``)."""
 
 # Pupil transforms on the (y, x) pupil array, and the camera flips they may show up as.
 _PUPIL = {
@@ -45,28 +39,6 @@ _PUPIL = {
     "conjugate": lambda p: -p,
 }
 _FRAME_FLIPS = ((0,), (1,), (0, 1))  # axes of a (ny, nx) frame: y, x, both (the half turn)
-
-
-@dataclass(frozen=True)
-class FrameSymmetry:
-    """One symmetry: flip the frames along ``frame_axes`` ((0,) y, (1,) x) and multiply the
-    coefficients (actuation and target) by ``mode_signs``."""
-
-    name: str
-    frame_axes: tuple[int, ...]
-    mode_signs: tuple[float, ...]
-
-    def apply(self, frames: torch.Tensor, actuation: torch.Tensor, target: torch.Tensor):
-        """The mapped batch: frames (B, C, ny, nx) flipped, coefficients (B, M) signed."""
-        signs = torch.as_tensor(self.mode_signs, dtype=actuation.dtype)
-        return torch.flip(frames, [a + 2 for a in self.frame_axes]), actuation * signs, target * signs
-
-    def to_dict(self) -> dict:
-        return {"name": self.name, "frame_axes": list(self.frame_axes), "mode_signs": list(self.mode_signs)}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FrameSymmetry":
-        return cls(str(d["name"]), tuple(int(a) for a in d["frame_axes"]), tuple(float(s) for s in d["mode_signs"]))
 
 
 def _mode_signs(instrument, transform, n: int, atol: float) -> np.ndarray | None:
@@ -177,50 +149,3 @@ def training_flip_group(instrument, settings, symmetries=()) -> tuple[int, ...]:
     return group
 
 
-def symmetry_group(symmetries) -> list[FrameSymmetry]:
-    """The group that ``symmetries`` generate, less the identity: every product of them, each once.
-
-    Two symmetries compose into one whose frame flip is the combination of theirs (flips along the
-    same axis cancel) and whose mode signs are the products of theirs: the half turn is the
-    product of the two conjugate flips. An element that leaves the frame as it is but flips signs
-    is a flip no frame shows (``invisible_sign_flip``): averaging an estimate over it would cancel
-    those modes, so such a set is refused.
-    """
-    elements: dict[tuple[tuple[int, ...], tuple[float, ...]], FrameSymmetry] = {}
-    todo = list(symmetries)[::-1]  # the given ones first (their names kept), then their products
-    while todo:
-        s = todo.pop()
-        key = (tuple(sorted(s.frame_axes)), tuple(float(v) for v in s.mode_signs))
-        if key in elements:
-            continue
-        if not key[0]:
-            if any(v < 0 for v in key[1]):
-                raise HiddenSignFlip(f"the symmetries {[t.name for t in symmetries]} include a sign flip that no "
-                                     f"frame shows (a product with no frame flip): an estimate cannot be averaged over it")
-            continue  # the identity
-        elements[key] = s
-        for t in list(elements.values()):
-            axes = tuple(sorted(set(s.frame_axes) ^ set(t.frame_axes)))
-            signs = tuple(float(a * b) for a, b in zip(s.mode_signs, t.mode_signs))
-            if (axes, signs) not in elements:
-                todo.insert(0, FrameSymmetry(f"{t.name} + {s.name}", axes, signs))
-    return sorted(elements.values(), key=lambda e: (len(e.frame_axes), e.frame_axes))
-
-
-def card_symmetries(card: dict) -> list[FrameSymmetry]:
-    """The frame symmetries a model card lists (``training.augmentation``: found on its nominal
-    instrument and trained with); none for a card without them."""
-    return [FrameSymmetry.from_dict(d) for d in (card.get("training") or {}).get("augmentation") or []]
-
-
-def view_symmetries(symmetries, views: str) -> list[FrameSymmetry]:
-    """What an estimate is averaged over (``network.SymmetryViews`` of the result): "group", every
-    element of ``symmetries``' group; "half-turn", the element that turns the frame by half a turn,
-    alone (a group of two views, half the cost); "single", none."""
-    if views == "group":
-        return list(symmetries)
-    if views == "half-turn":
-        return [e for e in symmetry_group(symmetries) if tuple(sorted(e.frame_axes)) == (0, 1)]
-    if views == "single":
-        return []
-    raise ValueError(f"views must be one of {', '.join(VIEWS)}, got {views!r}")

@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .network import InputNormalisation, NetworkConfig, TokyoDriftNet, magnitude_sign_loss, reverse_pair
+from .network import NetworkConfig, TokyoDriftNet, magnitude_sign_loss
+from ..estimators.td_inference import InputNormalisation, reverse_pair
 from .symmetry import apply_symmetries
 
 __all__ = ["TRAIN_PRECISIONS", "PairData", "Ranks", "RankShards", "TrainSettings", "TrainResult", "train", "training_step",

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import DatasetSpec, generate, read_spec, shard_path
-from .network import InputNormalisation, NetworkConfig
+from .network import NetworkConfig
+from ..estimators.td_inference import InputNormalisation
 from .recipe import DataRecipe
 
 __all__ = ["RECIPES", "load_recipe", "make_dataset", "train_model"]
@@ -166,7 +167,7 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
 
     from ..optics.instrument import Instrument
     from .model_dir import WEIGHTS, save_model
-    from .network import card_flip_group
+    from ..estimators.td_inference import card_flip_group
     from .symmetry import training_flip_group, training_symmetries
     from .train import Ranks, train
 

@@ -4,7 +4,8 @@ import pytest
 
 from lowfc.files import apply_overrides
 from lowfc.learning.dataset import DatasetSpec, generate
-from lowfc.learning.network import InputNormalisation, NetworkConfig
+from lowfc.learning.network import NetworkConfig
+from lowfc.estimators.td_inference import InputNormalisation
 from lowfc.learning.recipe import DataRecipe
 from lowfc.learning.train import TrainSettings
 from lowfc.optics.instrument import Instrument

@@ -287,7 +287,7 @@ def test_a_peak_that_differs_in_its_last_float32_digits_still_fine_tunes(tiny_mo
     """The instrument's peak is a float32 sum whose last digits depend on the thread count: a
     fine-tune on data made with other threads keeps the model's normalisation; a real change of
     the input map is still refused."""
-    from lowfc.learning.network import InputNormalisation
+    from lowfc.estimators.td_inference import InputNormalisation
     from lowfc.learning.workflow import _initial_network
 
     card = load_card(tiny_model)

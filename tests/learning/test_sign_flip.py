@@ -7,9 +7,11 @@ import torch
 from lowfc.files import apply_overrides
 from lowfc.learning.dataset import DatasetSpec, LoopPolicy, generate, load_arrays
 from lowfc.learning.model_dir import load_network, load_td_estimator
-from lowfc.learning.network import magnitude_sign_loss, pair_estimate, resolve_sign_flip, reverse_pair
+from lowfc.learning.network import magnitude_sign_loss
+from lowfc.estimators.td_inference import pair_estimate, resolve_sign_flip, reverse_pair
 from lowfc.learning.recipe import DataRecipe
-from lowfc.learning.symmetry import FrameSymmetry, find_symmetries, invisible_sign_flip
+from lowfc.learning.symmetry import find_symmetries, invisible_sign_flip
+from lowfc.estimators.td_inference import FrameSymmetry
 from lowfc.learning.train import TrainSettings, PairData, sign_hits
 from lowfc.optics.instrument import Instrument
 from lowfc.optics.presets import get_preset
@@ -129,7 +131,7 @@ def tiny_vvc_data(tmp_path_factory):
 
 
 def test_reversed_batches_take_the_previous_error_as_their_target(tiny_vvc_data, tiny_vvc):
-    from lowfc.learning.network import InputNormalisation
+    from lowfc.estimators.td_inference import InputNormalisation
 
     arrays = load_arrays(tiny_vvc_data, keys=("log_contrast", "actuation_rad", "target_rad", "initial_rad"))
     data = PairData(arrays, InputNormalisation(peak=tiny_vvc.unocculted_peak, difference_scale=3e-4))

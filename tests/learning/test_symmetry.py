@@ -9,7 +9,8 @@ import torch
 from lowfc.files import apply_overrides
 from lowfc.learning.dataset import DatasetSpec, generate, load_arrays, read_spec
 from lowfc.learning.recipe import DataRecipe
-from lowfc.learning.symmetry import FrameSymmetry, apply_symmetries, find_symmetries
+from lowfc.learning.symmetry import apply_symmetries, find_symmetries
+from lowfc.estimators.td_inference import FrameSymmetry
 from lowfc.learning.train import TrainSettings, train
 from lowfc.optics.instrument import Instrument
 from lowfc.optics.presets import get_preset

@@ -8,8 +8,7 @@ import torch
 from lowfc.evaluation.campaigns import _higher_order_phases
 from lowfc.evaluation.closed_loop import render_frames
 from lowfc.learning.model_dir import load_network, load_td_estimator, read_model, trained_instrument
-from lowfc.learning.network import SymmetryViews, pair_estimate
-from lowfc.learning.symmetry import FrameSymmetry, card_symmetries, symmetry_group
+from lowfc.estimators.td_inference import FrameSymmetry, SymmetryViews, card_symmetries, pair_estimate, symmetry_group
 from lowfc.optics.instrument import Instrument
 
 SHIPPED = "models/nirc2-vortex-20"

@@ -317,7 +317,7 @@ def test_bad_training_settings_are_refused_naming_the_field():
 
 
 def test_the_soft_floor_squeezes_dark_pixel_noise_and_maps_stored_data_as_frames():
-    from lowfc.learning.network import InputNormalisation
+    from lowfc.estimators.td_inference import InputNormalisation
 
     peak = 0.02
     hard, soft = InputNormalisation(peak=peak), InputNormalisation(peak=peak, soft_floor=1e-4)
