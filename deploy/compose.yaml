@@ -26,6 +26,7 @@ services:
       LOWFC_ZENOH_CONFIG: /etc/lowfc/zenoh/daemon.json5  # logs in as lowfc-daemon
       LOWFC_MODELS_DIR: /opt/lowfc/models
       LOWFC_STATE_FILE: /var/lib/lowfc/state.json
+      LOWFC_CACHE_DIR: /var/lib/lowfc/cache  # the TD model's ONNX graph, exported from its weights on first load
       LOWFC_API_HOST: 0.0.0.0  # inside the container; published on the host's loopback only (ports)
       LOWFC_API_TOKEN: ${LOWFC_API_TOKEN:?set LOWFC_API_TOKEN}
     volumes: ["lowfc-state:/var/lib/lowfc", *zenoh-files]

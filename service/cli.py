@@ -20,6 +20,8 @@ app.add_typer(bench_app, name="bench")
 app.add_typer(presets_app, name="presets")
 data_app = typer.Typer(help="Tokyo Drift training data.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
+models_app = typer.Typer(help="Tokyo Drift model directories.", no_args_is_help=True)
+app.add_typer(models_app, name="models")
 
 PresetOpt = Annotated[str, typer.Option("--preset", "-p", help="preset name or a .yaml/.json instrument file")]
 ZenohConfigOpt = Annotated[Optional[str], typer.Option(
@@ -400,6 +402,31 @@ def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSO
             typer.echo(make_report(directory))
     except ValueError as e:
         _fail(str(e))
+
+
+@models_app.command("export")
+def models_export(
+    directories: Annotated[list[str], typer.Argument(help="model directories (card.json, weights.safetensors)")],
+    out: Annotated[Optional[str], typer.Option(help="also write the graph to this .onnx file (one directory)")] = None,
+):
+    """Export each model's ONNX graph from its weights into the cache (what the first load would do)."""
+    import time
+    from pathlib import Path
+
+    from .learning.model_dir import ModelDirectoryError, onnx_cache_dir, onnx_graph
+
+    if out is not None and len(directories) != 1:
+        _fail("--out writes one model's graph: give one directory")
+    for d in directories:
+        t0 = time.perf_counter()
+        try:
+            graph = onnx_graph(d)
+        except ModelDirectoryError as e:
+            _fail(str(e))
+        typer.echo(f"{d}: {len(graph) / 1e6:.1f} MB graph in {onnx_cache_dir()} ({time.perf_counter() - t0:.1f} s)")
+        if out is not None:
+            Path(out).write_bytes(graph)
+            typer.echo(f"wrote {out}")
 
 
 @bench_app.command("propagate")

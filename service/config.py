@@ -60,6 +60,9 @@ class Settings(BaseSettings):
         return _split(v)
 
     models_dir: Path = Path("models")
+    cache_dir: Path | None = Field(None, description="where a Tokyo Drift model's ONNX graph, exported from its weights "
+                                                     "on first load, is kept (default: $XDG_CACHE_HOME/lowfc or "
+                                                     "~/.cache/lowfc)")
     state_file: Path = Path("lowfc-state.json")
     algorithm: str | None = None
     model: str | None = Field(None, description="Tokyo Drift model to load at start (a directory in models_dir)")

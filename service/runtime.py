@@ -237,7 +237,7 @@ class CorrectionService:
         from .learning.model_dir import load_td_estimator
 
         est = load_td_estimator(self._model_path(name), self.instrument, precision=self.settings.td_precision,
-                                views=self.settings.td_views)
+                                cache_dir=self.settings.cache_dir, views=self.settings.td_views)
         est.model_name = name  # the directory's name, what /models lists and the state file keeps
         return est
 

@@ -199,19 +199,23 @@ def test_a_restart_is_bumpless_and_the_rtc_follows_the_new_epoch(tmp_path):
 
 
 def test_a_model_loaded_over_rest_survives_a_restart_with_lowfc_model_set(tmp_path):
+    import shutil
+
     from tests.test_service_processes import ROOT
 
-    env = serve_env(tmp_path, "model", preset="keck-nirc2-lp-vortex", models_dir=ROOT / "models",
-                    model="nirc2-vortex-20")
+    models = tmp_path / "models"
+    for name in ("configured", "loaded"):  # the shipped model twice, under two names
+        shutil.copytree(ROOT / "models" / "nirc2-vortex-20", models / name)
+    env = serve_env(tmp_path, "model", preset="keck-nirc2-lp-vortex", models_dir=models, model="configured")
     env["LOWFC_OVERRIDES"] = ""
     s = Serve(env)
     try:
-        assert s.status()["model"] == "nirc2-vortex-20"
-        r = s.http.post("/models/load", json={"name": "nirc2-vortex-20-long"})
-        assert r.status_code == 200 and r.json()["model"] == "nirc2-vortex-20-long"
+        assert s.status()["model"] == "configured"
+        r = s.http.post("/models/load", json={"name": "loaded"})
+        assert r.status_code == 200 and r.json()["model"] == "loaded"
         s.stop()
-        s = Serve(env)  # LOWFC_MODEL still says nirc2-vortex-20: the state file wins, as deploy/README.md says
-        assert s.status()["model"] == "nirc2-vortex-20-long"
+        s = Serve(env)  # LOWFC_MODEL still says 'configured': the state file wins, as deploy/README.md says
+        assert s.status()["model"] == "loaded"
     finally:
         s.stop()
 

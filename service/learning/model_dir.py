@@ -1,11 +1,16 @@
-"""A trained model is a directory: ``card.json``, ``weights.safetensors``, ``model.onnx``.
+"""A trained model is a directory: ``card.json`` and ``weights.safetensors``.
 
 The card says what the model is for (preset, instrument configuration, modes, frame shape), how
 its inputs are normalised, what data and training made it (recipe, pairs, seconds, hardware),
-the exact command that retrains it, the campaign metrics, and the SHA-256 of both weight files.
-Loading checks the hashes (a corrupted or truncated file is refused) and, through
+the exact command that retrains it, the campaign metrics, and the SHA-256 of the weights.
+Loading checks the hash (a corrupted or truncated file is refused) and, through
 ``check_matches``, that the card fits the running instrument, naming the field that differs.
-Weights are safetensors (never a pickle); the loop runs the ONNX export through ONNX Runtime.
+Weights are safetensors (never a pickle). The loop runs the network's ONNX graph through ONNX
+Runtime: exported from the weights on the model's first load into a cache (``onnx_graph``: one
+file a set of weights, under ``LOWFC_CACHE_DIR``, by default ``$XDG_CACHE_HOME/lowfc`` or
+``~/.cache/lowfc``), checked against its own hash on every load and rebuilt when it does not match
+or the weights change; ``lowfc models export`` builds it ahead. A directory of an older format
+that carries its own ``model.onnx`` (listed, with its hash, in the card) is run from that file.
 Every file read from a model directory must resolve (symbolic links followed) inside that
 directory, and ``list_models`` lists an entry of the models directory that resolves outside it
 as refused (with an ``error``), never reading it.
@@ -24,8 +29,8 @@ import torch
 from .network import NetworkConfig, TokyoDriftNet
 
 __all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network", "load_td",
-           "load_td_estimator", "quantize_dense_int8", "read_model", "save_model", "list_models", "td_model_list",
-           "write_card"]
+           "load_td_estimator", "onnx_cache_dir", "onnx_graph", "quantize_dense_int8", "read_model", "save_model",
+           "list_models", "td_model_list", "write_card"]
 
 CARD, WEIGHTS, ONNX = "card.json", "weights.safetensors", "model.onnx"
 CARD_FORMAT = "lowfc-td-model/1"
@@ -93,17 +98,74 @@ def quantize_dense_int8(onnx_bytes: bytes) -> bytes:
 
 
 def save_model(directory, net: TokyoDriftNet, card: dict) -> dict:
-    """Write weights, ONNX and the card (with the hashes and the parameter count); returns the card."""
+    """Write the weights and the card (with the weights' hash and the parameter count), and the ONNX export
+    into the cache; returns the card."""
     from safetensors.torch import save_file
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(d / WEIGHTS))
-    (d / ONNX).write_bytes(export_onnx(net))
     card = {**card, "format": CARD_FORMAT, "network": net.config.to_dict(), "parameters": net.num_parameters(),
-            "files": {WEIGHTS: {"sha256": _sha256(d / WEIGHTS), "bytes": (d / WEIGHTS).stat().st_size},
-                      ONNX: {"sha256": _sha256(d / ONNX), "bytes": (d / ONNX).stat().st_size}}}
+            "files": {WEIGHTS: {"sha256": _sha256(d / WEIGHTS), "bytes": (d / WEIGHTS).stat().st_size}}}
+    _cache_put(_cache_key(card), export_onnx(net))
     return write_card(d, card)
+
+
+def onnx_cache_dir(root=None) -> Path:
+    """Where exported graphs are kept: under ``root`` if given (the service's ``LOWFC_CACHE_DIR`` setting), else
+    ``LOWFC_CACHE_DIR``, else ``$XDG_CACHE_HOME/lowfc``, else ``~/.cache/lowfc``."""
+    root = root or os.environ.get("LOWFC_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "lowfc")
+    return Path(root) / "onnx"
+
+
+def _cache_key(card: dict) -> str:
+    """A graph's name in the cache: its weights' hash and its network's configuration (what the export reads)."""
+    what = json.dumps({"weights": card["files"][WEIGHTS]["sha256"], "network": card["network"]}, sort_keys=True)
+    return hashlib.sha256(what.encode()).hexdigest()
+
+
+def _cache_get(key: str, root=None) -> bytes | None:
+    """The cached graph, if it is there whole (its own hash checked), else None."""
+    d = onnx_cache_dir(root)
+    try:
+        graph, want = (d / f"{key}.onnx").read_bytes(), (d / f"{key}.sha256").read_text().strip()
+    except OSError:
+        return None
+    return graph if hashlib.sha256(graph).hexdigest() == want else None
+
+
+def _cache_put(key: str, graph: bytes, root=None) -> None:
+    """Keep an exported graph (a cache that cannot be written is skipped: the next load exports again)."""
+    d = onnx_cache_dir(root)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        for name, data in ((f"{key}.onnx", graph), (f"{key}.sha256", hashlib.sha256(graph).hexdigest().encode())):
+            tmp = d / f"{name}.{os.getpid()}.part"
+            tmp.write_bytes(data)
+            os.replace(tmp, d / name)
+    except OSError:
+        pass
+
+
+def onnx_graph(directory, card: dict | None = None, cache_dir=None) -> bytes:
+    """The model's ONNX graph: from the cache, or exported from its weights (checked against the card's hash,
+    always) into it; an older directory's own ``model.onnx`` where the card lists one and it is there."""
+    d = Path(directory)
+    card = load_card(d) if card is None else card
+    if ONNX in card["files"] and (d / ONNX).exists():  # an older model directory, its graph in it
+        p = _verified(d, card, ONNX)
+        try:
+            return p.read_bytes()
+        except OSError as e:
+            raise ModelDirectoryError(f"{d}: {ONNX} cannot be read: {e}") from None
+    _verified(d, card, WEIGHTS)  # the weights the graph is of: a replaced or truncated file is refused
+    key = _cache_key(card)
+    graph = _cache_get(key, cache_dir)
+    if graph is None:
+        graph = export_onnx(load_network(d, card)[1])
+        _cache_put(key, graph, cache_dir)
+    return graph
 
 
 def write_card(directory, card: dict) -> dict:
@@ -170,23 +232,18 @@ def _verified(directory: Path, card: dict, name: str) -> Path:
     return p
 
 
-def read_model(directory) -> tuple[dict, bytes]:
-    """(card, ONNX bytes) of a model directory, the ONNX file checked against its hash."""
-    d = Path(directory)
-    card = load_card(d)
-    p = _verified(d, card, ONNX)
-    try:
-        return card, p.read_bytes()
-    except OSError as e:
-        raise ModelDirectoryError(f"{d}: {ONNX} cannot be read: {e}") from None
+def read_model(directory, cache_dir=None) -> tuple[dict, bytes]:
+    """(card, ONNX bytes) of a model directory (``onnx_graph``)."""
+    card = load_card(directory)
+    return card, onnx_graph(directory, card, cache_dir)
 
 
-def load_network(directory) -> tuple[dict, TokyoDriftNet]:
+def load_network(directory, card: dict | None = None) -> tuple[dict, TokyoDriftNet]:
     """(card, torch network) of a model directory, the weights checked against their hash."""
     from safetensors.torch import load_file
 
     d = Path(directory)
-    card = load_card(d)
+    card = load_card(d) if card is None else card
     net = TokyoDriftNet(NetworkConfig.from_dict(card["network"]))
     try:
         net.load_state_dict(load_file(str(_verified(d, card, WEIGHTS))))
@@ -267,14 +324,15 @@ def list_models(models_dir) -> list[dict]:
     return out
 
 
-def load_td_estimator(directory, instrument, precision: str = "fp32", **options):
+def load_td_estimator(directory, instrument, precision: str = "fp32", cache_dir=None, **options):
     """A ``TokyoDrift`` estimator from a verified model directory that fits ``instrument``;
-    ``precision="int8"`` runs its graph with the dense layers in int8 (``quantize_dense_int8``)."""
+    ``precision="int8"`` runs its graph with the dense layers in int8 (``quantize_dense_int8``); ``cache_dir``:
+    where its exported graph is kept (``onnx_cache_dir``)."""
     from ..estimators.tokyo_drift import PRECISIONS, TokyoDrift
 
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    card, onnx_bytes = read_model(directory)
+    card, onnx_bytes = read_model(directory, cache_dir)
     check_matches(card, instrument)
     if precision == "int8":
         try:

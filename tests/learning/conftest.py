@@ -35,7 +35,7 @@ def tiny_dataset(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory, tiny_dataset):
-    """A model directory (card, safetensors, ONNX) trained for two epochs on the tiny dataset."""
+    """A model directory (card, safetensors weights; its ONNX export in the cache) trained for two epochs."""
     from lowfc.learning.workflow import train_model
 
     models = tmp_path_factory.mktemp("models")

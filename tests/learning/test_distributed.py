@@ -59,7 +59,7 @@ def test_two_cpu_ranks_on_all_the_data_give_the_one_rank_loss_curve(tiny_dataset
     assert card2["training"]["ranks"] == 2 and card2["training"]["rank_data"] == "all" and len(h1) == len(h2) == 3
     for key in KEYS:  # the same global batches: only batch norm (per rank) differs
         np.testing.assert_allclose(_curve(h2, key), _curve(h1, key), rtol=0.02, err_msg=key)
-    assert (tmp_path / "two" / "model.onnx").is_file() and not (tmp_path / "two.rank1").exists()
+    assert (tmp_path / "two" / "weights.safetensors").is_file() and not (tmp_path / "two.rank1").exists()
 
 
 def test_two_cpu_ranks_on_split_shards_follow_the_one_rank_loss_curve(tiny_dataset, one_rank, tmp_path):

@@ -25,7 +25,7 @@ def service_settings(tmp_path, tiny_model):
     models.mkdir()
     shutil.copytree(tiny_model, models / "tiny-vortex")
     broken = shutil.copytree(tiny_model, models / "broken")
-    (broken / "model.onnx").write_bytes(b"\0" * 64)
+    (broken / "weights.safetensors").write_bytes(b"\0" * 64)
     wrong = shutil.copytree(tiny_model, models / "other-preset")
     for d, changes in ((broken, {}), (wrong, {"preset": "subaru-vampires-vvc"})):
         card = json.loads((d / "card.json").read_text())  # each card its own name: a wrong install would show

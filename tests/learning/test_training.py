@@ -125,10 +125,10 @@ def _copy(src, dst):
 
 def test_corrupted_model_directories_are_refused(tiny_model, tiny_instrument, tmp_path):
     bad = _copy(tiny_model, tmp_path / "flipped")
-    blob = bytearray((bad / "model.onnx").read_bytes())
+    blob = bytearray((bad / "weights.safetensors").read_bytes())
     blob[len(blob) // 2] ^= 0xFF
-    (bad / "model.onnx").write_bytes(bytes(blob))
-    with pytest.raises(ModelDirectoryError, match="sha256"):
+    (bad / "weights.safetensors").write_bytes(bytes(blob))
+    with pytest.raises(ModelDirectoryError, match="sha256"):  # though its graph is in the cache
         load_td_estimator(bad, tiny_instrument)
     gone = _copy(tiny_model, tmp_path / "gone")
     (gone / "weights.safetensors").unlink()
@@ -556,50 +556,41 @@ def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
     assert log == expected
 
 
-@pytest.mark.parametrize("name", ["nirc2-vortex-20", "nirc2-vortex-20-long"])
-def test_the_shipped_models_verify_fit_their_instrument_and_carry_their_campaigns(name):
-    """Each shipped directory: hashes verified, its card's instrument built and matched, the six campaigns
-    recorded, and its cost said (the long model's rounds are counted on top of the shipped one's)."""
-    directory = SHIPPED.parent / name
+def test_the_shipped_model_verifies_fits_its_instrument_and_carries_its_campaigns():
+    """The one shipped directory (card and weights: its graph exported into the cache): hashes verified, its
+    card's instrument built and matched, the six campaigns recorded, and its cost said."""
+    directory = SHIPPED
+    assert sorted(p.name for p in directory.iterdir()) == ["card.json", "weights.safetensors"]
     card, onnx_bytes = read_model(directory)
     check_matches(card, Instrument(trained_instrument(card), seed=0))
     assert set(card["metrics"]) >= {"td", "td-1e08", "td-robust-ho0.2", "td-robust-1e06", "td-robust-lyot0.02",
                                     "td-robust-bw0.1"}
     minutes = card["training"]["total_minutes_data_and_training"]
     assert card["files"]["weights.safetensors"]["bytes"] <= 10e6
-    if name == "nirc2-vortex-20":  # models/recipes/nirc2-vortex-20.sh
-        assert minutes <= 45  # the issue's bar, every step counted
-        assert card["training"]["settings"]["precision"] == "bf16"
-        # a first training and the mean of five mixed on-policy rounds; four low-flux rounds from that mean and
-        # their mean; that mean fine-tuned on the nine rounds' loops together
-        init, sets = card["init"], card["data"]["datasets"]
-        rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
-        assert init["name"] == "mean" and [a["name"] for a in init["averaged"]] == ["r1", "r2", "r3", "r4"]
-        # the chain from the mean: its card is its last round's (that round's command), then rounds 3, 2, 1
-        assert rounds[-1] is init and [r["weights_sha256"] for r in rounds[:3]] == \
-            [a["weights_sha256"] for a in init["averaged"][:3]]
-        made = first["loop_rounds"]["made"]
-        assert first["loop_rounds"]["rounds"] == 5 and len(first["averaged"]) == 5 and made[0]["pairs"] == 200_000
-        low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
-        mixed = load_recipe("mixed").model_dump(mode="json")
-        assert [d["recipe"] for d in sets] == [mixed] * 5 + [low] * 4 and card["data"]["pairs"] == 270_000
-        assert [d["seed"] for d in sets] == [1, 2, 3, 4, 5, 101, 102, 103, 104]
-        # each loop steered by the model before it: the mixed rounds' models, then the mean, then each low-flux round
-        policies = [m["weights_sha256"] for m in made[:5]] + [first["weights_sha256"]] + \
-            [r["weights_sha256"] for r in rounds[:3]]
-        assert [d["policy"]["weights_sha256"] for d in sets] == policies
-        # the loops' generation is in the rounds' cards, so in the initial model's cost: not counted twice
-        assert card["training"]["generation_seconds_counted_before"] == pytest.approx(card["data"]["generation_seconds"])
-        assert minutes == pytest.approx(init["total_minutes_data_and_training"] + card["training"]["seconds"] / 60)
-    else:  # 30 + 8 rounds after a 38.5-min model (that of commit 7537ccd), each over 2 min with its data, then a
-        assert minutes > 38 + 38 * 2  # fine-tune
-        # on the loops of both phases' last five rounds (models/recipes/nirc2-vortex-20-long.sh): five over the
-        # committed low-flux recipe, five over the mixed one
-        low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
-        mixed = load_recipe("mixed").model_dump(mode="json")
-        sets = card["data"]["datasets"]
-        assert [d["recipe"] for d in sets] == [low] * 5 + [mixed] * 5 and card["data"]["pairs"] == 300_000
-        assert [d["seed"] for d in sets] == [104, 105, 106, 107, 108, 36, 37, 38, 39, 40]
+    # models/recipes/nirc2-vortex-20.sh
+    assert minutes <= 45  # the issue's bar, every step counted
+    assert card["training"]["settings"]["precision"] == "bf16"
+    # a first training and the mean of five mixed on-policy rounds; four low-flux rounds from that mean and
+    # their mean; that mean fine-tuned on the nine rounds' loops together
+    init, sets = card["init"], card["data"]["datasets"]
+    rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
+    assert init["name"] == "mean" and [a["name"] for a in init["averaged"]] == ["r1", "r2", "r3", "r4"]
+    # the chain from the mean: its card is its last round's (that round's command), then rounds 3, 2, 1
+    assert rounds[-1] is init and [r["weights_sha256"] for r in rounds[:3]] == \
+        [a["weights_sha256"] for a in init["averaged"][:3]]
+    made = first["loop_rounds"]["made"]
+    assert first["loop_rounds"]["rounds"] == 5 and len(first["averaged"]) == 5 and made[0]["pairs"] == 200_000
+    low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
+    mixed = load_recipe("mixed").model_dump(mode="json")
+    assert [d["recipe"] for d in sets] == [mixed] * 5 + [low] * 4 and card["data"]["pairs"] == 270_000
+    assert [d["seed"] for d in sets] == [1, 2, 3, 4, 5, 101, 102, 103, 104]
+    # each loop steered by the model before it: the mixed rounds' models, then the mean, then each low-flux round
+    policies = [m["weights_sha256"] for m in made[:5]] + [first["weights_sha256"]] + \
+        [r["weights_sha256"] for r in rounds[:3]]
+    assert [d["policy"]["weights_sha256"] for d in sets] == policies
+    # the loops' generation is in the rounds' cards, so in the initial model's cost: not counted twice
+    assert card["training"]["generation_seconds_counted_before"] == pytest.approx(card["data"]["generation_seconds"])
+    assert minutes == pytest.approx(init["total_minutes_data_and_training"] + card["training"]["seconds"] / 60)
 
 
 def test_the_tried_small_rounds_recipe_runs_its_rounds_on_the_rounds_recipe(tmp_path):
@@ -613,3 +604,34 @@ def test_the_tried_small_rounds_recipe_runs_its_rounds_on_the_rounds_recipe(tmp_
     assert rounds.photons_per_frame == (3e5, 3e7) and rounds.ideal_fraction == 0.15 and rounds.noise_free_fraction == 0.4
     loops = ",".join(f"data/nirc2-vortex-20-v5/rounds/nirc2-vortex-20-mean-loop{k}" for k in range(8, 13))
     assert f"--data {loops} " in last and "--out data/nirc2-vortex-20-v5/nirc2-vortex-20 " in last
+
+
+def test_the_onnx_graph_is_exported_once_into_the_cache_and_rebuilt_when_stale(tiny_model, tiny_instrument,
+                                                                               tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from lowfc.cli import app
+    from lowfc.learning import model_dir
+
+    monkeypatch.setenv("LOWFC_CACHE_DIR", str(tmp_path / "cache"))
+    model = _copy(tiny_model, tmp_path / "model")
+    assert sorted(p.name for p in model.iterdir()) == ["card.json", "weights.safetensors"]  # no graph in git
+    exports = []
+    real = model_dir.export_onnx
+    monkeypatch.setattr(model_dir, "export_onnx", lambda net: exports.append(1) or real(net))
+    first = model_dir.onnx_graph(model)
+    assert model_dir.onnx_graph(model) == first and len(exports) == 1  # the second load reads the cache
+    cached = next((tmp_path / "cache" / "onnx").glob("*.onnx"))
+    cached.write_bytes(cached.read_bytes()[:1000])  # truncated: its hash no longer matches, rebuilt
+    assert model_dir.onnx_graph(model) == first and len(exports) == 2
+    _, net = model_dir.load_network(model)
+    with torch.no_grad():
+        next(net.parameters()).add_(1.0)
+    model_dir.save_model(model, net, model_dir.load_card(model))  # new weights: a new graph, not the old one
+    assert model_dir.onnx_graph(model) != first
+    est = load_td_estimator(model, tiny_instrument)
+    assert est.num_modes == tiny_instrument.num_modes
+    res = CliRunner().invoke(app, ["models", "export", str(model), "--out", str(tmp_path / "g.onnx")])
+    assert res.exit_code == 0 and (tmp_path / "g.onnx").read_bytes() == model_dir.onnx_graph(model), res.output
+    res = CliRunner().invoke(app, ["models", "export", str(tmp_path)])
+    assert res.exit_code == 2 and "card.json is missing" in res.output
