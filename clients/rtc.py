@@ -7,7 +7,7 @@
         while True:
             rtc.publish_frame(camera.read())    # frame_id and the command in effect are filled in
 
-The client speaks the wire format of the README (``lowfc.daemon.codec``): frames as raw
+The client speaks the wire format of docs/operators.md (``lowfc.daemon.codec``): frames as raw
 little-endian bytes with a JSON attachment, commands as float64 coefficients (absolute
 offsets: applying the latest one is always right, a lost one heals itself).
 

@@ -740,7 +740,7 @@ def train(
         help="the rounds' loops run on this recipe's instruments (a name or a JSON file, as --recipe; "
              "default: the first training data's recipe)")] = None,
 ):
-    """Train a Tokyo Drift model into a model directory (card, safetensors weights, ONNX)."""
+    """Train a Tokyo Drift model into a model directory (card and safetensors weights; its ONNX graph cached)."""
     from rich.console import Console
 
     from .learning.train import TrainSettings

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# TRIED, NOT SHIPPED (docs/results.md, Tokyo Drift: TD alone with it converged far less often than with the
+# TRIED, NOT SHIPPED (CHANGELOG.md, Tokyo Drift: TD alone with it converged far less often than with the
 # shipped model, with the higher orders and at 1e6 photons). A nirc2-vortex-20 with more, smaller on-policy
 # rounds from a smaller first training, in 30.9 min of its card (33.0 min of wall time from nothing) on 2 cores,
 # torch in bfloat16 autocast:

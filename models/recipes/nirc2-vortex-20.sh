@@ -16,7 +16,7 @@
 # (commit 5823edc) was this recipe with LAST_EPOCHS=3 and WORK=data/v8; the one before that (commit 3324f64),
 # with every round and the last step at 5e-4 too.
 # LOW_RECIPE and LOW: another recipe for step 2's rounds, and the directory they go to (a variant tried with
-# models/recipes/nirc2-rounds.json, docs/results.md). ROUND_LR= (empty), LAST_LR=5e-4 and LAST_EPOCHS=3 with
+# models/recipes/nirc2-rounds.json, CHANGELOG.md). ROUND_LR= (empty), LAST_LR=5e-4 and LAST_EPOCHS=3 with
 # WORK=data/nirc2-vortex-20-v4 are the chain of the model of commit 3324f64.
 # The recipe before this one (the shipped model of commit e81e684: 5 mixed rounds, their mean trained 6 epochs
 # on their loops, in float32 on one thread) is `git show e81e684:models/recipes/nirc2-vortex-20.sh`.

@@ -285,7 +285,7 @@ PRESETS["subaru-vampires-vvc"] = _variant(
                  "lyot_stop": {"kind": "circular", "outer_diameter_fraction": 0.9, "inner_diameter_fraction": 0.35}},
 )
 
-# The instrument of Tokyo Drift's second model (vampires-vvc-35, docs/results.md): the paper's
+# The instrument of Tokyo Drift's second model (vampires-vvc-35, tried and not shipped: CHANGELOG.md): the paper's
 # VAMPIRES vector vortex with 35 modes in F750.
 PRESETS["subaru-vampires-vvc-35"] = _variant(
     PRESETS["subaru-vampires-vvc"], name="subaru-vampires-vvc-35",

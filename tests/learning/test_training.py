@@ -594,7 +594,7 @@ def test_the_shipped_model_verifies_fits_its_instrument_and_carries_its_campaign
 
 
 def test_the_tried_small_rounds_recipe_runs_its_rounds_on_the_rounds_recipe(tmp_path):
-    """models/recipes/nirc2-vortex-20-small-rounds.sh (tried, not shipped; docs/results.md), run with a lowfc that
+    """models/recipes/nirc2-vortex-20-small-rounds.sh (tried, not shipped; CHANGELOG.md), run with a lowfc that
     only writes down its arguments: the first training with 12 rounds over nirc2-rounds.json, then the last step
     on the last five rounds' loops, written away from the shipped model."""
     first, last = _run_recipe_logging_its_commands("nirc2-vortex-20-small-rounds.sh", tmp_path)
