@@ -4,7 +4,8 @@ A ``lowfc serve`` process (its own ports, state file and models directory) runs 
 instrument; this process is its camera. A render thread applies the latest DM command to an
 Instrument and renders a frame ``render_hz`` times a second; the camera publishes the latest
 render at ``rate_hz`` with a new frame_id each time (a fast camera over a slowly changing scene),
-and mixes in a fraction ``malformed`` of messages that are not frames (deep nesting, a list for a
+naming the command its render applied (it holds its frames between the first command and the
+first render under one, as a camera that names commands must), and mixes in a fraction ``malformed`` of messages that are not frames (deep nesting, a list for a
 dtype, a 5000-digit frame_id, broken JSON, a wrong size...) and a fraction ``implausible`` of
 frames with a valid header over bad content (byte-swapped pixels, structureless noise, -1e30
 pixels, NaN, a far-future or a stale timestamp). Frames go out with congestion control BLOCK, so
@@ -153,13 +154,19 @@ class _Camera:
     def put(self, payload: bytes, attachment: bytes | None) -> None:
         self.pub.put(payload, attachment=attachment) if attachment is not None else self.pub.put(payload)
 
-    def good(self, frame_id: int) -> None:
+    def good(self, frame_id: int) -> bool:
+        """Publish the latest render as frame ``frame_id``; False where it was held."""
         from ..daemon.codec import encode_frame
 
         with self._lock:
-            frame, applied = self.frame, self.applied
+            frame, applied, commanded = self.frame, self.applied, self._latest is not None
+        if applied is None and commanded:
+            # the render predates the first command: a frame without a command id would be taken as
+            # under the latest command (a camera that names none), so a camera that names them holds it
+            return False
         cid, epoch = (None, None) if applied is None else applied
         self.put(*encode_frame(frame, frame_id, time.time_ns(), 0.001, cid, "soak", self.epoch, epoch))
+        return True
 
     def close(self) -> None:
         self._stop.set()
@@ -242,10 +249,9 @@ def run(json_path: str | None = None, *, seconds: float = 600.0, rate_hz: float 
                                              None, "soak", camera.epoch))
                     bad_ids.add(frame_id)
                 else:
-                    kind = "good"
-                    camera.good(frame_id)
+                    kind = "good" if camera.good(frame_id) else "held"
                 kinds[kind] = kinds.get(kind, 0) + 1
-                sent += 1
+                sent += kind != "held"
                 if now >= next_sample:
                     next_sample += 1.0
                     samples.append(_sample(http, base, proc.pid, now - t0, inst))

@@ -114,14 +114,17 @@ class IntegratorController:
         """Integrate one ModalEstimate into the next absolute command.
 
         ``command_in_effect``: the command during the frame the estimate measured (None: the latest).
+        The next command corrects the command in effect, not the latest one: a camera slower than
+        the loop (or behind it) repeats a measurement of one DM state frame after frame, and
+        integrating each would apply it at an effective gain of 1 (and an unresolved sign at full
+        gain); from the command in effect every frame of one state asks for the same command.
         """
         c = np.asarray(estimate.coefficients_rad, dtype=np.float64)
         if c.shape != (self.dm.num_modes,) or not np.all(np.isfinite(c)):
             raise ValueError(f"an estimate has {self.dm.num_modes} finite coefficients, got shape {c.shape}")
-        if command_in_effect is not None:
-            c = c + (self.command_rad - np.asarray(command_in_effect, dtype=np.float64))
+        base = self.command_rad if command_in_effect is None else np.asarray(command_in_effect, dtype=np.float64)
         gain = self.gain if estimate.sign_resolved else min(self.gain, self.first_step_gain)
-        target = self.leak * self.command_rad - gain * c
+        target = self.leak * base - gain * c
         if estimate.probe_rad is not None:
             target = target + np.asarray(estimate.probe_rad, dtype=np.float64)
         command, report = self.dm.clip(target)

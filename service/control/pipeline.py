@@ -39,7 +39,7 @@ from .limits import DmResponse, EstimateGate, FrameReference, FrameSequence, Loo
 
 __all__ = ["LoopState", "Pipeline", "PipelineEvent", "StepResult"]
 
-_KEPT_COMMANDS = 64
+_KEPT_COMMANDS = 1024  # a second of commands at 1 kHz: a frame naming an older one is refused
 
 
 class LoopState(str, Enum):
@@ -279,6 +279,22 @@ class Pipeline:
         entry = self._commands.get(self._last_command_id)
         return None if entry is None else entry[0]
 
+    def _forgotten_command(self, dm_command_id: int | None, dm_command_epoch, what: str) -> Refusal | None:
+        """A frame naming one of this run's commands older than those kept: its DM state is unknown, and an
+        estimate taken as under the latest command would be integrated again on every such frame."""
+        if dm_command_id is None or not self._commands or dm_command_epoch not in (None, self.epoch):
+            return None
+        restored = self._restored
+        if restored is not None and dm_command_id == restored[1]:
+            return None
+        oldest = next(iter(self._commands))
+        if dm_command_id >= oldest:
+            return None
+        return Refusal("dm-command-forgotten", f"{what} was taken under DM command {dm_command_id}, older than the "
+                                               f"last {len(self._commands)} published ({oldest}..."
+                                               f"{self._last_command_id}): the DM or the camera is far behind",
+                       {"dm_command_id": dm_command_id, "oldest_kept": oldest})
+
     def _timeout_s(self, limit: float | None) -> float | None:
         """A watchdog time, never shorter than three exposures of the camera."""
         return None if limit is None else max(limit, 3.0 * self._last_exposure_s)
@@ -352,6 +368,9 @@ class Pipeline:
         if isinstance(checked, Refusal):
             return self._refuse(frame_id, checked, arrived)
         power, stats, mask, restart = checked
+        refusal = self._forgotten_command(dm_command_id, dm_command_epoch, what)
+        if refusal is not None:
+            return self._refuse(frame_id, refusal, arrived)
         events = arrived + self._restart_events(restart, frame_id, camera_epoch)
         self.sequence.accept(frame_id, t_acq_ns, camera_epoch)
         in_effect = self._command_in_effect(dm_command_id, dm_command_epoch)

@@ -71,16 +71,20 @@ def test_the_step_limit_scales_a_large_change_and_keeps_its_direction():
         IntegratorController(ModalDM(10, 3.0, 6.0), max_step_rad=0.0)
 
 
-def test_a_frame_under_an_older_command_asks_only_for_the_correction_still_missing():
-    """The residual measured under command C_eff, carried to the latest command C: e + (C - C_eff)."""
-    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.5)
+def test_frames_of_one_dm_state_ask_for_one_command_from_the_command_in_effect():
+    """A camera slower than the loop shows one DM state frame after frame: each asks for
+    C_eff - g e, the same command, not a further step; an unresolved sign keeps its first-step gain."""
+    ctl = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.5, first_step_gain=0.2)
     aberration = np.full(10, 0.2)
-    c_eff = ctl.command_rad.copy()
+    c_eff = np.full(10, -0.05)
+    ctl.reset(c_eff)
     e = aberration + c_eff  # the residual in a frame taken under c_eff
-    ctl.update(est(e), c_eff)
-    for _ in range(20):  # the camera keeps showing the old DM state: the command goes to -aberration, no further
+    for _ in range(21):
         ctl.update(est(e), c_eff)
-    np.testing.assert_allclose(ctl.command_rad, -aberration, atol=1e-5)
+    np.testing.assert_allclose(ctl.command_rad, c_eff - 0.5 * e, atol=1e-12)
+    for _ in range(21):
+        ctl.update(est(e, resolved=False), c_eff)
+    np.testing.assert_allclose(ctl.command_rad, c_eff - 0.2 * e, atol=1e-12)
     plain = IntegratorController(ModalDM(10, 3.0, 6.0), gain=0.5)
     for _ in range(21):
         plain.update(est(e))

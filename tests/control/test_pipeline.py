@@ -182,9 +182,37 @@ def test_a_frame_is_paired_with_the_command_in_effect_during_it(pipeline, instru
     np.testing.assert_allclose(spy.changes[1], -0.05)  # command 1 - zero
     # under command 1 again: frame 2 shows the same DM state, so the pair is frame 1's (zero), with diversity
     np.testing.assert_allclose(spy.changes[2], -0.05)
-    # command 3 is -0.125: frame 3 measured command 1's state, carried to command 2's (-0.1) before integrating
-    np.testing.assert_allclose(spy.changes[3], -0.075)  # command 3 against command 1 (-0.05)
+    # command 3 is -0.1, as command 2: frame 3 measured command 1's state again, and asks for the same
+    # correction of it (a further step would integrate one measurement twice)
+    np.testing.assert_allclose(spy.changes[3], -0.05)  # command 3 against command 1 (-0.05)
+    np.testing.assert_allclose(r3.command_rad, r2.command_rad)
     assert r3.command_id == 3 and r2.command_id == 2 and r4.command_id == 4
+
+
+def test_a_camera_far_behind_the_loop_still_converges_and_a_forgotten_command_is_refused(instrument):
+    """The camera renders the DM once every 200 frames (a fast camera, a slow DM), each frame naming the
+    command its render applied: the loop converges in a few renders; a frame naming a command older
+    than those kept is refused (its DM state is unknown), not taken as under the latest."""
+    est = make_estimator("2f2f", instrument)
+    pipe = Pipeline({"2f2f": est}, "2f2f", IntegratorController(instrument.dm, gain=0.5),
+                    FrameCalibration.from_detector_config(instrument.config.detector))
+    instrument.set_aberration(instrument.random_aberration(0.3, np.random.default_rng(0)))
+    pipe.set_state("closed")
+    frame, applied, latest = instrument.frame(), None, None
+    for k in range(1, 1601):
+        if k % 200 == 0 and latest is not None:
+            instrument.apply_dm(latest[1])
+            frame, applied = instrument.frame(), latest[0]
+        if latest is not None and applied is None:
+            continue  # a render before the first command's: held, as a camera naming commands does
+        res = pipe.step(frame, k, applied)
+        assert res.accepted, res.reject_message
+        if res.command_id is not None:
+            latest = (res.command_id, res.command_rad)
+    assert pipe.state is LoopState.CLOSED and instrument.residual_rms_rad < 0.05
+    res = pipe.step(frame, 1601, latest[0] - 1100)
+    assert not res.accepted and res.reject_reason == "dm-command-forgotten" and res.command_id is None
+    assert "far behind" in res.reject_message
 
 
 def test_an_estimator_exception_opens_the_loop(pipeline, instrument):
