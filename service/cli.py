@@ -793,10 +793,10 @@ def train(
                                resume, console, rank_data=rank_data, init_model=init)
     except (ValueError, RuntimeError, FileNotFoundError) as e:
         _fail(str(e))
-    t = card["training"]
-    if "parameters" not in card:  # a rank other than 0 of a distributed run: rank 0 wrote the model
+    if card is None:  # a rank other than 0 of a distributed run: rank 0 wrote the model
         return
-    console.print(f"wrote {out}: {card['parameters']} parameters, best epoch {t['best_epoch']} "
+    t = card.training
+    console.print(f"wrote {out}: {card.parameters} parameters, best epoch {t['best_epoch']} "
                   f"({t['stopped']}), {t['total_minutes_data_and_training']:.1f} min with the data")
 
 

@@ -125,8 +125,8 @@ def time_td_ensemble(dirs: list[str], repeats: int = 200, seed: int = 0) -> list
     pairs = _pairs(inst, seed, 1.0, 0.3)
     base = {"algorithm": "td", "model": ests["fp32"].model_name, "members": len(dirs),
             "views": [m.views.size for m in ests["fp32"].members], "frame_px": inst.frame_shape[0],
-            "modes": inst.num_modes, "parameters": sum(c["parameters"] for c in cards),
-            "weights_mb": sum(c["files"][WEIGHTS]["bytes"] for c in cards) / 1e6}
+            "modes": inst.num_modes, "parameters": sum(c.parameters for c in cards),
+            "weights_mb": sum(c.files[WEIGHTS].bytes for c in cards) / 1e6}
     timed = {p: [] for p in PRECISIONS}
     for _ in range(2):  # in turns
         for p in PRECISIONS:
@@ -158,8 +158,8 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
             for v in ("group", "half-turn", "single") for p in ("fp32", "int8")}
     est = ests["fp32", "group"]
     pairs = _pairs(inst, seed, 1.0, 0.3)
-    base = {"algorithm": "td", "model": card["name"], "frame_px": inst.frame_shape[0], "modes": inst.num_modes,
-            "parameters": card["parameters"], "weights_mb": card["files"][WEIGHTS]["bytes"] / 1e6}
+    base = {"algorithm": "td", "model": card.name, "frame_px": inst.frame_shape[0], "modes": inst.num_modes,
+            "parameters": card.parameters, "weights_mb": card.files[WEIGHTS].bytes / 1e6}
     # one pair at a time, as the loop runs (int8's activations are quantised per call, a batch at once)
     coeff = {k: np.array([e.estimate(*x).coefficients_rad for x in pairs]) for k, e in ests.items()}
     threads = torch.get_num_threads()

@@ -28,7 +28,7 @@ def _network_config(model: str | None):
         return NetworkConfig(frame_shape=(64, 64), num_modes=20, in_channels=3)
     from ..learning.model_dir import load_card
 
-    return NetworkConfig.from_dict(load_card(model)["network"])
+    return NetworkConfig.from_dict(load_card(model).network)
 
 
 def _case(config, layout: str, precision: str, batch: int, steps: int, seed: int):

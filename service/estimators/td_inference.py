@@ -1,5 +1,5 @@
-"""What Tokyo Drift's inference needs, beside the network: the input map, the symmetry views, the
-sign-flip resolution, and what a model card says of them.
+"""What Tokyo Drift's inference needs, beside the network: the input map, the symmetry views and the
+sign-flip resolution (what a model card says of them: ``lowfc.estimators.card``).
 
 Training (``lowfc.learning``) imports these; the estimator never imports training. numpy only:
 the map and the symmetries also act on torch tensors, through the tensors' own methods, so that
@@ -23,9 +23,8 @@ import numpy as np
 if TYPE_CHECKING:  # training's tensors, in annotations only
     import torch
 
-__all__ = ["FrameSymmetry", "HiddenSignFlip", "InputNormalisation", "SymmetryViews", "VIEWS", "card_flip_group",
-           "card_symmetries", "group_flip", "pair_estimate", "resolve_sign_flip", "reverse_pair", "symmetry_group",
-           "view_symmetries"]
+__all__ = ["FrameSymmetry", "HiddenSignFlip", "InputNormalisation", "SymmetryViews", "VIEWS", "group_flip",
+           "pair_estimate", "resolve_sign_flip", "reverse_pair", "symmetry_group", "view_symmetries"]
 
 
 def _is_tensor(x) -> bool:
@@ -220,12 +219,6 @@ def symmetry_group(symmetries) -> list[FrameSymmetry]:
     return sorted(elements.values(), key=lambda e: (len(e.frame_axes), e.frame_axes))
 
 
-def card_symmetries(card: dict) -> list[FrameSymmetry]:
-    """The frame symmetries a model card lists (``training.augmentation``: found on its nominal
-    instrument and trained with); none for a card without them."""
-    return [FrameSymmetry.from_dict(d) for d in (card.get("training") or {}).get("augmentation") or []]
-
-
 def view_symmetries(symmetries, views: str) -> list[FrameSymmetry]:
     """What an estimate is averaged over (``SymmetryViews`` of the result): "group", every
     element of ``symmetries``' group; "half-turn", the element that turns the frame by half a turn,
@@ -356,16 +349,3 @@ def pair_estimate(run, inputs: np.ndarray, change_rad: np.ndarray, actuation_sca
     coeff[:, group] *= s
     logit[:, group] *= s
     return coeff, logit
-
-
-def card_flip_group(card: dict, num_modes: int) -> np.ndarray:
-    """The mode positions of a model card's ``sign_flip_group`` (empty without one), checked."""
-    group = card.get("sign_flip_group")
-    if group is None:
-        return np.zeros(0, dtype=int)
-    modes = group.get("modes") if isinstance(group, dict) else None
-    if (not isinstance(modes, list) or not all(isinstance(j, int) and not isinstance(j, bool) for j in modes)
-            or len(set(modes)) != len(modes) or any(not 0 <= j < num_modes for j in modes)):
-        raise ValueError(f"the card's sign_flip_group must be {{'modes': [distinct positions among the {num_modes} "
-                         f"corrected modes], ...}}, got {group!r}")
-    return np.asarray(modes, dtype=int)

@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .td_inference import (VIEWS, HiddenSignFlip, InputNormalisation, SymmetryViews, card_flip_group, card_symmetries,
-                           pair_estimate, resolve_sign_flip, view_symmetries)
+from .card import ModelCard
+from .td_inference import VIEWS, HiddenSignFlip, SymmetryViews, pair_estimate, resolve_sign_flip, view_symmetries
 from .base import Estimator, ModalEstimate, diversity_probe
 
 __all__ = ["PRECISIONS", "VIEWS", "TokyoDrift", "TokyoDriftEnsemble"]
@@ -50,16 +50,15 @@ PRECISIONS = ("fp32", "int8")  # of the dense layers (see the module docstring)
 class TokyoDrift(Estimator):
     name = "td"
 
-    def __init__(self, card: dict, onnx_bytes: bytes, probe_rms_rad: float = 0.1, threads: int = 1,
+    def __init__(self, card: ModelCard, onnx_bytes: bytes, probe_rms_rad: float = 0.1, threads: int = 1,
                  probe_seed: int = 0, min_diversity_rad: float = 1e-6, precision: str = "fp32", views: str = "group"):
         import onnxruntime as ort
 
-        ny, nx = card["frame_shape"]
-        modes = card["modes"]
-        super().__init__((ny, nx), modes["num_modes"], modes.get("first_noll", 2))
+        ny, nx = card.frame_shape
+        super().__init__((ny, nx), card.modes.num_modes, card.modes.first_noll)
         self.card = card
-        self.model_name = card.get("name")
-        self.norm = InputNormalisation(**card["normalisation"])
+        self.model_name = card.name
+        self.norm = card.input_normalisation()
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         self.precision = precision  # what the graph given is: made by model_dir.load_td_estimator
@@ -72,12 +71,12 @@ class TokyoDrift(Estimator):
         except Exception as e:  # ONNX Runtime raises its own types for a malformed graph
             raise ValueError(f"the model's ONNX graph cannot be loaded: {e}") from None
         self._check_graph(ny, nx)
-        self.flip_group = card_flip_group(card, self.num_modes)
+        self.flip_group = card.flip_group()
         if views not in VIEWS:
             raise ValueError(f"views must be one of {', '.join(VIEWS)}, got {views!r}")
         self._views_asked = views
         try:
-            self.views = SymmetryViews([] if self.flip_group.size else view_symmetries(card_symmetries(card), views),
+            self.views = SymmetryViews([] if self.flip_group.size else view_symmetries(card.symmetries(), views),
                                        self.num_modes)
         except HiddenSignFlip:  # trained with symmetries that hide a sign, without --resolve-flip: one view
             self.views = SymmetryViews([], self.num_modes)

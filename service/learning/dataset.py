@@ -57,7 +57,7 @@ class LoopPolicy(BaseModel):
     def of_model(cls, directory, **kw) -> "LoopPolicy":
         from .model_dir import WEIGHTS, ModelDirectoryError, load_card
 
-        sha = load_card(directory)["files"].get(WEIGHTS, {}).get("sha256")
+        sha = load_card(directory).file_sha256(WEIGHTS)
         if sha is None:
             raise ModelDirectoryError(f"{directory}: the card gives no sha256 for {WEIGHTS}")
         return cls(model=str(directory), weights_sha256=sha, **kw)
@@ -68,16 +68,16 @@ class LoopPolicy(BaseModel):
         import torch
 
         from .model_dir import WEIGHTS, ModelDirectoryError, check_matches, load_network
-        from ..estimators.td_inference import InputNormalisation, card_flip_group, pair_estimate
+        from ..estimators.td_inference import pair_estimate
 
         card, net = load_network(self.model)
-        if card["files"][WEIGHTS]["sha256"] != self.weights_sha256:
+        if card.file_sha256(WEIGHTS) != self.weights_sha256:
             raise ModelDirectoryError(f"{self.model} is not the model this dataset was made with (its weights "
                                       f"changed): make the data with it again, in another directory")
         check_matches(card, instrument)
-        norm = InputNormalisation(**card["normalisation"])
+        norm = card.input_normalisation()
 
-        group = card_flip_group(card, card["modes"]["num_modes"])
+        group = card.flip_group()
 
         @torch.no_grad()
         def run(x, a):

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from ..estimators.card import CARD_FORMAT, SCHEMA_VERSION, CardError, ModelCard
 from .network import NetworkConfig, TokyoDriftNet
 
 __all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_card", "load_network", "load_td",
@@ -33,7 +34,6 @@ __all__ = ["CARD", "ModelDirectoryError", "check_matches", "export_onnx", "load_
            "list_models", "td_model_list", "write_card"]
 
 CARD, WEIGHTS, ONNX = "card.json", "weights.safetensors", "model.onnx"
-CARD_FORMAT = "lowfc-td-model/1"
 
 
 class ModelDirectoryError(ValueError):
@@ -97,7 +97,7 @@ def quantize_dense_int8(onnx_bytes: bytes) -> bytes:
         root.removeFilter(advice)
 
 
-def save_model(directory, net: TokyoDriftNet, card: dict) -> dict:
+def save_model(directory, net: TokyoDriftNet, card: dict | ModelCard) -> ModelCard:
     """Write the weights and the card (with the weights' hash and the parameter count), and the ONNX export
     into the cache; returns the card."""
     from safetensors.torch import save_file
@@ -105,8 +105,11 @@ def save_model(directory, net: TokyoDriftNet, card: dict) -> dict:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(d / WEIGHTS))
-    card = {**card, "format": CARD_FORMAT, "network": net.config.to_dict(), "parameters": net.num_parameters(),
-            "files": {WEIGHTS: {"sha256": _sha256(d / WEIGHTS), "bytes": (d / WEIGHTS).stat().st_size}}}
+    base = card.to_dict() if isinstance(card, ModelCard) else dict(card)
+    card = ModelCard.from_dict({**base, "format": CARD_FORMAT, "schema_version": SCHEMA_VERSION,
+                                "network": net.config.to_dict(), "parameters": net.num_parameters(),
+                                "files": {WEIGHTS: {"sha256": _sha256(d / WEIGHTS),
+                                                    "bytes": (d / WEIGHTS).stat().st_size}}}, f"{d}'s card")
     _cache_put(_cache_key(card), export_onnx(net))
     return write_card(d, card)
 
@@ -119,9 +122,9 @@ def onnx_cache_dir(root=None) -> Path:
     return Path(root) / "onnx"
 
 
-def _cache_key(card: dict) -> str:
+def _cache_key(card: ModelCard) -> str:
     """A graph's name in the cache: its weights' hash and its network's configuration (what the export reads)."""
-    what = json.dumps({"weights": card["files"][WEIGHTS]["sha256"], "network": card["network"]}, sort_keys=True)
+    what = json.dumps({"weights": card.file_sha256(WEIGHTS), "network": card.network}, sort_keys=True)
     return hashlib.sha256(what.encode()).hexdigest()
 
 
@@ -148,12 +151,12 @@ def _cache_put(key: str, graph: bytes, root=None) -> None:
         pass
 
 
-def onnx_graph(directory, card: dict | None = None, cache_dir=None) -> bytes:
+def onnx_graph(directory, card: ModelCard | None = None, cache_dir=None) -> bytes:
     """The model's ONNX graph: from the cache, or exported from its weights (checked against the card's hash,
     always) into it; an older directory's own ``model.onnx`` where the card lists one and it is there."""
     d = Path(directory)
     card = load_card(d) if card is None else card
-    if ONNX in card["files"] and (d / ONNX).exists():  # an older model directory, its graph in it
+    if ONNX in card.files and (d / ONNX).exists():  # an older model directory, its graph in it
         p = _verified(d, card, ONNX)
         try:
             return p.read_bytes()
@@ -168,12 +171,12 @@ def onnx_graph(directory, card: dict | None = None, cache_dir=None) -> bytes:
     return graph
 
 
-def write_card(directory, card: dict) -> dict:
+def write_card(directory, card: ModelCard) -> ModelCard:
     """Write a model directory's card.json whole (a temporary file renamed); the weights are not
     touched, so their hashes in the card stay valid. Returns the card."""
     d = Path(directory)
     tmp = d / (CARD + ".part")
-    tmp.write_text(json.dumps(card, indent=1))
+    tmp.write_text(json.dumps(card.to_dict(), indent=1))
     os.replace(tmp, d / CARD)
     return card
 
@@ -193,7 +196,8 @@ def _inside(directory: Path, name: str) -> Path:
     return p
 
 
-def load_card(directory) -> dict:
+def load_card(directory) -> ModelCard:
+    """A model directory's card, typed and migrated (ModelDirectoryError naming what is wrong)."""
     d = Path(directory)
     try:
         present = (d / CARD).exists()
@@ -203,24 +207,21 @@ def load_card(directory) -> dict:
         raise ModelDirectoryError(f"{d} is not a model directory: {CARD} is missing")
     p = _inside(d, CARD)
     try:
-        card = json.loads(p.read_text())
+        data = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ModelDirectoryError(f"{p} is not valid JSON: {e}") from None
     except OSError as e:
         raise ModelDirectoryError(f"{p} cannot be read: {e}") from None
-    if not isinstance(card, dict) or card.get("format") != CARD_FORMAT:
-        raise ModelDirectoryError(f"{p}: format is {card.get('format') if isinstance(card, dict) else None!r}, "
-                                  f"expected {CARD_FORMAT!r}")
-    for k in ("preset", "modes", "frame_shape", "normalisation", "network", "files"):
-        if k not in card:
-            raise ModelDirectoryError(f"{p}: the card has no {k!r} field")
-    return card
+    try:
+        return ModelCard.from_dict(data, str(p))
+    except CardError as e:
+        raise ModelDirectoryError(str(e)) from None
 
 
-def _verified(directory: Path, card: dict, name: str) -> Path:
+def _verified(directory: Path, card: ModelCard, name: str) -> Path:
     """The file ``name`` of the model directory, resolved inside it, its SHA-256 the card's."""
     p = _inside(directory, name)
-    want = card["files"].get(name, {}).get("sha256")
+    want = card.file_sha256(name)
     if want is None:
         raise ModelDirectoryError(f"{directory}: the card gives no sha256 for {name}")
     try:
@@ -232,19 +233,19 @@ def _verified(directory: Path, card: dict, name: str) -> Path:
     return p
 
 
-def read_model(directory, cache_dir=None) -> tuple[dict, bytes]:
+def read_model(directory, cache_dir=None) -> tuple[ModelCard, bytes]:
     """(card, ONNX bytes) of a model directory (``onnx_graph``)."""
     card = load_card(directory)
     return card, onnx_graph(directory, card, cache_dir)
 
 
-def load_network(directory, card: dict | None = None) -> tuple[dict, TokyoDriftNet]:
+def load_network(directory, card: ModelCard | None = None) -> tuple[ModelCard, TokyoDriftNet]:
     """(card, torch network) of a model directory, the weights checked against their hash."""
     from safetensors.torch import load_file
 
     d = Path(directory)
     card = load_card(d) if card is None else card
-    net = TokyoDriftNet(NetworkConfig.from_dict(card["network"]))
+    net = TokyoDriftNet(NetworkConfig.from_dict(card.network))
     try:
         net.load_state_dict(load_file(str(_verified(d, card, WEIGHTS))))
     except RuntimeError as e:
@@ -252,32 +253,32 @@ def load_network(directory, card: dict | None = None) -> tuple[dict, TokyoDriftN
     return card, net.eval()
 
 
-def trained_instrument(card: dict):
+def trained_instrument(card: ModelCard):
     """The InstrumentConfig a model was trained for: its card's ``instrument``, or, for a card
     that records none, its ``preset``."""
     from ..optics.presets import InstrumentConfig, get_preset
 
-    if not isinstance(card.get("instrument"), dict):
+    if card.instrument is None:
         try:
-            return get_preset(card.get("preset"))
+            return get_preset(card.preset)
         except ValueError as e:
-            raise ModelDirectoryError(f"model {card.get('name')!r}: the card records no instrument, and its preset "
+            raise ModelDirectoryError(f"model {card.name!r}: the card records no instrument, and its preset "
                                       f"is not known here: {e}") from None
     try:
-        return InstrumentConfig.model_validate(card["instrument"])
+        return InstrumentConfig.model_validate(card.instrument)
     except ValueError as e:
-        raise ModelDirectoryError(f"model {card.get('name')!r}: the card's instrument is not valid: {e}") from None
+        raise ModelDirectoryError(f"model {card.name!r}: the card's instrument is not valid: {e}") from None
 
 
-def check_matches(card: dict, instrument) -> None:
+def check_matches(card: ModelCard, instrument) -> None:
     """Raise ModelDirectoryError naming the first field where the card and the instrument differ."""
     want = {"preset": instrument.config.name, "modes.num_modes": instrument.num_modes,
             "modes.first_noll": instrument.first_noll, "frame_shape": list(instrument.frame_shape),
             "coronagraph": instrument.config.coronagraph.kind}
-    have = {"preset": card.get("preset"), "modes.num_modes": card.get("modes", {}).get("num_modes"),
-            "modes.first_noll": card.get("modes", {}).get("first_noll"), "frame_shape": list(card.get("frame_shape", [])),
-            "coronagraph": card.get("coronagraph", want["coronagraph"])}
-    cfg, ci = instrument.config, card.get("instrument") or {}
+    have = {"preset": card.preset, "modes.num_modes": card.modes.num_modes, "modes.first_noll": card.modes.first_noll,
+            "frame_shape": list(card.frame_shape),
+            "coronagraph": want["coronagraph"] if card.coronagraph is None else card.coronagraph}
+    cfg, ci = instrument.config, card.instrument or {}
     optics = {"band.name": cfg.band.name, "coronagraph.charge": cfg.coronagraph.charge,
               "detector.pixel_scale_mas": cfg.detector.pixel_scale_mas, "detector.binning": cfg.detector.binning,
               "telescope_diameter_m": cfg.telescope_diameter_m}
@@ -289,7 +290,7 @@ def check_matches(card: dict, instrument) -> None:
             want[k], have[k] = v, node
     for k in want:
         if have[k] != want[k]:
-            raise ModelDirectoryError(f"model {card.get('name')!r} was trained for {k} = {have[k]!r}; "
+            raise ModelDirectoryError(f"model {card.name!r} was trained for {k} = {have[k]!r}; "
                                       f"the running instrument has {want[k]!r}")
 
 
@@ -316,8 +317,8 @@ def list_models(models_dir) -> list[dict]:
             continue
         try:
             c = load_card(d)
-            out.append({"name": d.name, "preset": c["preset"], "modes": c["modes"], "frame_shape": c["frame_shape"],
-                        "parameters": c.get("parameters"), "metrics": c.get("metrics", {})})
+            out.append({"name": d.name, "preset": c.preset, "modes": c.modes.model_dump(),
+                        "frame_shape": list(c.frame_shape), "parameters": c.parameters, "metrics": c.metrics})
         except ModelDirectoryError as e:
             if (d / CARD).exists():
                 out.append({"name": d.name, "error": str(e)})

@@ -63,16 +63,16 @@ REGIMES = (
 )
 
 
-def model_estimates(card: dict, net, arrays: dict, batch: int = 2048) -> np.ndarray:
+def model_estimates(card, net, arrays: dict, batch: int = 2048) -> np.ndarray:
     """The network's estimates (N, M) rad of the pairs' current errors (``pair_estimate``)."""
     import torch
 
-    from ..estimators.td_inference import InputNormalisation, card_flip_group, pair_estimate
+    from ..estimators.td_inference import pair_estimate
     from .train import PairData
 
-    norm = InputNormalisation(**card["normalisation"])
+    norm = card.input_normalisation()
     data = PairData({k: arrays[k] for k in ("log_contrast", "actuation_rad", "target_rad")}, norm)
-    group = card_flip_group(card, card["modes"]["num_modes"])
+    group = card.flip_group()
     net.eval()
 
     @torch.no_grad()
@@ -85,7 +85,7 @@ def model_estimates(card: dict, net, arrays: dict, batch: int = 2048) -> np.ndar
         frames, _, _ = data.batch(idx)
         change = np.asarray(arrays["actuation_rad"][i:i + len(idx)], dtype=np.float64)
         out.append(pair_estimate(run, frames.numpy(), change, norm.actuation_scale_rad, group)[0])
-    return np.concatenate(out) if out else np.zeros((0, card["modes"]["num_modes"]))
+    return np.concatenate(out) if out else np.zeros((0, card.num_modes))
 
 
 def _higher_order_share(err: np.ndarray, ho: np.ndarray) -> float | None:
@@ -152,7 +152,7 @@ def score_model_on_data(model_dir, data_dir, rms_range=(0.05, 0.3), gain: float 
         keys = _KEYS + (("higher_order_rad",) if "higher_order_rad" in z.files else ())
     arrays = load_arrays(data_dir, keys=keys)
     rows = score_estimates(model_estimates(card, net, arrays), arrays, rms_range, gain, sign_min_rad)
-    return {"model": str(model_dir), "model_name": card.get("name"), "data": str(Path(data_dir)),
+    return {"model": str(model_dir), "model_name": card.name, "data": str(Path(data_dir)),
             "data_identity": spec.identity(), "pairs": int(arrays["target_rad"].shape[0]),
             "on_policy": spec.policy is not None, "rms_range_rad": list(rms_range), "gain": gain,
             "sign_min_rad": sign_min_rad, "rows": rows}

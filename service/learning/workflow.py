@@ -149,7 +149,7 @@ def _rank_part(data_dir, spec: DatasetSpec, shards: list[int], settings, ranks, 
 
 def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwargs: dict | None = None,
                 workers: int = 2, resume: bool = False, console=None, command: list[str] | None = None,
-                rank_data: str = "shards", init_model=None) -> dict:
+                rank_data: str = "shards", init_model=None):
     """Generate what is missing, train, and write the model directory; returns its card.
 
     ``data_dir``: a dataset directory, or a list of them made before (``spec`` None), of one
@@ -167,7 +167,6 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
 
     from ..optics.instrument import Instrument
     from .model_dir import WEIGHTS, save_model
-    from ..estimators.td_inference import card_flip_group
     from .symmetry import training_flip_group, training_symmetries
     from .train import Ranks, train
 
@@ -205,8 +204,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         init, init_card = None, None
         if init_model is not None:
             init_card, init_net, net_cfg, norm = _initial_network(init_model, inst, norm)
-            init = (f"{init_card.get('name')} {init_card['files'][WEIGHTS]['sha256']}", init_net.state_dict())
-            resolves = card_flip_group(init_card, inst.num_modes).size > 0
+            init = (f"{init_card.name} {init_card.file_sha256(WEIGHTS)}", init_net.state_dict())
+            resolves = init_card.flip_group().size > 0
             if resolves != settings.resolve_flip:
                 raise ValueError(f"{init_model} {'resolves' if resolves else 'does not resolve'} the invisible sign "
                                  f"flip: fine-tune it {'with' if resolves else 'without'} --resolve-flip")
@@ -251,13 +250,14 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
             "resolution": "reverse pair: the network on the pair reversed in time estimates the previous error; of "
                           "the flips of both, the one whose difference is nearest the DM change is kept"}
     if init_card is not None:
-        before = float(init_card.get("training", {}).get("total_minutes_data_and_training", 0.0))
-        card["init"] = {"model": str(init_model), "name": init_card.get("name"),
-                        "weights_sha256": init_card["files"][WEIGHTS]["sha256"], "command": init_card.get("command"),
+        before = float(init_card.training.get("total_minutes_data_and_training", 0.0))
+        lineage = init_card.to_dict()
+        card["init"] = {"model": str(init_model), "name": init_card.name,
+                        "weights_sha256": init_card.file_sha256(WEIGHTS), "command": init_card.command,
                         "total_minutes_data_and_training": before,
                         # how the initial model was made, so the card tells the whole chain
-                        **{k: init_card[k] for k in LINEAGE if k in init_card}}
-        counted = list(init_card.get("training", {}).get("datasets_counted", []))
+                        **{k: lineage[k] for k in LINEAGE if k in lineage}}
+        counted = list(init_card.training.get("datasets_counted", []))
         again = sum(e["generation_seconds"] for e in sets if e["identity"] in counted)
         card["training"]["total_minutes_data_and_training"] += before - again / 60
         card["training"]["datasets_counted"] = counted + [e["identity"] for e in sets if e["identity"] not in counted]
@@ -266,9 +266,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         card["training"]["rank_data"] = rank_data
         card["training"]["rank0_shards"] = loaded if rank_shards is not None else "all"
     if not ranks.root:
-        return card  # rank 0 writes the model directory
-    card = save_model(out_dir, result.network, card)
-    return card
+        return None  # rank 0 writes the model directory
+    return save_model(out_dir, result.network, card)
 
 
 LINEAGE = ("init", "loop_rounds", "averaged")  # what a card's ``init`` repeats of the initial model's card
@@ -413,11 +412,11 @@ def train_with_loop_rounds(data_dir, out_dir, spec: DatasetSpec | None, settings
     if averaged:
         card = average_models([round_paths(data_dir, out_dir, k, loop.rounds, True)[1]
                                for k in range(loop.rounds - loop.average + 1, loop.rounds + 1)], out_dir)
-    card["loop_rounds"] = {**loop.to_dict(), "made": made}
+    card.loop_rounds = {**loop.to_dict(), "made": made}
     return write_card(out_dir, card)
 
 
-def average_models(directories, out_dir) -> dict:
+def average_models(directories, out_dir):
     """Write ``out_dir``: the mean of the weights (and the batch-norm statistics) of model
     directories of one network, with the card of the last (renamed, without its campaign
     metrics), ``averaged`` listing them (names and weight hashes); its cost is the last one's,
@@ -435,9 +434,9 @@ def average_models(directories, out_dir) -> dict:
             for k, v in states[-1].items()}  # integer entries (batch-norm step counts): the last model's
     net = nets[-1]
     net.load_state_dict(mean)
-    card = {**{k: v for k, v in cards[-1].items() if k != "metrics"},  # campaigns measure a model, not its mean
-            "name": Path(out_dir).name,
-            "averaged": [{"name": c["name"], "weights_sha256": c["files"][WEIGHTS]["sha256"]} for c in cards]}
+    card = {**{k: v for k, v in cards[-1].to_dict().items() if k != "metrics"},  # campaigns measure a model,
+            "name": Path(out_dir).name,                                                # not its mean
+            "averaged": [{"name": c.name, "weights_sha256": c.file_sha256(WEIGHTS)} for c in cards]}
     return save_model(out_dir, net.eval(), card)
 
 
@@ -450,10 +449,10 @@ def rounds_summary(data_dir, out_dir, rounds: int, averaged: bool = False) -> li
     rows = []
     for k in range(rounds + 1):
         c = load_card(round_paths(data_dir, out_dir, k, rounds, averaged)[1])
-        t, best = c["training"], c["training"]["history"][c["training"]["best_epoch"]]
-        rows.append({"round": k, "name": c["name"], "weights_sha256": c["files"][WEIGHTS]["sha256"],
-                     "data": c["data"]["directory"], "pairs": c["data"]["pairs"], "seed": c["data"]["seed"],
-                     "generation_minutes": c["data"]["generation_seconds"] / 60, "training_minutes": t["seconds"] / 60,
+        t, best = c.training, c.training["history"][c.training["best_epoch"]]
+        rows.append({"round": k, "name": c.name, "weights_sha256": c.file_sha256(WEIGHTS),
+                     "data": c.data["directory"], "pairs": c.data["pairs"], "seed": c.data["seed"],
+                     "generation_minutes": c.data["generation_seconds"] / 60, "training_minutes": t["seconds"] / 60,
                      "epochs_run": len(t["history"]), "stopped": t["stopped"], "val_mae_rad": best["val_mae_rad"],
                      "val_sign_accuracy": best["val_sign_accuracy"]})
     return rows
@@ -468,7 +467,7 @@ def _initial_network(directory, instrument, norm):
 
     card, net = load_network(directory)
     check_matches(card, instrument)
-    have, want = card["normalisation"], norm.to_dict()
+    have, want = card.normalisation.model_dump(), norm.to_dict()
     same = set(have) == set(want) and all(
         np.isclose(have[k], want[k], rtol=1e-5, atol=0)
         if isinstance(want[k], float) and isinstance(have[k], (int, float)) else have[k] == want[k] for k in want)
@@ -480,11 +479,11 @@ def _initial_network(directory, instrument, norm):
 
 def campaign_metrics_into_card(out_dir, name: str, rows: list[dict]) -> None:
     """Record a campaign's rows in a model card (``metrics[name]``), rewriting its hash-free part only."""
-    from .model_dir import write_card
+    from .model_dir import load_card, write_card
 
-    card = json.loads((Path(out_dir) / "card.json").read_text())
-    card.setdefault("metrics", {})[name] = [{k: r[k] for k in ("x", "trials", "converged_fraction", "final_rms_mean",
-                                                                "final_rms_median") if k in r} for r in rows]
+    card = load_card(out_dir)
+    card.metrics[name] = [{k: r[k] for k in ("x", "trials", "converged_fraction", "final_rms_mean",
+                                             "final_rms_median") if k in r} for r in rows]
     write_card(out_dir, card)
 
 

@@ -88,7 +88,7 @@ def test_closed_loop_instruments_are_drawn_per_loop(tiny_instrument):
 
 def test_on_policy_shards_are_seeded_and_tied_to_the_policy_weights(tiny_model, tiny_instrument, tmp_path):
     policy = LoopPolicy.of_model(tiny_model, steps=5, gain_range=(0.4, 0.9))
-    assert policy.weights_sha256 == load_card(tiny_model)["files"][WEIGHTS]["sha256"]
+    assert policy.weights_sha256 == load_card(tiny_model).file_sha256(WEIGHTS)
     spec = DatasetSpec(tiny_config(), DataRecipe.randomised(bandwidth_wavelengths=2), seed=2, shard_size=20,
                        num_shards=2, policy=policy)
     made = generate(tmp_path / "d", spec)
@@ -141,9 +141,10 @@ def test_fine_tuning_starts_from_the_model_and_adds_its_cost(tiny_model, tmp_pat
                        num_shards=2, policy=LoopPolicy.of_model(tiny_model, steps=4))
     generate(data, spec)
     base_card, base = load_network(tiny_model)
+    base_card = base_card.to_dict()
     # A learning rate too small to move the weights: the run starts from the model's weights.
     still = TrainSettings(epochs=1, batch_size=20, learning_rate=1e-12, seed=0)
-    card = train_model(data, tmp_path / "tuned", None, still, init_model=tiny_model, command=["lowfc", "..."])
+    card = train_model(data, tmp_path / "tuned", None, still, init_model=tiny_model, command=["lowfc", "..."]).to_dict()
     _, tuned = load_network(tmp_path / "tuned")
     for (name, p), q in zip(base.named_parameters(), tuned.parameters()):
         torch.testing.assert_close(q, p, atol=1e-6, rtol=0, msg=name)
@@ -203,12 +204,12 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
     settings = TrainSettings(epochs=1, batch_size=50, learning_rate=3e-3, seed=0)
     loop = LoopRounds(rounds=2, pairs=40, epochs=1, steps=4, gain_range=(0.4, 0.8))
     card = train_with_loop_rounds(tiny_dataset, out, None, settings, loop, {"channels": (4, 8), "dense": (32,)},
-                                  workers=1, command=["lowfc", "train", "..."])
+                                  workers=1, command=["lowfc", "train", "..."]).to_dict()
     assert card == json.loads((out / "card.json").read_text()) and card["loop_rounds"]["rounds"] == 2
     cards = []
     for k in range(3):
         data_k, model_k = round_paths(tiny_dataset, out, k, 2)
-        cards.append(load_card(model_k))
+        cards.append(load_card(model_k).to_dict())
         if k:
             spec_k = read_spec(data_k)
             assert spec_k.policy.weights_sha256 == cards[k - 1]["files"][WEIGHTS]["sha256"]  # the last model steers
@@ -238,7 +239,8 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
     mean_out = tmp_path / "models" / "tiny-mean"
     card = train_with_loop_rounds(tiny_dataset, mean_out, None, settings,
                                   dataclasses.replace(loop, average=2, recipe=low_flux),
-                                  {"channels": (4, 8), "dense": (32,)}, workers=1, command=["lowfc", "train", "..."])
+                                  {"channels": (4, 8), "dense": (32,)}, workers=1,
+                                  command=["lowfc", "train", "..."]).to_dict()
     r1, r2 = (round_paths(tiny_dataset, mean_out, k, 2, averaged=True)[1] for k in (1, 2))
     for k in (1, 2):
         data_k = round_paths(tiny_dataset, mean_out, k, 2, averaged=True)[0]
@@ -253,9 +255,9 @@ def test_loop_rounds_chain_the_models_their_data_and_their_cost(tiny_dataset, tm
         want = (n1.state_dict()[k] + n2.state_dict()[k]) / 2 if v.is_floating_point() else n2.state_dict()[k]
         torch.testing.assert_close(v, want)
     assert not torch.equal(n1.state_dict()["sign.weight"], n2.state_dict()["sign.weight"])  # two models, one mean
-    assert [a["name"] for a in card["averaged"]] == ["tiny-mean-r1", "tiny-mean-r2"] and "metrics" not in card
+    assert [a["name"] for a in card["averaged"]] == ["tiny-mean-r1", "tiny-mean-r2"] and not card["metrics"]
     assert [m["name"] for m in card["loop_rounds"]["made"]] == ["tiny-mean-r0", "tiny-mean-r1", "tiny-mean-r2"]
-    assert card["training"]["total_minutes_data_and_training"] == load_card(r2)["training"][
+    assert card["training"]["total_minutes_data_and_training"] == load_card(r2).training[
         "total_minutes_data_and_training"]
     td = load_td_estimator(mean_out, Instrument(tiny_config(), seed=0))
     frames = np.abs(np.random.default_rng(3).normal(size=(2, 32, 32))) * 1e-4
@@ -290,7 +292,7 @@ def test_a_peak_that_differs_in_its_last_float32_digits_still_fine_tunes(tiny_mo
     from lowfc.estimators.td_inference import InputNormalisation
     from lowfc.learning.workflow import _initial_network
 
-    card = load_card(tiny_model)
+    card = load_card(tiny_model).to_dict()
     have = InputNormalisation(**card["normalisation"])
     near = dataclasses.replace(have, peak=have.peak * (1 + 3e-7))
     assert _initial_network(tiny_model, tiny_instrument, near)[3] == have
@@ -317,7 +319,7 @@ def test_several_datasets_train_together_and_their_data_is_counted(tiny_model, t
     for k in keys:
         np.testing.assert_array_equal(arrays[k], np.concatenate([load_arrays(d)[k] for d in made]))
     settings = TrainSettings(epochs=1, batch_size=20, learning_rate=1e-3, seed=0)
-    card = train_model(made, tmp_path / "both", None, settings, init_model=tiny_model, command=["lowfc", "..."])
+    card = train_model(made, tmp_path / "both", None, settings, init_model=tiny_model, command=["lowfc", "..."]).to_dict()
     data = card["data"]
     assert data["pairs"] == 160 and [e["directory"] for e in data["datasets"]] == [str(d) for d in made]
     assert [e["seed"] for e in data["datasets"]] == [3, 4] and data["datasets"][1]["recipe"]["ideal_fraction"] == 0.25
@@ -330,7 +332,7 @@ def test_several_datasets_train_together_and_their_data_is_counted(tiny_model, t
     assert card["training"]["generation_seconds_counted_before"] == 0
     # trained on again from that model (the aggregate step after rounds whose cards counted their loops):
     # their generation is in the cost once, this run adds its training only
-    again = train_model(made[::-1], tmp_path / "again", None, settings, init_model=tmp_path / "both")
+    again = train_model(made[::-1], tmp_path / "again", None, settings, init_model=tmp_path / "both").to_dict()
     assert again["training"]["datasets_counted"] == card["training"]["datasets_counted"]
     assert again["init"]["name"] == "both" and again["init"]["init"] == card["init"]  # the chain, whole
     assert again["training"]["generation_seconds_counted_before"] == pytest.approx(data["generation_seconds"])

@@ -154,7 +154,8 @@ def test_a_model_trained_up_to_the_flip_records_its_group_and_every_path_sets_it
 
     settings = TrainSettings(epochs=1, batch_size=50, seed=0, soft_floor=1e-4, difference_scale=3e-4,
                              resolve_flip=True)
-    card = train_model(tiny_vvc_data, tmp_path / "tiny-vvc", None, settings, TINY_NET, command=["lowfc", "train"])
+    card = train_model(tiny_vvc_data, tmp_path / "tiny-vvc", None, settings, TINY_NET,
+                       command=["lowfc", "train"]).to_dict()
     even = _even(tiny_vvc)
     assert card["sign_flip_group"]["modes"] == np.flatnonzero(even).tolist()
     assert card["sign_flip_group"]["noll"][:3] == [4, 5, 6]
@@ -229,8 +230,8 @@ def test_a_card_with_a_bad_sign_flip_group_is_refused_naming_it(tiny_vvc_model, 
     card = json.loads((bad / "card.json").read_text())
     card["sign_flip_group"] = group
     (bad / "card.json").write_text(json.dumps(card))
-    with pytest.raises(ModelDirectoryError, match="sign_flip_group must be"):
+    with pytest.raises(ModelDirectoryError, match="card.json: sign_flip_group"):
         load_td_estimator(bad, tiny_vvc)
-    with pytest.raises(ValueError, match="sign_flip_group must be"):
+    with pytest.raises(ValueError, match="card.json: sign_flip_group"):
         LoopPolicy.of_model(bad).load(tiny_vvc)
     assert load_td_estimator(tiny_vvc_model, tiny_vvc).flip_group.tolist() == np.flatnonzero(_even(tiny_vvc)).tolist()

@@ -8,7 +8,8 @@ import torch
 from lowfc.evaluation.campaigns import _higher_order_phases
 from lowfc.evaluation.closed_loop import render_frames
 from lowfc.learning.model_dir import load_network, load_td_estimator, read_model, trained_instrument
-from lowfc.estimators.td_inference import FrameSymmetry, SymmetryViews, card_symmetries, pair_estimate, symmetry_group
+from lowfc.estimators.card import ModelCard
+from lowfc.estimators.td_inference import FrameSymmetry, SymmetryViews, pair_estimate, symmetry_group
 from lowfc.optics.instrument import Instrument
 
 SHIPPED = "models/nirc2-vortex-20"
@@ -75,7 +76,7 @@ def test_the_averaged_estimate_is_exactly_equivariant_and_one_view_is_not(shippe
     base = group.predict(cur, prev, d)[0]
     single_base = single.predict(cur, prev, d)[0]
     worst_single = 0.0
-    for sym in symmetry_group(card_symmetries(shipped["card"])):
+    for sym in symmetry_group(shipped["card"].symmetries()):
         s = np.asarray(sym.mode_signs)
         mapped = group.predict(_flip(cur, sym.frame_axes), _flip(prev, sym.frame_axes), d * s)[0]
         np.testing.assert_allclose(mapped, base * s, atol=1e-6)
@@ -85,7 +86,7 @@ def test_the_averaged_estimate_is_exactly_equivariant_and_one_view_is_not(shippe
     # the average is the mean of the single view's estimates of the mapped pairs
     views = [np.asarray(e.mode_signs) * single.predict(_flip(cur, e.frame_axes), _flip(prev, e.frame_axes),
                                                        d * np.asarray(e.mode_signs))[0]
-             for e in symmetry_group(card_symmetries(shipped["card"]))]
+             for e in symmetry_group(shipped["card"].symmetries())]
     np.testing.assert_allclose(base, np.mean([single_base] + views, axis=0), atol=1e-6)
 
 
@@ -93,7 +94,7 @@ def test_the_half_turn_views_are_the_pair_and_its_half_turn_exactly_equivariant_
     cur, prev, d = (shipped[k] for k in ("current", "previous", "change"))
     half = load_td_estimator(SHIPPED, shipped["inst"], views="half-turn")
     assert half.views.size == 2 and half.views.names[1] == "half turn" and half.views_used == "half-turn"
-    turn = next(e for e in symmetry_group(card_symmetries(shipped["card"])) if e.name == "half turn")
+    turn = next(e for e in symmetry_group(shipped["card"].symmetries()) if e.name == "half turn")
     s = np.asarray(turn.mode_signs)
     base = half.predict(cur, prev, d)[0]
     np.testing.assert_allclose(half.predict(_flip(cur, (0, 1)), _flip(prev, (0, 1)), d * s)[0], base * s, atol=1e-6)
@@ -133,14 +134,15 @@ def test_a_card_without_a_group_or_with_a_flip_group_reads_one_view_and_bad_view
     from lowfc.estimators.tokyo_drift import TokyoDrift
 
     card, onnx = read_model(SHIPPED)
-    bare = {**card, "training": {k: v for k, v in card["training"].items() if k != "augmentation"}}
+    doc = card.to_dict()
+    bare = ModelCard.from_dict({**doc, "training": {k: v for k, v in doc["training"].items() if k != "augmentation"}})
     assert TokyoDrift(bare, onnx).views_used == "single"
-    flip = {**card, "sign_flip_group": {"modes": [2, 3]}}
+    flip = ModelCard.from_dict({**doc, "sign_flip_group": {"modes": [2, 3]}})
     assert TokyoDrift(flip, onnx).views_used == "single"
     # symmetries whose product hides a sign flip (a vector vortex trained without --resolve-flip): one view
-    half = card["training"]["augmentation"][0]
+    half = doc["training"]["augmentation"][0]
     hidden = {**half, "name": "conjugate", "mode_signs": [-s for s in half["mode_signs"]]}
-    hiding = {**card, "training": {**card["training"], "augmentation": [half, hidden]}}
+    hiding = ModelCard.from_dict({**doc, "training": {**doc["training"], "augmentation": [half, hidden]}})
     assert TokyoDrift(hiding, onnx).views_used == "single"
     with pytest.raises(ValueError, match="views must be one of group, half-turn, single, got 'all'"):
         TokyoDrift(card, onnx, views="all")

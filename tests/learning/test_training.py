@@ -15,6 +15,7 @@ from lowfc.control import IntegratorController
 from lowfc.estimators import FrameError
 from lowfc.estimators.tokyo_drift import TokyoDrift
 from lowfc.learning.dataset import load_arrays, read_spec
+from lowfc.estimators.card import ModelCard
 from lowfc.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
                                         load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
 from lowfc.learning.network import NetworkConfig, TokyoDriftNet
@@ -70,10 +71,10 @@ def test_checkpoints_resume_to_the_same_weights(tiny_dataset, tiny_instrument, t
 
 def test_model_directory_card_and_onnx_parity(tiny_model, tiny_instrument):
     card, net = load_network(tiny_model)
-    assert card["preset"] == "keck-nirc2-lp-vortex" and card["frame_shape"] == [32, 32]
-    assert card["modes"] == {"basis": "zernike-noll", "first_noll": 2, "num_modes": 20, "units": "rad"}
-    assert card["data"]["recipe"]["higher_order_rms_rad"] == [0.0, 0.3] and card["data"]["pairs"] == 600
-    assert card["training"]["hardware"]["gpu"] is False and card["command"].startswith("lowfc train")
+    assert card.preset == "keck-nirc2-lp-vortex" and card.frame_shape == (32, 32) and card.schema_version == 2
+    assert card.modes.model_dump() == {"basis": "zernike-noll", "first_noll": 2, "num_modes": 20, "units": "rad"}
+    assert card.data["recipe"]["higher_order_rms_rad"] == [0.0, 0.3] and card.data["pairs"] == 600
+    assert card.training["hardware"]["gpu"] is False and card.command.startswith("lowfc train")
     assert list_models(tiny_model.parent)[0]["name"] == "tiny-vortex"
     td = load_td_estimator(tiny_model, tiny_instrument)
     rng = np.random.default_rng(0)
@@ -109,12 +110,13 @@ def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrum
     other = Instrument(tiny_config().model_copy(update={"name": "subaru-vampires-vvc"}))
     with pytest.raises(ModelDirectoryError, match="preset"):
         check_matches(card, other)
+    doc = card.to_dict()
     for field, value in (("frame_shape", [64, 64]), ("modes", {"num_modes": 12, "first_noll": 2})):
         with pytest.raises(ModelDirectoryError, match=field if field == "frame_shape" else "num_modes"):
-            check_matches({**card, field: value}, tiny_instrument)
-    other_band = {**card["instrument"], "band": {**card["instrument"]["band"], "name": "K"}}
+            check_matches(ModelCard.from_dict({**doc, field: value}), tiny_instrument)
+    other_band = {**doc["instrument"], "band": {**doc["instrument"]["band"], "name": "K"}}
     with pytest.raises(ModelDirectoryError, match="band.name"):
-        check_matches({**card, "instrument": other_band}, tiny_instrument)
+        check_matches(ModelCard.from_dict({**doc, "instrument": other_band}), tiny_instrument)
     check_matches(card, tiny_instrument)  # and the right one passes
 
 
@@ -388,8 +390,8 @@ def test_a_difference_channel_model_trains_and_its_loop_path_matches_the_batch_a
 
     settings = TrainSettings(epochs=1, batch_size=50, seed=0, soft_floor=1e-4, difference_scale=1e-4)
     card = train_model(tiny_dataset, tmp_path / "tiny-diff", None, settings, TINY_NET, command=["lowfc", "train"])
-    assert card["normalisation"]["difference_scale"] == 1e-4 and card["network"]["in_channels"] == 3
-    assert "2 their difference" in card["inputs"]["frames"]
+    assert card.normalisation.difference_scale == 1e-4 and card.network["in_channels"] == 3
+    assert "2 their difference" in card.inputs["frames"]
     card, net = load_network(tmp_path / "tiny-diff")
     td = load_td_estimator(tmp_path / "tiny-diff", tiny_instrument)
     rng = np.random.default_rng(1)
@@ -446,12 +448,17 @@ def test_the_trained_instrument_is_the_cards_or_its_preset():
     from lowfc.learning.model_dir import trained_instrument
     from lowfc.optics.presets import get_preset
 
-    assert trained_instrument({"instrument": tiny_config().model_dump(mode="json")}) == tiny_config()
-    assert trained_instrument({"name": "old", "preset": "keck-nirc2-lp-vortex"}) == get_preset("keck-nirc2-lp-vortex")
+    from lowfc.estimators.card import ModelCard
+
+    def card(**fields):  # the fields it reads; the rest of a card does not matter here
+        return ModelCard.model_construct(**fields)
+
+    assert trained_instrument(card(name="new", instrument=tiny_config().model_dump(mode="json"))) == tiny_config()
+    assert trained_instrument(card(name="old", preset="keck-nirc2-lp-vortex")) == get_preset("keck-nirc2-lp-vortex")
     with pytest.raises(ModelDirectoryError, match="records no instrument, and its preset is not known"):
-        trained_instrument({"name": "old", "preset": "nowhere"})
+        trained_instrument(card(name="old", preset="nowhere"))
     with pytest.raises(ModelDirectoryError, match="instrument is not valid"):
-        trained_instrument({"name": "bad", "instrument": {"pupil_px": "many"}})
+        trained_instrument(card(name="bad", instrument={"pupil_px": "many"}))
 
 
 def _shipped_pairs(seed=5):
@@ -508,10 +515,10 @@ def _broken_onnx_copy(model, tmp_path):
     return d
 
 
-def _chain_to(card: dict, name: str) -> tuple[list[dict], dict]:
+def _chain_to(card, name: str) -> tuple[list[dict], dict]:
     """(the models of a card's init chain down to the one called ``name``, oldest first; that one).
     An averaged model stands in the chain with its last member's command and init."""
-    node, chain = card["init"], []
+    node, chain = card.init, []
     while node["name"] != name:
         chain.append(node)
         node = node["init"]
@@ -546,13 +553,13 @@ def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
     log = _run_recipe_logging_its_commands("nirc2-vortex-20.sh", tmp_path, python=True)
     card = read_model(SHIPPED)[0]
     rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
-    low = card["data"]["datasets"][5:]
+    low = card.data["datasets"][5:]
     expected = [first["command"]]
     for d, r in zip(low, rounds, strict=True):
         expected += [f"lowfc data generate {d['directory']} --preset keck-nirc2-lp-vortex --recipe "
                      f"models/recipes/nirc2-low-flux.json --pairs {d['pairs']} --policy {d['policy']['model']} "
                      f"--seed {d['seed']}", r["command"]]
-    expected += [f"python {Path(low[0]['directory']).parent} {len(low)}", card["command"]]
+    expected += [f"python {Path(low[0]['directory']).parent} {len(low)}", card.command]
     assert log == expected
 
 
@@ -563,16 +570,16 @@ def test_the_shipped_model_verifies_fits_its_instrument_and_carries_its_campaign
     assert sorted(p.name for p in directory.iterdir()) == ["card.json", "weights.safetensors"]
     card, onnx_bytes = read_model(directory)
     check_matches(card, Instrument(trained_instrument(card), seed=0))
-    assert set(card["metrics"]) >= {"td", "td-1e08", "td-robust-ho0.2", "td-robust-1e06", "td-robust-lyot0.02",
+    assert set(card.metrics) >= {"td", "td-1e08", "td-robust-ho0.2", "td-robust-1e06", "td-robust-lyot0.02",
                                     "td-robust-bw0.1"}
-    minutes = card["training"]["total_minutes_data_and_training"]
-    assert card["files"]["weights.safetensors"]["bytes"] <= 10e6
+    minutes = card.training["total_minutes_data_and_training"]
+    assert card.files["weights.safetensors"].bytes <= 10e6
     # models/recipes/nirc2-vortex-20.sh
     assert minutes <= 45  # the issue's bar, every step counted
-    assert card["training"]["settings"]["precision"] == "bf16"
+    assert card.training["settings"]["precision"] == "bf16"
     # a first training and the mean of five mixed on-policy rounds; four low-flux rounds from that mean and
     # their mean; that mean fine-tuned on the nine rounds' loops together
-    init, sets = card["init"], card["data"]["datasets"]
+    init, sets = card.init, card.data["datasets"]
     rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
     assert init["name"] == "mean" and [a["name"] for a in init["averaged"]] == ["r1", "r2", "r3", "r4"]
     # the chain from the mean: its card is its last round's (that round's command), then rounds 3, 2, 1
@@ -582,15 +589,15 @@ def test_the_shipped_model_verifies_fits_its_instrument_and_carries_its_campaign
     assert first["loop_rounds"]["rounds"] == 5 and len(first["averaged"]) == 5 and made[0]["pairs"] == 200_000
     low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
     mixed = load_recipe("mixed").model_dump(mode="json")
-    assert [d["recipe"] for d in sets] == [mixed] * 5 + [low] * 4 and card["data"]["pairs"] == 270_000
+    assert [d["recipe"] for d in sets] == [mixed] * 5 + [low] * 4 and card.data["pairs"] == 270_000
     assert [d["seed"] for d in sets] == [1, 2, 3, 4, 5, 101, 102, 103, 104]
     # each loop steered by the model before it: the mixed rounds' models, then the mean, then each low-flux round
     policies = [m["weights_sha256"] for m in made[:5]] + [first["weights_sha256"]] + \
         [r["weights_sha256"] for r in rounds[:3]]
     assert [d["policy"]["weights_sha256"] for d in sets] == policies
     # the loops' generation is in the rounds' cards, so in the initial model's cost: not counted twice
-    assert card["training"]["generation_seconds_counted_before"] == pytest.approx(card["data"]["generation_seconds"])
-    assert minutes == pytest.approx(init["total_minutes_data_and_training"] + card["training"]["seconds"] / 60)
+    assert card.training["generation_seconds_counted_before"] == pytest.approx(card.data["generation_seconds"])
+    assert minutes == pytest.approx(init["total_minutes_data_and_training"] + card.training["seconds"] / 60)
 
 
 def test_the_tried_small_rounds_recipe_runs_its_rounds_on_the_rounds_recipe(tmp_path):
