@@ -2,12 +2,18 @@
 
     from lowfc.clients.control import ControlClient
     with ControlClient("http://127.0.0.1:8000", token="...") as ctl:
-        ctl.set_loop("closed"); ctl.set_gains(0.4, 0.99); print(ctl.status()["last_estimate"])
+        ctl.set_loop("closed"); ctl.set_gains(0.4, 0.99); print(ctl.status().last_estimate)
+
+Every call returns the service's document typed (``lowfc.schemas``: ``Status``, ``Health``,
+``ModelSummary``), the same models the REST routes declare; ``.model_dump()`` gives the JSON.
 """
 
 from __future__ import annotations
 
 import httpx
+from pydantic import BaseModel, ValidationError
+
+from ..schemas import Health, ModelList, ModelSummary, Status
 
 __all__ = ["ControlClient", "ControlError"]
 
@@ -35,7 +41,7 @@ class ControlClient:
     def __exit__(self, *exc):
         self.close()
 
-    def _call(self, method: str, path: str, body: dict | None = None):
+    def _call(self, method: str, path: str, body: dict | None = None, model: type[BaseModel] = Status):
         try:
             r = self._http.request(method, path, json=body)
         except httpx.HTTPError as e:
@@ -48,31 +54,36 @@ class ControlClient:
             if isinstance(detail, list):  # 422: say which field
                 detail = "; ".join(f"{'.'.join(str(x) for x in d.get('loc', [])[1:])}: {d.get('msg')}" for d in detail)
             raise ControlError(r.status_code, detail)
-        return r.json()
+        try:
+            return model.model_validate(r.json())
+        except (ValueError, ValidationError) as e:
+            raise ControlError(r.status_code, f"{method} {path} answered what is not a {model.__name__}: "
+                                              f"{str(e).splitlines()[0]}") from None
 
-    def health(self) -> dict:
-        return self._call("GET", "/health")
+    def health(self) -> Health:
+        """The loop thread's liveness; a 503 (stuck or dead) raises ControlError."""
+        return self._call("GET", "/health", model=Health)
 
-    def status(self) -> dict:
+    def status(self) -> Status:
         return self._call("GET", "/status")
 
-    def set_loop(self, state: str) -> dict:
+    def set_loop(self, state: str) -> Status:
         return self._call("PUT", "/loop", {"state": state})
 
-    def reset(self) -> dict:
+    def reset(self) -> Status:
         return self._call("POST", "/loop/reset")
 
-    def set_estimator(self, algorithm: str, model: str | None = None) -> dict:
+    def set_estimator(self, algorithm: str, model: str | None = None) -> Status:
         body = {"algorithm": algorithm}
         if model:
             body["model"] = model
         return self._call("PUT", "/estimator", body)
 
-    def set_gains(self, gain: float, leak: float = 1.0) -> dict:
+    def set_gains(self, gain: float, leak: float = 1.0) -> Status:
         return self._call("PUT", "/gains", {"gain": gain, "leak": leak})
 
-    def models(self) -> list[dict]:
-        return self._call("GET", "/models")["models"]
+    def models(self) -> list[ModelSummary]:
+        return self._call("GET", "/models", model=ModelList).models
 
-    def load_model(self, name: str) -> dict:
+    def load_model(self, name: str) -> Status:
         return self._call("POST", "/models/load", {"name": name})

@@ -19,7 +19,6 @@ replace those of the run before (a late command of an older epoch is ignored).
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
@@ -30,6 +29,7 @@ import zenoh
 
 from lowfc.daemon.codec import CommandMessage, WireError, decode_command, encode_frame
 from lowfc.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, declare_loop_publisher, key, make_config
+from lowfc.schemas import Status
 
 __all__ = ["RtcClient"]
 
@@ -154,8 +154,9 @@ class RtcClient:
         replies = self._session.liveliness().get(key(self.instrument, "alive/daemon"), timeout=timeout)
         return any(r.ok is not None for r in replies)
 
-    def status(self, timeout: float = 2.0) -> dict | None:
+    def status(self, timeout: float = 2.0) -> Status | None:
+        """The daemon's status (the ``status`` queryable: the document of GET /status), None without an answer."""
         for r in self._session.get(key(self.instrument, "status"), timeout=timeout):
             if r.ok is not None:
-                return json.loads(r.ok.payload.to_bytes())
+                return Status.model_validate_json(r.ok.payload.to_bytes())
         return None

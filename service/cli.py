@@ -835,7 +835,9 @@ def _ctl(url: str, token: str | None, call):
 
     try:
         with ControlClient(url, token) as c:
-            typer.echo(json.dumps(call(c), indent=2))
+            doc = call(c)
+            doc = [d.model_dump(mode="json") for d in doc] if isinstance(doc, list) else doc.model_dump(mode="json")
+            typer.echo(json.dumps(doc, indent=2))
     except ControlError as e:
         _fail(str(e))
 

@@ -39,13 +39,14 @@ def _lint(config: Path, tree: Path) -> subprocess.CompletedProcess:
 def test_import_contracts_hold(installed_tree):
     res = _lint(ROOT / "pyproject.toml", installed_tree)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "Contracts: 4 kept, 0 broken" in res.stdout
+    assert "Contracts: 5 kept, 0 broken" in res.stdout
 
 
 @pytest.mark.parametrize("source,forbidden", [
     ("lowfc.optics", "hcipy"),  # the contracts see external imports
     ("lowfc.clients", "lowfc.daemon.codec"),  # ... and the client library's imports of the service's modules
     ("lowfc.learning", "lowfc.estimators"),  # ... and which way an import goes (training imports the estimators)
+    ("lowfc.schemas", "pydantic"),  # ... and what the shared documents import
 ])
 def test_a_contract_can_fail(installed_tree, tmp_path, source, forbidden):
     cfg = tmp_path / "contracts.toml"

@@ -49,7 +49,7 @@ def test_the_rtc_library_closes_the_loop(daemon):
     inst.set_aberration(inst.random_aberration(0.4, np.random.default_rng(1)))
     with RtcClient("rtc", connect=[ep]) as rtc:
         time.sleep(0.3)
-        assert rtc.daemon_alive() and rtc.status()["state"] == "closed"
+        assert rtc.daemon_alive() and rtc.status().state == "closed"
         rtc.on_command(lambda cmd: inst.apply_dm(cmd.coefficients_rad))
         residual = close_loop(lambda: rtc.publish_frame(inst.frame()), inst)
         assert residual < 0.05

@@ -63,6 +63,17 @@ def test_serve_and_sim_close_the_loop_through_the_network(tmp_path):
             time.sleep(0.3)
         assert residual is not None and residual < 0.05, st
         assert st["rejected"] == {} and st["latency"]["p50_ms"] > 0
+        from lowfc.clients.control import ControlClient
+        from lowfc.schemas import Health, Status
+
+        with ControlClient(base, "tok") as c:  # the client reads the documents typed, as the routes declare them
+            typed, health = c.status(), c.health()
+            assert isinstance(typed, Status) and typed.state == "closed" and typed.last_estimate is not None
+            assert isinstance(health, Health) and health.ok and [m.name for m in c.models()] == ["nirc2-vortex-20"]
+            assert c.set_gains(0.4, 0.99).gain == 0.4
+        shown = subprocess.run([exe(), "ctl", "status", "--url", base], env=env, capture_output=True, text=True,
+                               timeout=60)
+        assert Status.model_validate_json(shown.stdout).gain == 0.4, shown.stderr
     finally:
         for p in (sim, serve):
             if p is not None and p.poll() is None:

@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from ..config import Settings
 from ..estimators import registry
 from ..runtime import CorrectionService
+from ..schemas import Health, ModelList, Status
 from .guard import RequestGuard, bearer_refusal
 
 __all__ = ["create_app"]
@@ -118,39 +119,29 @@ models = APIRouter(tags=["models"])
 telemetry = APIRouter(tags=["telemetry"])
 
 
-class HealthResponse(BaseModel):
-    """The loop thread's liveness (no auth): 200 while it beats, 503 when it is stuck or dead."""
-
-    status: Literal["ok", "loop-stuck", "loop-dead"]
-    ok: bool
-    loop_heartbeat_age_s: float = Field(description="seconds since the loop thread last beat")
-    heartbeat_timeout_s: float = Field(description="older than this, the loop is stuck (LOWFC_HEARTBEAT_TIMEOUT_S)")
-    daemon_epoch: int = Field(description="this daemon run's boot id, the daemon_epoch of its commands")
-
-
-@health.get("/health", response_model=HealthResponse,
-            responses={**_errors(), 503: {"model": HealthResponse, "description": "the loop thread is stuck or dead"}})
+@health.get("/health", response_model=Health,
+            responses={**_errors(), 503: {"model": Health, "description": "the loop thread is stuck or dead"}})
 def get_health(svc: Service):
     doc = svc.daemon.health()
     return doc if doc["ok"] else JSONResponse(doc, status_code=503)
 
 
-@health.get("/status", responses=_errors())
+@health.get("/status", responses=_errors(), response_model=Status)
 def get_status(svc: Service):
     return svc.status()
 
 
-@loop.put("/loop", dependencies=[Auth], responses=_errors(*MUTATING))
+@loop.put("/loop", dependencies=[Auth], responses=_errors(*MUTATING), response_model=Status)
 def put_loop(body: LoopBody, svc: Service):
     return svc.set_loop(body.state)
 
 
-@loop.post("/loop/reset", dependencies=[Auth], responses=_errors(*MUTATING))
+@loop.post("/loop/reset", dependencies=[Auth], responses=_errors(*MUTATING), response_model=Status)
 def post_reset(svc: Service):
     return svc.reset()
 
 
-@loop.put("/gains", dependencies=[Auth], responses=_errors(*MUTATING))
+@loop.put("/gains", dependencies=[Auth], responses=_errors(*MUTATING), response_model=Status)
 def put_gains(body: GainsBody, svc: Service):
     return svc.set_gains(body.gain, body.leak)
 
@@ -167,7 +158,7 @@ def _load(svc, name: str):
         raise HTTPException(409, f"model {name!r} refused, the running estimator is unchanged: {e}") from None
 
 
-@estimator.put("/estimator", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409))
+@estimator.put("/estimator", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409), response_model=Status)
 def put_estimator(body: EstimatorBody, svc: Service):
     spec = registry.spec(body.algorithm)
     if body.model is not None:  # with an algorithm that runs a TD model only: EstimatorBody says so (422)
@@ -187,12 +178,12 @@ def put_estimator(body: EstimatorBody, svc: Service):
     return svc.set_algorithm(body.algorithm)
 
 
-@models.get("/models", responses=_errors())
+@models.get("/models", responses=_errors(), response_model=ModelList)
 def get_models(svc: Service):
     return {"models": svc.models()}
 
 
-@models.post("/models/load", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409))
+@models.post("/models/load", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409), response_model=Status)
 def post_model_load(body: ModelBody, svc: Service):
     return _load(svc, body.name)
 

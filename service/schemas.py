@@ -1,0 +1,133 @@
+"""The documents the control plane answers with, typed: ``/health``, ``/status`` (which every
+change of the loop answers with too, and the status key and the telemetry stream carry) and
+``/models``.
+
+Both sides read these: the REST routes declare them (so ``/openapi.json`` has their schemas) and
+``lowfc.clients.control.ControlClient`` returns them. pydantic only, so that the client library
+imports them without the service's weight. A field the loop adds to its status must be added
+here (``tests/test_api_schemas.py`` compares the two).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["CameraStatus", "EstimateSummary", "Health", "Latency", "LoopHealth", "LoopLimitsStatus", "ModelList",
+           "ModelSummary", "ModesStatus", "Status"]
+
+
+class _Doc(BaseModel):
+    # a newer service may say more: an older client keeps what it knows
+    model_config = ConfigDict(extra="ignore")
+
+
+class Health(_Doc):
+    """The loop thread's liveness (no auth): 200 while it beats, 503 when it is stuck or dead."""
+
+    status: Literal["ok", "loop-stuck", "loop-dead"]
+    ok: bool
+    loop_heartbeat_age_s: float = Field(description="seconds since the loop thread last beat")
+    heartbeat_timeout_s: float = Field(description="older than this, the loop is stuck (LOWFC_HEARTBEAT_TIMEOUT_S)")
+    daemon_epoch: int = Field(description="this daemon run's boot id, the daemon_epoch of its commands")
+
+
+class LoopHealth(Health):
+    faults: int = Field(description="exceptions the loop thread caught and survived (the frame refused)")
+    last_fault: str | None = Field(description="where and what the last one was")
+
+
+class ModesStatus(_Doc):
+    basis: str = Field(description="zernike-noll")
+    first_noll: int = Field(description="Noll index of the first corrected mode")
+    count: int = Field(description="corrected modes: the length of every coefficient vector")
+
+
+class CameraStatus(_Doc):
+    state: Literal["waiting", "ok", "stalled"] = Field(description="waiting: no frame yet; stalled: none for "
+                                                                   "timeout_s (the loop opened)")
+    frame_age_s: float | None = Field(description="seconds since the last frame arrived")
+    epoch: int | str | None = Field(description="the camera_epoch of its frames")
+    timeout_s: float | None = Field(description="the camera watchdog (LOWFC_CAMERA_TIMEOUT_S, at least three "
+                                                "exposures); None: off")
+
+
+class LoopLimitsStatus(_Doc):
+    """The plausibility limits and watchdogs in force (``lowfc.control.limits.LoopLimits``; None: off)."""
+
+    frame_time_window_s: float | None
+    max_frame_rate_hz: float | None
+    flux_ratio: float | None
+    reference_frames: int
+    min_fit_quality: float | None
+    max_estimate_rms_rad: float | None
+    max_estimate_jump_rad: float | None
+    max_step_rad: float | None
+    max_refusals: int | None
+    camera_timeout_s: float | None
+    dm_timeout_s: float | None
+    max_windup_ratio: float | None
+    windup_motion_rad: float
+    windup_frames: int
+
+
+class EstimateSummary(_Doc):
+    coefficients_rad: list[float] = Field(description="the residual in each corrected mode (rad)")
+    residual_rms_rad: float
+    quality: float = Field(description="the estimator's fit quality, 0 to 1")
+    sign_resolved: bool = Field(description="false on a single frame: the even modes' signs are a guess")
+
+
+class Latency(_Doc):
+    p50_ms: float | None = Field(None, description="frame arrival to command put, median of the recent frames")
+    p99_ms: float | None = None
+
+
+class Status(_Doc):
+    """The loop: its instrument, state, settings, counters, watchdogs and last estimate."""
+
+    instrument: str = Field(description="<inst> of the Zenoh keys")
+    preset: str
+    frame_shape: list[int] = Field(description="[ny, nx] of the frames it takes")
+    dtypes: list[str] = Field(description="the frame dtypes it takes")
+    modes: ModesStatus
+    algorithms: list[str] = Field(description="what PUT /estimator takes now")
+    state: Literal["closed", "open", "paused"]
+    algorithm: str
+    gain: float
+    leak: float
+    model: str | None = Field(description="the Tokyo Drift model loaded, if any")
+    td_precision: str | None
+    td_views: str | None
+    frames_in: int = Field(description="frames taken from the mailbox (accepted + refused)")
+    frames_accepted: int
+    commands_out: int
+    rejected: dict[str, int] = Field(description="refused frames by reason")
+    last_frame_id: int | None
+    last_command_id: int | None
+    daemon_epoch: int | None
+    camera: CameraStatus
+    limits: LoopLimitsStatus
+    last_estimate: EstimateSummary | None
+    dropped: int = Field(description="frames replaced in the mailbox by a newer one before the loop took them")
+    frames_received: int = Field(description="frames_in + dropped + frames_pending")
+    frames_pending: int
+    latency: Latency
+    loop: LoopHealth
+
+
+class ModelSummary(_Doc):
+    """A directory of the models directory: its card's summary, or why it cannot be read."""
+
+    name: str
+    preset: str | None = None
+    modes: dict | None = Field(None, description="the card's modes (num_modes, first_noll, basis, units)")
+    frame_shape: list[int] | None = None
+    parameters: int | None = None
+    metrics: dict[str, list[dict]] | None = Field(None, description="the card's campaign rows, by campaign")
+    error: str | None = Field(None, description="why it is not a usable model directory")
+
+
+class ModelList(_Doc):
+    models: list[ModelSummary]
