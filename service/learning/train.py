@@ -360,113 +360,167 @@ def train(arrays: dict, shard_sizes: list[int], net_config: NetworkConfig, norm:
     ``progress(fraction_of_epoch)`` is called during an epoch, ``epoch_callback(epoch, row)``
     after each one (an Optuna pruner hooks in there and may raise to stop the run).
     """
+    job = _TrainJob(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resume, progress,
+                    epoch_callback, symmetries, rank_shards, init, flip_group, in_place)
     ranks = Ranks.from_env()
     threads_before, threads = torch.get_num_threads(), training_threads(settings, ranks.world)
     torch.set_num_threads(threads)
     try:
-        result = _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resume, progress,
-                        epoch_callback, symmetries, rank_shards, init, flip_group, ranks, in_place)
+        result = _train(job, ranks)
     finally:
         torch.set_num_threads(threads_before)  # what the process ran with, for what it does next
     result.threads = threads
     return result
 
 
-def _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resume, progress, epoch_callback,
-           symmetries, rank_shards, init, flip_group, ranks, in_place) -> TrainResult:
-    if net_config.in_channels != norm.channels:
-        raise ValueError(f"the network takes {net_config.in_channels} input channels, the normalisation makes "
-                         f"{norm.channels}")
-    if settings.augment and not symmetries:
-        raise ValueError("augment is set but no symmetry of the instrument was given (symmetry.find_symmetries)")
-    symmetries = list(symmetries) if settings.augment else []
-    if settings.resolve_flip and not len(flip_group):
-        raise ValueError("resolve_flip is set but no sign flip is invisible in this instrument's frames "
-                         "(symmetry.invisible_sign_flip found none)")
-    group = None
-    if settings.resolve_flip:
-        group = torch.zeros(net_config.num_modes, dtype=torch.bool)
-        group[list(flip_group)] = True
+@dataclass
+class _TrainJob:
+    """``train``'s arguments (see there)."""
+
+    arrays: dict
+    shard_sizes: list
+    net_config: NetworkConfig
+    norm: InputNormalisation
+    settings: TrainSettings
+    checkpoint_dir: object
+    resume: bool
+    progress: object
+    epoch_callback: object
+    symmetries: object
+    rank_shards: RankShards | None
+    init: tuple[str, dict] | None
+    flip_group: object
+    in_place: bool
+
+    def checked(self) -> tuple[list, torch.Tensor | None]:
+        """(the symmetries trained with, the flip group as a mode mask or None), the settings checked against them."""
+        cfg, settings = self.net_config, self.settings
+        if cfg.in_channels != self.norm.channels:
+            raise ValueError(f"the network takes {cfg.in_channels} input channels, the normalisation makes "
+                             f"{self.norm.channels}")
+        if settings.augment and not self.symmetries:
+            raise ValueError("augment is set but no symmetry of the instrument was given (symmetry.find_symmetries)")
+        if settings.resolve_flip and not len(self.flip_group):
+            raise ValueError("resolve_flip is set but no sign flip is invisible in this instrument's frames "
+                             "(symmetry.invisible_sign_flip found none)")
+        group = None
+        if settings.resolve_flip:
+            group = torch.zeros(cfg.num_modes, dtype=torch.bool)
+            group[list(self.flip_group)] = True
+        return (list(self.symmetries) if settings.augment else []), group
+
+    def split(self, data: "PairData") -> tuple[np.ndarray, np.ndarray, int]:
+        """(training indices, validation indices, training samples over all ranks)."""
+        rs = self.rank_shards
+        if rs is None:
+            tr, va = _split(self.shard_sizes, self.settings.validation_fraction)
+            return tr, va, len(tr)
+        if len(data) != rs.local_train + rs.validation or rs.local_train < 1:
+            raise ValueError(f"this rank's arrays hold {len(data)} samples, not {rs.local_train} training "
+                             f"(at least one) + {rs.validation} validation")
+        return np.arange(rs.local_train), np.arange(rs.local_train, len(data)), rs.global_train
+
+    def network(self, ranks: Ranks) -> tuple[TokyoDriftNet, torch.nn.Module]:
+        """(the network, what trains it: the network or its DDP wrapper), from the initial weights if given."""
+        net = TokyoDriftNet(self.net_config)
+        if self.init is not None:
+            try:
+                net.load_state_dict(self.init[1])
+            except RuntimeError as e:
+                raise ValueError(f"the initial weights ({self.init[0]}) do not fit the network: {e}") from None
+        # The conv layers train 1.3-1.4 times faster on this CPU with channels-last tensors (``lowfc bench
+        # train``); the network is handed back in the default layout for saving and export.
+        net.to(memory_format=torch.channels_last)
+        if ranks.world > 1:  # the same initial weights everywhere (seeded), gradients averaged by DDP
+            return net, torch.nn.parallel.DistributedDataParallel(net)
+        return net, net
+
+    def run_id(self, samples: int, symmetries: list, group) -> dict:
+        """What a checkpoint must match to be resumed by this run."""
+        # (resolve_flip and precision only when not their defaults: checkpoints written before the options
+        # existed still resume)
+        run_id = {"settings": {k: v for k, v in self.settings.to_dict().items()
+                               if k not in ("max_minutes", "threads") and not (k == "resolve_flip" and not v)
+                               and not (k == "precision" and v == "fp32")},
+                  "network": self.net_config.to_dict(), "normalisation": self.norm.to_dict(), "samples": samples}
+        rs = self.rank_shards
+        if rs is not None:
+            run_id["rank_shards"] = [rs.local_train, rs.validation, rs.global_train]
+        if symmetries:
+            run_id["symmetries"] = [sym.to_dict() for sym in symmetries]
+        if group is not None:
+            run_id["flip_group"] = [int(j) for j in self.flip_group]
+        if self.init is not None:
+            run_id["init"] = self.init[0]
+        return run_id
+
+
+@dataclass
+class _Progress:
+    """Where a run stands: its history, best epoch and weights, time spent, why it stopped."""
+
+    best_state: dict
+    history: list = field(default_factory=list)
+    start_epoch: int = 0
+    best_loss: float = float("inf")
+    best_epoch: int = -1
+    spent: float = 0.0
+    stopped: str = "epochs"
+
+    def resume(self, ckdir: Path, net, opt, sched, run_id: dict, epochs: int) -> None:
+        meta, self.best_state = _load_checkpoint(ckdir, net, opt, sched, run_id)
+        self.history, self.start_epoch = meta["history"], meta["epoch"] + 1
+        self.best_loss, self.best_epoch, self.spent = meta["best_loss"], meta["best_epoch"], meta["seconds"]
+        self.stopped = meta.get("stopped") or self.stopped
+        if meta.get("stopped"):  # that run had ended: nothing more to train
+            self.start_epoch = epochs
+
+    def record(self, epoch: int, row: dict, net) -> None:
+        self.history.append(row)
+        if row["val_loss"] < self.best_loss:
+            self.best_loss, self.best_epoch = row["val_loss"], epoch
+            self.best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+    def end(self, epoch: int, row: dict, settings: TrainSettings, ranks: Ranks) -> str | None:
+        """Why the run ends after this epoch, or None."""
+        if epoch - self.best_epoch >= settings.patience:
+            return f"early stop: no validation improvement for {settings.patience} epochs"
+        if epoch < settings.epochs - 1 and ranks.any(  # past the budget with epochs left (every rank alike)
+                settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes):
+            return f"time budget of {settings.max_minutes:g} min"
+        return None
+
+    def checkpoint(self, epoch: int, row: dict, end: str | None) -> dict:
+        return {"epoch": epoch, "history": self.history, "best_loss": self.best_loss, "best_epoch": self.best_epoch,
+                "seconds": row["seconds"], "stopped": end if end and end.startswith("early") else None,  # a budget resumes
+                "torch_rng_state": torch.get_rng_state().tolist()}
+
+
+def _train(job: _TrainJob, ranks: Ranks) -> TrainResult:
+    settings = job.settings
+    symmetries, group = job.checked()
     torch.manual_seed(settings.seed)
-    data = PairData(arrays, norm, in_place)
-    if rank_shards is None:
-        tr, va = _split(shard_sizes, settings.validation_fraction)
-        global_train = len(tr)
-    else:
-        if len(data) != rank_shards.local_train + rank_shards.validation or rank_shards.local_train < 1:
-            raise ValueError(f"this rank's arrays hold {len(data)} samples, not {rank_shards.local_train} training "
-                             f"(at least one) + {rank_shards.validation} validation")
-        tr = np.arange(rank_shards.local_train)
-        va = np.arange(rank_shards.local_train, len(data))
-        global_train = rank_shards.global_train
-    net = TokyoDriftNet(net_config)
-    if init is not None:
-        try:
-            net.load_state_dict(init[1])
-        except RuntimeError as e:
-            raise ValueError(f"the initial weights ({init[0]}) do not fit the network: {e}") from None
-    # The conv layers train 1.3-1.4 times faster on this CPU with channels-last tensors (``lowfc bench
-    # train``); the network is handed back in the default layout for saving and export.
-    net.to(memory_format=torch.channels_last)
-    model = net
-    if ranks.world > 1:  # the same initial weights everywhere (seeded), gradients averaged by DDP
-        model = torch.nn.parallel.DistributedDataParallel(net)
-    if not ranks.root:
-        progress = None
+    data = PairData(job.arrays, job.norm, job.in_place)
+    tr, va, global_train = job.split(data)
+    net, model = job.network(ranks)
+    progress = job.progress if ranks.root else None
     opt = torch.optim.AdamW(net.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
     steps_per_epoch = max(1, math.ceil(global_train / settings.batch_size))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=settings.learning_rate,
                                                 total_steps=settings.epochs * steps_per_epoch, pct_start=0.15)
-    history, start_epoch, best_loss, best_epoch, spent = [], 0, float("inf"), -1, 0.0
-    best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-    ckdir = None if checkpoint_dir is None else Path(checkpoint_dir)
-    # (resolve_flip and precision only when not their defaults: checkpoints written before the options
-    # existed still resume)
-    run_id = {"settings": {k: v for k, v in settings.to_dict().items()
-                           if k not in ("max_minutes", "threads") and not (k == "resolve_flip" and not v)
-                           and not (k == "precision" and v == "fp32")},
-              "network": net_config.to_dict(), "normalisation": norm.to_dict(), "samples": len(data)}
-    if rank_shards is not None:
-        run_id["rank_shards"] = [rank_shards.local_train, rank_shards.validation, rank_shards.global_train]
-    if symmetries:
-        run_id["symmetries"] = [sym.to_dict() for sym in symmetries]
-    if group is not None:
-        run_id["flip_group"] = [int(j) for j in flip_group]
-    if init is not None:
-        run_id["init"] = init[0]
-    stopped = "epochs"
-    if resume and ckdir is not None and (ckdir / CHECKPOINT).exists():
-        meta, best_state = _load_checkpoint(ckdir, net, opt, sched, run_id)
-        history, start_epoch = meta["history"], meta["epoch"] + 1
-        best_loss, best_epoch, spent = meta["best_loss"], meta["best_epoch"], meta["seconds"]
-        stopped = meta.get("stopped") or stopped
-        if meta.get("stopped"):  # that run had ended: nothing more to train
-            start_epoch = settings.epochs
-    # Rank-local shards: each rank shuffles its own samples (its own seed) and draws its share of
-    # every global batch from them, ``share`` samples a step, wrapping round.
-    local = rank_shards is not None
-    gen = torch.Generator().manual_seed(settings.seed + (1000003 * ranks.rank if local else 0))
-    share = settings.batch_size // ranks.world + (ranks.rank < settings.batch_size % ranks.world)
-    aug_gen = torch.Generator()
-    for _ in range(start_epoch):  # the same shuffles as an uninterrupted run
-        torch.randperm(len(tr), generator=gen)
+    run = _Progress({k: v.detach().clone() for k, v in net.state_dict().items()})
+    ckdir = None if job.checkpoint_dir is None else Path(job.checkpoint_dir)
+    run_id = job.run_id(len(data), symmetries, group)
+    if job.resume and ckdir is not None and (ckdir / CHECKPOINT).exists():
+        run.resume(ckdir, net, opt, sched, run_id, settings.epochs)
+    batches = _Batches(data, tr, settings, ranks, local=job.rank_shards is not None, group=group,
+                       symmetries=symmetries, skip_epochs=run.start_epoch)
     seen = 0
-    t_start = time.perf_counter() - spent
-    for epoch in range(start_epoch, settings.epochs):
+    t_start = time.perf_counter() - run.spent
+    for epoch in range(run.start_epoch, settings.epochs):
         net.train()
-        order = torch.as_tensor(tr)[torch.randperm(len(tr), generator=gen)]
-        aug_gen.manual_seed(settings.seed + 7919 * (epoch + 1) + 104729 * ranks.rank)  # resumes exactly
         sums = np.zeros(3)
-        for s in range(steps_per_epoch):
-            if local:
-                idx = order[torch.arange(s * share, (s + 1) * share) % len(order)]
-            else:
-                idx = order[s * settings.batch_size:(s + 1) * settings.batch_size][ranks.rank::ranks.world]
-            f, a, t = data.batch(idx)
-            if group is not None:
-                f, a, t = data.reversed_in_part(idx, f, a, t, aug_gen)
-            if symmetries:
-                f, a, t = apply_symmetries(f, a, t, symmetries, aug_gen)
+        for s, (idx, f, a, t) in enumerate(batches.epoch(epoch, steps_per_epoch)):
             loss, mae, bce = training_step(model, opt, f, a, t, settings, flip_group=group)
             sched.step()
             sums += (loss.item(), mae.item(), bce.item())
@@ -477,30 +531,55 @@ def _train(arrays, shard_sizes, net_config, norm, settings, checkpoint_dir, resu
         row = {"epoch": epoch, "train_loss": sums[0] / steps_per_epoch, "train_mae_rad": sums[1] / steps_per_epoch,
                "train_bce": sums[2] / steps_per_epoch, **evaluate_loss(net, data, va, settings, flip_group=group),
                "lr": float(opt.param_groups[0]["lr"]), "seconds": time.perf_counter() - t_start}
-        history.append(row)
-        if row["val_loss"] < best_loss:
-            best_loss, best_epoch = row["val_loss"], epoch
-            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-        end = None
-        if epoch - best_epoch >= settings.patience:
-            end = f"early stop: no validation improvement for {settings.patience} epochs"
-        elif epoch < settings.epochs - 1 and ranks.any(  # past the budget with epochs left (every rank alike)
-                settings.max_minutes is not None and row["seconds"] > 60 * settings.max_minutes):
-            end = f"time budget of {settings.max_minutes:g} min"
+        run.record(epoch, row, net)
+        end = run.end(epoch, row, settings, ranks)
         if ckdir is not None and ranks.root:
-            _save_checkpoint(ckdir, net, opt, sched, best_state,
-                             {**run_id, "epoch": epoch, "history": history, "best_loss": best_loss,
-                              "best_epoch": best_epoch, "seconds": row["seconds"],
-                              "stopped": end if end and end.startswith("early") else None,  # a budget resumes
-                              "torch_rng_state": torch.get_rng_state().tolist()})
-        if epoch_callback is not None:
-            epoch_callback(epoch, row)
+            _save_checkpoint(ckdir, net, opt, sched, run.best_state, {**run_id, **run.checkpoint(epoch, row, end)})
+        if job.epoch_callback is not None:
+            job.epoch_callback(epoch, row)
         if end is not None:
-            stopped = end
+            run.stopped = end
             break
-    net.load_state_dict(best_state)
+    net.load_state_dict(run.best_state)
     net.to(memory_format=torch.contiguous_format)
     net.eval()
     seconds = time.perf_counter() - t_start
     seen = ranks.mean([seen])[0] * ranks.world
-    return TrainResult(net, history, best_epoch, seconds, seen / max(seconds - spent, 1e-9), stopped, ranks.world)
+    return TrainResult(net, run.history, run.best_epoch, seconds, seen / max(seconds - run.spent, 1e-9), run.stopped,
+                       ranks.world)
+
+
+class _Batches:
+    """The training batches of each epoch, shuffled as an uninterrupted run shuffles them (a resumed
+    run replays the skipped epochs' shuffles), reversed in time in part and mapped by symmetries.
+
+    Rank-local shards (``local``): each rank shuffles its own samples (its own seed) and draws its
+    share of every global batch from them, ``share`` samples a step, wrapping round.
+    """
+
+    def __init__(self, data: "PairData", tr: np.ndarray, settings: TrainSettings, ranks: Ranks, local: bool,
+                 group, symmetries: list, skip_epochs: int):
+        self.data, self.tr, self.settings, self.ranks, self.local = data, tr, settings, ranks, local
+        self.group, self.symmetries = group, symmetries
+        self.gen = torch.Generator().manual_seed(settings.seed + (1000003 * ranks.rank if local else 0))
+        self.share = settings.batch_size // ranks.world + (ranks.rank < settings.batch_size % ranks.world)
+        self.aug_gen = torch.Generator()
+        for _ in range(skip_epochs):  # the same shuffles as an uninterrupted run
+            torch.randperm(len(tr), generator=self.gen)
+
+    def epoch(self, epoch: int, steps: int):
+        """(indices, frames, actuations, targets) of each step of ``epoch``."""
+        settings, ranks = self.settings, self.ranks
+        order = torch.as_tensor(self.tr)[torch.randperm(len(self.tr), generator=self.gen)]
+        self.aug_gen.manual_seed(settings.seed + 7919 * (epoch + 1) + 104729 * ranks.rank)  # resumes exactly
+        for s in range(steps):
+            if self.local:
+                idx = order[torch.arange(s * self.share, (s + 1) * self.share) % len(order)]
+            else:
+                idx = order[s * settings.batch_size:(s + 1) * settings.batch_size][ranks.rank::ranks.world]
+            f, a, t = self.data.batch(idx)
+            if self.group is not None:
+                f, a, t = self.data.reversed_in_part(idx, f, a, t, self.aug_gen)
+            if self.symmetries:
+                f, a, t = apply_symmetries(f, a, t, self.symmetries, self.aug_gen)
+            yield idx, f, a, t

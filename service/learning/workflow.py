@@ -170,26 +170,15 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     from .symmetry import training_flip_group, training_symmetries
     from .train import Ranks, train
 
-    if rank_data not in RANK_DATA:
-        raise ValueError(f"rank_data must be one of {', '.join(RANK_DATA)}, got {rank_data!r}")
     data_dirs = [Path(d) for d in data_dir] if isinstance(data_dir, (list, tuple)) else [Path(data_dir)]
     data_dir, out_dir = data_dirs[0], Path(out_dir)
     ranks = Ranks.from_env()
-    if len(data_dirs) > 1 and (spec is not None or ranks.world > 1):
-        raise ValueError("several datasets are trained on as they are, on one rank: no data is made for them "
-                         "(lowfc data generate makes each) and they do not run under torchrun")
-    if ranks.world > 1 and spec is not None:
-        raise ValueError("training on several ranks reads an existing dataset: make it first (lowfc data generate, "
-                         "one job per shard range), then run lowfc train --data under torchrun")
+    _check_request(data_dirs, spec, ranks, rank_data)
     if not ranks.root:
         console = None
     t0 = time.perf_counter()
     with Progress(console=console, transient=True, disable=not ranks.root) as bar:
-        if spec is not None:
-            task = bar.add_task("training data", total=spec.num_shards)
-            gen = make_dataset(data_dir, spec, workers, lambda d, n: bar.update(task, completed=spec.num_shards - n + d))
-        else:
-            gen = {"shards_made": 0, "seconds": 0.0, "pairs_per_s": 0.0}
+        gen = _make_data(data_dir, spec, workers, bar)
         spec = read_spec(data_dir)
         if len(data_dirs) > 1:
             arrays, shards = datasets(data_dirs, settings.data_keys())
@@ -214,17 +203,55 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
         task = bar.add_task("training", total=settings.epochs)
         result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
                        resume, progress=lambda e: bar.update(task, completed=e),
-                       epoch_callback=lambda e, row: console.print(
-                           f"epoch {e}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f} "
-                           f"(MAE {row['val_mae_rad']:.4f} rad, BCE {row['val_bce']:.4f}), "
-                           f"sign accuracy {row['val_sign_accuracy']:.3f}, {row['seconds'] / 60:.1f} min")
-                       if console is not None else None, symmetries=symmetries, rank_shards=rank_shards,
+                       epoch_callback=_epoch_printer(console), symmetries=symmetries, rank_shards=rank_shards,
                        init=init, flip_group=flip_group, in_place=True)
-    cfg = spec.instrument_config
     data = _data_record(data_dirs, gen, workers)
+    card = _new_card(out_dir.name, spec.instrument_config, inst, norm, data, settings, result, symmetries,
+                     flip_group, command, t0)
+    if init_card is not None:
+        _add_lineage(card, init_model, init_card, data.get("datasets", [data]))
+    if ranks.world > 1:
+        card["training"]["rank_data"] = rank_data
+        card["training"]["rank0_shards"] = loaded if rank_shards is not None else "all"
+    if not ranks.root:
+        return None  # rank 0 writes the model directory
+    return save_model(out_dir, result.network, card)
+
+
+def _check_request(data_dirs, spec, ranks, rank_data: str) -> None:
+    if rank_data not in RANK_DATA:
+        raise ValueError(f"rank_data must be one of {', '.join(RANK_DATA)}, got {rank_data!r}")
+    if len(data_dirs) > 1 and (spec is not None or ranks.world > 1):
+        raise ValueError("several datasets are trained on as they are, on one rank: no data is made for them "
+                         "(lowfc data generate makes each) and they do not run under torchrun")
+    if ranks.world > 1 and spec is not None:
+        raise ValueError("training on several ranks reads an existing dataset: make it first (lowfc data generate, "
+                         "one job per shard range), then run lowfc train --data under torchrun")
+
+
+def _make_data(data_dir, spec, workers: int, bar) -> dict:
+    """Make the shards of ``spec`` that are missing (none without a spec); the generation's record."""
+    if spec is None:
+        return {"shards_made": 0, "seconds": 0.0, "pairs_per_s": 0.0}
+    task = bar.add_task("training data", total=spec.num_shards)
+    return make_dataset(data_dir, spec, workers, lambda d, n: bar.update(task, completed=spec.num_shards - n + d))
+
+
+def _epoch_printer(console):
+    if console is None:
+        return None
+    return lambda e, row: console.print(
+        f"epoch {e}: train {row['train_loss']:.4f}, val {row['val_loss']:.4f} "
+        f"(MAE {row['val_mae_rad']:.4f} rad, BCE {row['val_bce']:.4f}), "
+        f"sign accuracy {row['val_sign_accuracy']:.3f}, {row['seconds'] / 60:.1f} min")
+
+
+def _new_card(name: str, cfg, inst, norm, data: dict, settings, result, symmetries, flip_group, command,
+              t0: float) -> dict:
+    """The card of a model just trained (``ModelCard``'s fields, before the weights' hash)."""
     sets = data.get("datasets", [data])  # one record per dataset trained on
     card = {
-        "name": out_dir.name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
+        "name": name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
         "coronagraph": cfg.coronagraph.kind,
         "modes": {"basis": "zernike-noll", "first_noll": inst.first_noll, "num_modes": inst.num_modes, "units": "rad"},
         "frame_shape": list(inst.frame_shape), "normalisation": norm.to_dict(),
@@ -249,25 +276,26 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
             "modes": [int(j) for j in flip_group], "noll": [inst.first_noll + int(j) for j in flip_group],
             "resolution": "reverse pair: the network on the pair reversed in time estimates the previous error; of "
                           "the flips of both, the one whose difference is nearest the DM change is kept"}
-    if init_card is not None:
-        before = float(init_card.training.get("total_minutes_data_and_training", 0.0))
-        lineage = init_card.to_dict()
-        card["init"] = {"model": str(init_model), "name": init_card.name,
-                        "weights_sha256": init_card.file_sha256(WEIGHTS), "command": init_card.command,
-                        "total_minutes_data_and_training": before,
-                        # how the initial model was made, so the card tells the whole chain
-                        **{k: lineage[k] for k in LINEAGE if k in lineage}}
-        counted = list(init_card.training.get("datasets_counted", []))
-        again = sum(e["generation_seconds"] for e in sets if e["identity"] in counted)
-        card["training"]["total_minutes_data_and_training"] += before - again / 60
-        card["training"]["datasets_counted"] = counted + [e["identity"] for e in sets if e["identity"] not in counted]
-        card["training"]["generation_seconds_counted_before"] = again
-    if ranks.world > 1:
-        card["training"]["rank_data"] = rank_data
-        card["training"]["rank0_shards"] = loaded if rank_shards is not None else "all"
-    if not ranks.root:
-        return None  # rank 0 writes the model directory
-    return save_model(out_dir, result.network, card)
+    return card
+
+
+def _add_lineage(card: dict, init_model, init_card, sets: list[dict]) -> None:
+    """The fine-tuned model's card: the initial model's chain, and the cost of both (each dataset's
+    generation counted once in the lineage)."""
+    from .model_dir import WEIGHTS
+
+    before = float(init_card.training.get("total_minutes_data_and_training", 0.0))
+    lineage = init_card.to_dict()
+    card["init"] = {"model": str(init_model), "name": init_card.name,
+                    "weights_sha256": init_card.file_sha256(WEIGHTS), "command": init_card.command,
+                    "total_minutes_data_and_training": before,
+                    # how the initial model was made, so the card tells the whole chain
+                    **{k: lineage[k] for k in LINEAGE if k in lineage}}
+    counted = list(init_card.training.get("datasets_counted", []))
+    again = sum(e["generation_seconds"] for e in sets if e["identity"] in counted)
+    card["training"]["total_minutes_data_and_training"] += before - again / 60
+    card["training"]["datasets_counted"] = counted + [e["identity"] for e in sets if e["identity"] not in counted]
+    card["training"]["generation_seconds_counted_before"] = again
 
 
 LINEAGE = ("init", "loop_rounds", "averaged")  # what a card's ``init`` repeats of the initial model's card
