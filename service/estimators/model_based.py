@@ -303,6 +303,46 @@ class _Stream:
     hold_offset: np.ndarray | None = None  # the diversity offset the DM holds while the fit is poor
 
 
+@dataclass(frozen=True, eq=False)
+class _FramePair:
+    """The two frames of one fit, as the misfit sees them."""
+
+    data: np.ndarray  # (pixels, 2) pixel power of the current and the previous frame
+    weights: np.ndarray  # (pixels, 2) 1 / sigma of each pixel (0 where masked)
+    offsets: np.ndarray  # (2, fitted modes) rad: each frame's phase from the current one (0, -DM change)
+    n_data: int  # pixels with a nonzero weight, both frames (at least 1): the reduced chi-square's divisor
+
+
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """One point of the fit: a start, or where a refinement ended.
+
+    Attributes
+    ----------
+    coefficients_rad : (fitted modes,) rad rms, corrected modes then extra ones, in the current frame
+    cost : the noise-weighted misfit of both frames (chi-square, dimensionless)
+    residuals : (pixels, 2) noise-weighted residuals (data - model) of the current and previous frame
+    fields : per channel, the camera fields and pupil phasors of both frames (FieldOperator.fields's columns)
+    jacobian : (pixels, modes) the current frame's weighted Jacobian rows last evaluated, or None (a start)
+    iterations : Jacobian evaluations spent (summed over the refinements this fit was chosen among)
+    steps : damped steps tried (summed likewise)
+    accepted : damped steps of this fit's own refinement that lowered the misfit
+    """
+
+    coefficients_rad: np.ndarray
+    cost: float
+    residuals: np.ndarray
+    fields: list
+    jacobian: np.ndarray | None = None
+    iterations: int = 0
+    steps: int = 0
+    accepted: int = 0
+
+    def charged_with(self, other: Fit) -> Fit:
+        """This fit, its budget (``iterations``, ``steps``) summed with ``other``'s: a refinement it was chosen over."""
+        return replace(self, iterations=self.iterations + other.iterations, steps=self.steps + other.steps)
+
+
 class ModelBased(Estimator):
     """Fit of both frames through the full optical model (see the module's docstring).
 
@@ -425,32 +465,54 @@ class ModelBased(Estimator):
         if prev is None or (stream is None and np.linalg.norm(d) < self.min_diversity_rad):
             # Nothing to start from and no diversity: ask for a probe. (With a stream, a DM that did
             # not move is no problem: the propagated estimate carries the signs.)
-            self.remember(frame, np.zeros(self.op.num_fitted))
-            return ModalEstimate(np.zeros(self.num_modes), 0.0, False, self.name, {"probe": True},
-                                 probe_rad=self.probe.copy())
+            return self._ask_for_probe(frame)
+        pair = self._frame_pair(p, prev, d, mask)
+        starts = self._start_points(pair, p, prev, d, mask, seeds, stream)
+        start, fit = self._best_refinement(pair, starts, None if stream is None else stream.jacobian)
+        fit, escaped = self._escape_saddle(pair, fit)
+        n = pair.n_data
+        poor = self.hold_chi2 is not None and fit.cost / n > self.hold_chi2
+        info = {"chi2": fit.cost / n, "start_chi2": starts[0][1].cost / n, "start": start, "jacobians": fit.iterations,
+                "steps": fit.steps, "poor_fit": poor, "saddle_escape": escaped}
+        if poor and hold:
+            return self._hold(frame, fit, info, stream)
+        return self._corrected(frame, pair, fit, info)
+
+    def _ask_for_probe(self, frame) -> ModalEstimate:
+        """No estimate: a small diversity probe, and a zero estimate remembered for the next frame."""
+        self.remember(frame, np.zeros(self.op.num_fitted))
+        return ModalEstimate(np.zeros(self.num_modes), 0.0, False, self.name, {"probe": True},
+                             probe_rad=self.probe.copy())
+
+    def _frame_pair(self, p: np.ndarray, prev: np.ndarray, d: np.ndarray, mask) -> _FramePair:
+        """The current frame ``p`` and the previous one ``prev``, taken ``d`` (rad) of DM change before."""
         keep = None if mask is None else ~np.asarray(mask, dtype=bool).ravel()
         data = np.stack([p.ravel(), prev.ravel()], axis=1)  # (pixels, 2): current, previous
         w = np.stack([self._sigma_inv(data[:, 0], keep), self._sigma_inv(data[:, 1], keep)], axis=1)
         offsets = np.stack([np.zeros(self.op.num_fitted), -self.full(d)])  # phase of each frame from the current
+        return _FramePair(data, w, offsets, max(int(np.count_nonzero(w)), 1))
 
-        def misfit(cands):
-            """Misfits (B,) of candidate coefficients (B, modes), both frames in one batched evaluation."""
-            cands = np.atleast_2d(cands)
-            C = (cands[:, None, :] + offsets[None]).reshape(-1, self.op.num_fitted)  # columns: (cand, frame)
-            fields = self.op.fields(C)
-            B = len(cands)
-            r = np.tile(w, (1, B)) * (np.tile(data, (1, B)) - self.op.images(C, fields))  # (pixels, 2B)
-            return np.sum(r * r, axis=0).reshape(B, 2).sum(axis=1), r, fields
+    def _misfit(self, pair: _FramePair, cands: np.ndarray):
+        """Misfits (B,) of candidate coefficients (B, modes), both frames in one batched evaluation; with the
+        weighted residuals (pixels, 2B) and the fields, columns (candidate, frame)."""
+        cands = np.atleast_2d(cands)
+        C = (cands[:, None, :] + pair.offsets[None]).reshape(-1, self.op.num_fitted)  # columns: (cand, frame)
+        fields = self.op.fields(C)
+        B = len(cands)
+        r = np.tile(pair.weights, (1, B)) * (np.tile(pair.data, (1, B)) - self.op.images(C, fields))  # (pixels, 2B)
+        return np.sum(r * r, axis=0).reshape(B, 2).sum(axis=1), r, fields
 
-        def ranked(cands):
-            """The candidates by misfit, least first: (index, coefficients, misfit, residuals, fields) each."""
-            costs, r, fields = misfit(cands)
-            return [(b, cands[b], float(costs[b]), r[:, 2 * b:2 * b + 2],
-                     [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields])
-                    for b in np.argsort(costs, kind="stable")]
+    def _ranked(self, pair: _FramePair, cands: np.ndarray) -> list[tuple[int, Fit]]:
+        """The candidates (B, modes) by misfit, least first: (index in ``cands``, the candidate as a Fit) each."""
+        costs, r, fields = self._misfit(pair, cands)
+        return [(b, Fit(cands[b], float(costs[b]), r[:, 2 * b:2 * b + 2],
+                        [(e[:, 2 * b:2 * b + 2], f[:, 2 * b:2 * b + 2]) for e, f in fields]))
+                for b in np.argsort(costs, kind="stable")]
 
-        # The start: the propagated previous estimate, the seeds and zero; without a propagated
-        # estimate (a loop's first frames), each seed's twin too (even modes' signs flipped).
+    def _start_points(self, pair: _FramePair, p, prev, d, mask, seeds, stream: _Stream | None) -> list[tuple[str, Fit]]:
+        """The starts by misfit, least first, each with its label: the propagated previous estimate, the seeds
+        (and the seeder's estimate) and zero; without a propagated estimate (a loop's first frames), each
+        seed's twin too (even modes' signs flipped)."""
         seeds = list(seeds)
         if self.seeder is not None:
             seeds.append(self.seeder.estimate(p, prev, d, mask).coefficients_rad)
@@ -464,50 +526,53 @@ class ModelBased(Estimator):
             labels += ["twin"] * len(seeds)
         cands = np.array(cands + [np.zeros(self.op.num_fitted)])
         labels.append("zero")
-        starts = ranked(cands)
-        b, c, cost, resid, flds = starts[0]
-        start = labels[b]
-        start_cost = cost
-        n_data = max(int(np.count_nonzero(w)), 1)
+        return [(labels[b], start) for b, start in self._ranked(pair, cands)]
 
-        def refine(c, cost, resid, flds, J_prev, k, lam):
-            """Levenberg-Marquardt from c: ``jacobians`` Jacobians, and more (up to ``max_jacobians``)
-            while the fit is poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's
-            frames stay cheap. Returns the fit, the budget used and the steps taken and accepted."""
-            J_cur, steps, accepted = None, 0, 0
-            while k < self.jacobians or (k < self.max_jacobians and cost / n_data > self.poor_fit_chi2):
-                J_cur = w[:, :1] * self.op.jacobian(flds, 0)  # weighted Jacobian rows
-                if J_prev is None or k > 0:
-                    J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
-                k += 1
-                J = np.concatenate([J_cur, J_prev]).astype(np.float64)
-                H = J.T @ J
-                dH = np.diag(H) + 1e-12 * np.trace(H) / len(H) + 1e-30
-                for _ in range(self.chord_steps):
-                    g = J.T @ np.concatenate([resid[:, 0], resid[:, 1]])
-                    trial = c + self._trust(np.linalg.solve(H + lam * np.diag(dH), g))
-                    tc, tr, tf = misfit(trial)
-                    steps += 1
-                    if tc[0] < cost:
-                        c, cost, lam, resid, flds = trial, float(tc[0]), max(lam / 3, 1e-9), tr, tf
-                        accepted += 1
-                    else:
-                        lam *= 4
-            return c, cost, resid, flds, J_cur, k, steps, accepted
+    def _refine(self, pair: _FramePair, start: Fit, J_prev: np.ndarray | None) -> Fit:
+        """Levenberg-Marquardt from ``start``: ``jacobians`` Jacobians, and more (up to ``max_jacobians``)
+        while the fit is poor (reduced chi-square above ``poor_fit_chi2``): a converged loop's frames stay
+        cheap. ``J_prev``: the previous frame's weighted Jacobian rows at the start, if known."""
+        c, cost, resid, flds, lam = start.coefficients_rad, start.cost, start.residuals, start.fields, self.damping
+        w = pair.weights
+        J_cur, k, steps, accepted = None, 0, 0, 0
+        while k < self.jacobians or (k < self.max_jacobians and cost / pair.n_data > self.poor_fit_chi2):
+            J_cur = w[:, :1] * self.op.jacobian(flds, 0)  # weighted Jacobian rows
+            if J_prev is None or k > 0:
+                J_prev = w[:, 1:] * self.op.jacobian(flds, 1)
+            k += 1
+            J = np.concatenate([J_cur, J_prev]).astype(np.float64)
+            H = J.T @ J
+            dH = np.diag(H) + 1e-12 * np.trace(H) / len(H) + 1e-30
+            for _ in range(self.chord_steps):
+                g = J.T @ np.concatenate([resid[:, 0], resid[:, 1]])
+                trial = c + self._trust(np.linalg.solve(H + lam * np.diag(dH), g))
+                tc, tr, tf = self._misfit(pair, trial)
+                steps += 1
+                if tc[0] < cost:
+                    c, cost, lam, resid, flds = trial, float(tc[0]), max(lam / 3, 1e-9), tr, tf
+                    accepted += 1
+                else:
+                    lam *= 4
+        return Fit(c, cost, resid, flds, J_cur, k, steps, accepted)
 
-        J_stream = None if stream is None else stream.jacobian
-        c, cost, resid, flds, J_cur, k, steps, accepted = refine(c, cost, resid, flds, J_stream, 0, self.damping)
-        if self.hold_chi2 is not None and cost / n_data > self.hold_chi2 and len(starts) > 1:
+    def _best_refinement(self, pair: _FramePair, starts: list[tuple[str, Fit]], J_stream) -> tuple[str, Fit]:
+        """The best start refined, and the runner-up too where the best ends in a fit that explains nothing:
+        the better fit, with the label of its start."""
+        start, fit = starts[0][0], self._refine(pair, starts[0][1], J_stream)
+        if self.hold_chi2 is not None and fit.cost / pair.n_data > self.hold_chi2 and len(starts) > 1:
             # The best start led to a basin that explains nothing; the least misfit at the start is
             # not the least at the end (a 2F2F seed close in misfit but across a ridge): refine from
             # the runner-up too, on the same budget, and keep the better fit.
-            b2, *second = starts[1]
-            c2, cost2, resid2, flds2, J2, k2, steps2, accepted2 = refine(*second, J_stream, 0, self.damping)
-            k, steps = k + k2, steps + steps2
-            if cost2 < cost:
-                c, cost, resid, flds, J_cur, accepted, start = c2, cost2, resid2, flds2, J2, accepted2, labels[b2]
-        escaped = False
-        if accepted == 0 and cost / n_data > self.stuck_chi2 and self._even.any():
+            second = self._refine(pair, starts[1][1], J_stream)
+            if second.cost < fit.cost:
+                start, fit = starts[1][0], second.charged_with(fit)
+            else:
+                fit = fit.charged_with(second)
+        return start, fit
+
+    def _escape_saddle(self, pair: _FramePair, fit: Fit) -> tuple[Fit, bool]:
+        """The fit, or a better one refined from a step off the even saddle; and whether it escaped."""
+        if fit.accepted == 0 and fit.cost / pair.n_data > self.stuck_chi2 and self._even.any():
             # Stuck: no step lowered the misfit, which does not explain the frames. With no even
             # diversity left (a converging loop's DM change), a point-symmetric system's frames
             # depend on the even modes only quadratically around a point with no odd part: the
@@ -515,27 +580,30 @@ class ModelBased(Estimator):
             # the points a step away along each even mode (both signs: the twins) and refine
             # from the best one if it fits better.
             E = np.eye(self.op.num_fitted)[self._even] * self.saddle_step_rad
-            _, c0, cost0, resid0, flds0 = ranked(np.concatenate([c + E, c - E]))[0]
-            if cost0 < cost:
-                c, cost, resid, flds, J_cur, k2, steps2, _ = refine(c0, cost0, resid0, flds0, None, 0, self.damping)
-                k, steps, escaped = k + k2, steps + steps2, True
-        signal = float(np.sum((w * data) ** 2))
-        poor = self.hold_chi2 is not None and cost / n_data > self.hold_chi2
-        info = {"chi2": cost / n_data, "start_chi2": start_cost / n_data, "start": start, "jacobians": k,
-                "steps": steps, "poor_fit": poor, "saddle_escape": escaped}
-        if poor and hold:
-            # The fit does not explain the frames: a wrong basin, or one not reached yet. Correcting with it
-            # would walk the loop away. Hold the DM instead, at a fresh random diversity offset of
-            # ``hold_probe_rms_rad`` (strong, known diversity constrains the fit most; a new one each
-            # frame changes the misfit's landscape), and go on refining the estimate, carried over.
-            old = np.zeros(self.num_modes) if stream is None or stream.hold_offset is None else stream.hold_offset
-            new = self._rng.normal(size=self.num_modes)
-            new *= self.hold_probe_rms_rad / np.linalg.norm(new)
-            self.remember(frame, c, J_cur, hold_offset=new)
-            return ModalEstimate(np.zeros(self.num_modes), 0.0, True, self.name, {**info, "hold": True},
-                                 probe_rad=new - old)
-        self.remember(frame, c, J_cur)
+            _, off = self._ranked(pair, np.concatenate([fit.coefficients_rad + E, fit.coefficients_rad - E]))[0]
+            if off.cost < fit.cost:
+                return self._refine(pair, off, None).charged_with(fit), True
+        return fit, False
+
+    def _hold(self, frame, fit: Fit, info: dict, stream: _Stream | None) -> ModalEstimate:
+        """A poor fit: no correction, the DM held at a fresh diversity offset, the fit carried over."""
+        # The fit does not explain the frames: a wrong basin, or one not reached yet. Correcting with it
+        # would walk the loop away. Hold the DM instead, at a fresh random diversity offset of
+        # ``hold_probe_rms_rad`` (strong, known diversity constrains the fit most; a new one each
+        # frame changes the misfit's landscape), and go on refining the estimate, carried over.
+        old = np.zeros(self.num_modes) if stream is None or stream.hold_offset is None else stream.hold_offset
+        new = self._rng.normal(size=self.num_modes)
+        new *= self.hold_probe_rms_rad / np.linalg.norm(new)
+        self.remember(frame, fit.coefficients_rad, fit.jacobian, hold_offset=new)
+        return ModalEstimate(np.zeros(self.num_modes), 0.0, True, self.name, {**info, "hold": True},
+                             probe_rad=new - old)
+
+    def _corrected(self, frame, pair: _FramePair, fit: Fit, info: dict) -> ModalEstimate:
+        """The fit's corrected modes as the estimate (the extra ones in ``info['extra_rad']``), remembered."""
+        c = fit.coefficients_rad
+        self.remember(frame, c, fit.jacobian)
         if self.op.num_fitted > self.num_modes:
             info["extra_rad"] = c[self.num_modes:].round(5).tolist()
-        return ModalEstimate(c[:self.num_modes].copy(), max(0.0, 1.0 - cost / max(signal, 1e-300)), True,
+        signal = float(np.sum((pair.weights * pair.data) ** 2))
+        return ModalEstimate(c[:self.num_modes].copy(), max(0.0, 1.0 - fit.cost / max(signal, 1e-300)), True,
                              self.name, info)
