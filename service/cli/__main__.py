@@ -1,0 +1,5 @@
+"""``python -m lowfc.cli``: the ``lowfc`` command."""
+
+from . import main
+
+main()

@@ -1,0 +1,124 @@
+"""``lowfc data``: Tokyo Drift training data (made, scored), and the options that describe it, which
+``lowfc train`` takes too."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from .common import PresetOpt, SetOpt, _fail
+
+data_app = typer.Typer(help="Tokyo Drift training data.", no_args_is_help=True)
+
+RecipeOpt = Annotated[str, typer.Option(help="'ideal', 'randomised', 'mixed' (randomised, a quarter ideal) or a JSON file of recipe "
+                                             "fields, with a 'base' recipe name that they change")]
+ShardSizeOpt = Annotated[int, typer.Option(help="pairs per shard file")]
+WorkersOpt = Annotated[int, typer.Option(help="processes making shards")]
+PolicyOpt = Annotated[Optional[str], typer.Option(
+    help="on-policy data: the pairs of closed loops that this model directory steers")]
+LoopStepsOpt = Annotated[int, typer.Option(help="with --policy: pairs per loop (divides --shard-size)")]
+LoopGainOpt = Annotated[str, typer.Option(help="with --policy: LOW,HIGH range of the loop gain")]
+
+
+def _dataset_spec(preset, set_, recipe, pairs, shard_size, seed, policy=None, loop_steps=10, loop_gain="0.2,1.0"):
+    from ..files import resolve_instrument_config
+    from ..learning.dataset import DatasetSpec, LoopPolicy
+    from ..learning.workflow import load_recipe, pairs_to_shards
+
+    if pairs < 1 or shard_size < 1:
+        _fail("--pairs and --shard-size must be positive")
+    cfg = resolve_instrument_config(preset, set_)
+    loop = None
+    if policy is not None:
+        loop = LoopPolicy.of_model(policy, steps=loop_steps, gain_range=_gain_range(loop_gain))
+    return DatasetSpec(cfg, load_recipe(recipe), seed, shard_size, pairs_to_shards(pairs, shard_size), loop)
+
+
+def _gain_range(text: str) -> tuple[float, float]:
+    try:
+        gains = tuple(float(g) for g in text.split(","))
+    except ValueError:
+        gains = ()
+    if len(gains) != 2:
+        _fail(f"--loop-gain is LOW,HIGH, got {text!r}")
+    return gains
+
+
+@data_app.command("generate")
+def data_generate(
+    directory: Annotated[str, typer.Argument(help="dataset directory (shards and dataset.json)")],
+    preset: PresetOpt = "keck-nirc2-lp-vortex", set_: SetOpt = None, recipe: RecipeOpt = "randomised",
+    pairs: Annotated[int, typer.Option(help="training pairs in all")] = 200_000,
+    shard_size: ShardSizeOpt = 5000,
+    seed: Annotated[int, typer.Option(help="base seed; shard k is drawn with (seed, k)")] = 0,
+    workers: WorkersOpt = 2,
+    shards: Annotated[Optional[str], typer.Option(help="only these shards, e.g. 0-9 (a job array's slice)")] = None,
+    policy: PolicyOpt = None, loop_steps: LoopStepsOpt = 10, loop_gain: LoopGainOpt = "0.2,1.0",
+):
+    """Make Tokyo Drift training pairs (resumable: shards on disk are kept)."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from ..learning.dataset import generate
+    from ..learning.workflow import make_dataset
+
+    try:
+        spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed, policy, loop_steps, loop_gain)
+        with Progress(transient=True) as bar:
+            task = bar.add_task("shards", total=spec.num_shards)
+            if shards:
+                a, _, b = shards.partition("-")
+                ks = list(range(int(a), int(b or a) + 1))
+                res = generate(directory, spec, ks, progress=lambda k: bar.advance(task))
+            else:
+                res = make_dataset(directory, spec, workers, lambda d, n: bar.update(task, completed=d))
+    except typer.Exit:  # a RuntimeError too: a refusal already said
+        raise
+    except (ValueError, RuntimeError) as e:
+        _fail(str(e))
+    Console().print(f"{res['shards_made']} shard(s) made in {res['seconds']:.0f} s "
+                    f"({res['pairs_per_s']:.0f} pairs/s) in {directory}")
+
+
+@data_app.command("score")
+def data_score(
+    directory: Annotated[str, typer.Argument(help="dataset directory (random or on-policy pairs)")],
+    model: Annotated[str, typer.Option(help="TD model directory (trained for the data's instrument)")],
+    rms: Annotated[str, typer.Option(help="LOW,HIGH: only the pairs whose current error rms (rad) lies in it")] = "0.05,0.3",
+    gain: Annotated[float, typer.Option(help="loop gain of the step_left column")] = 0.6,
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the rows to this JSON file")] = None,
+):
+    """A model's estimates of a dataset's pairs against the truth, per regime: slope, correlation, signs, MAE,
+    what a loop step leaves, and the share of the error that the higher orders explain linearly."""
+    from rich.console import Console
+
+    from ..bench.common import write_json
+    from ..learning.scoring import score_model_on_data
+
+    try:
+        lo, hi = (float(v) for v in rms.split(","))
+    except ValueError:
+        _fail(f"--rms takes LOW,HIGH in rad, got {rms!r}")
+    try:
+        doc = score_model_on_data(model, directory, (lo, hi), gain)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    console = Console()
+    console.print(_score_table(doc, f"lowfc data score: {doc['model_name']} on {directory} ({doc['pairs']} pairs; "
+                                    f"current error {lo:g}-{hi:g} rad rms; step at gain {gain:g})"))
+    write_json(doc, json_path, console)
+
+
+def _score_table(doc: dict, title: str):
+    from rich.table import Table
+
+    table = Table(title=title)
+    cols = ("pairs", "slope", "correlation", "sign_accuracy", "mae_rad", "step_left", "higher_order_share")
+    table.add_column("regime")
+    for head in ("pairs", "slope", "corr", "signs", "MAE rad", "step left", "HO share"):
+        table.add_column(head, justify="right")
+    for r in doc["rows"]:
+        cells = [str(r["pairs"])] + [("-" if r.get(c) is None else f"{r[c]:.3f}") for c in cols[1:]]
+        table.add_row(r["regime"], *cells)
+    return table

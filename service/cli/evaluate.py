@@ -1,0 +1,132 @@
+"""The paper's closed-loop campaigns (``evaluate``) and their markdown tables (``report``)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from .common import _fail
+
+TD_CAMPAIGNS = "td, td-robust, td-modes, model-based"  # the campaigns of a Tokyo Drift model and an instrument
+
+
+def evaluate(
+    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, td-modes, model-based, 2f2f-vs-rms, 2f2f-vs-mask, "
+                                             "2f2f-variants, ff-vs-rms, first-step")],
+    trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's)")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
+    photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
+    iterations: Annotated[Optional[int], typer.Option(help="closed-loop iterations per trial (default: the campaign's)")] = None,
+    model: Annotated[Optional[str], typer.Option(help=f"{TD_CAMPAIGNS}: TD model directory (the campaign runs its instrument); several comma-separated: the mean of their estimates (an ensemble)")] = None,
+    algorithm: Annotated[Optional[str], typer.Option(
+        help="algorithms, comma-separated: td, td-robust, model-based: td,2f2f,model,hybrid; 2f2f-vs-rms: 2f2f,model; "
+             "ff-vs-rms: ff,model")] = None,
+    higher_order: Annotated[Optional[float], typer.Option(
+        help=f"{TD_CAMPAIGNS}: rms (rad) of static higher orders, the 24 Noll modes after the "
+             "corrected ones (22-45 for 20 modes)")] = None,
+    bandwidth: Annotated[Optional[float], typer.Option(help=f"{TD_CAMPAIGNS}: fractional bandwidth")] = None,
+    lyot_shift: Annotated[Optional[float], typer.Option(help=f"{TD_CAMPAIGNS}: Lyot-stop shift, fraction of D")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help=f"{TD_CAMPAIGNS}: override an instrument field")] = None,
+    td_precision: Annotated[Optional[str], typer.Option(
+        help=f"{TD_CAMPAIGNS}: TD's dense layers, fp32 (the export) or int8 (quantised at load; "
+             "the files get an -int8 suffix)")] = None,
+    td_views: Annotated[Optional[str], typer.Option(
+        help=f"{TD_CAMPAIGNS}: TD's estimate averaged over the instrument's frame symmetries "
+             "(group, the default), over the pair and its half turn (half-turn) or of the pair alone (single); the "
+             "files get a -half-turn or -single suffix")] = None,
+    record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,
+    out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
+):
+    """Closed-loop campaigns that reproduce the paper's figures (JSON table + PNG plot)."""
+    from threadpoolctl import threadpool_limits
+
+    from ..evaluation import run_campaign
+
+    _check_positive(iterations=iterations, photons=photons, higher_order=higher_order, bandwidth=bandwidth,
+                    lyot_shift=lyot_shift)
+    options = {k: v for k, v in (("iterations", iterations), ("model", model), ("higher_order", higher_order),
+                                 ("bandwidth", bandwidth), ("lyot_shift", lyot_shift), ("td_precision", td_precision),
+                                 ("td_views", td_views))
+               if v is not None}
+    _check_td_options(td_precision, td_views, record, model)
+    if algorithm is not None:
+        options["algorithms"] = tuple(a.strip() for a in algorithm.split(",") if a.strip())
+    if set_:
+        options["overrides"] = tuple(set_)
+    _check_campaign_takes(name, options, record)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
+            doc = run_campaign(name, out, trials=trials, seed=seed, photons=photons, **options)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    if record:
+        _record_into_card(model, doc)
+
+
+def _check_positive(iterations, photons, higher_order, bandwidth, lyot_shift) -> None:
+    if iterations is not None and iterations < 1:
+        _fail(f"--iterations must be at least 1, got {iterations}")
+    for flag, v in (("--photons", photons), ("--higher-order", higher_order), ("--bandwidth", bandwidth),
+                    ("--lyot-shift", lyot_shift)):
+        if v is not None and v < 0 or (flag == "--photons" and v is not None and v <= 0):
+            _fail(f"{flag} must be positive, got {v}")
+
+
+def _check_td_options(td_precision, td_views, record, model) -> None:
+    """TD's precision and views, and what --record needs: the model card's own float32 graph and group views."""
+    from ..estimators.tokyo_drift import PRECISIONS, VIEWS
+
+    if td_precision is not None and td_precision not in PRECISIONS:
+        _fail(f"--td-precision must be one of {', '.join(PRECISIONS)}, got {td_precision!r}")
+    if td_views is not None and td_views not in VIEWS:
+        _fail(f"--td-views must be one of {', '.join(VIEWS)}, got {td_views!r}")
+    if record and td_precision not in (None, "fp32"):
+        _fail("--record writes the model card's metrics, which are of its float32 graph: run without --td-precision")
+    if record and td_views not in (None, "group"):
+        _fail("--record writes the model card's metrics, which are of TD's default (group) views: run without --td-views")
+    if record and model is not None and "," in model:
+        _fail("--record writes one model card's metrics: an ensemble (--model A,B) is not one model")
+
+
+def _check_campaign_takes(name: str, options: dict, record: bool) -> None:
+    """The options given are parameters of the campaign (an unknown campaign is run_campaign's error)."""
+    import inspect
+
+    from ..evaluation.campaigns import CAMPAIGNS
+
+    if name in CAMPAIGNS:
+        accepted = inspect.signature(CAMPAIGNS[name]).parameters
+        for k in options:
+            if k not in accepted:
+                flag = {"algorithms": "algorithm", "overrides": "set"}.get(k, k).replace("_", "-")
+                _fail(f"campaign {name} does not take --{flag}")
+    if record and name not in ("td", "td-robust", "model-based"):  # td-modes rows are per mode, not per bin
+        _fail("--record writes a Tokyo Drift model card: td, td-robust and model-based only")
+
+
+def _record_into_card(model: str | None, doc: dict) -> None:
+    from pathlib import Path
+
+    from ..evaluation.campaigns import DEFAULT_TD_MODEL
+    from ..learning.workflow import campaign_metrics_into_card
+
+    model_dir = model or DEFAULT_TD_MODEL
+    campaign_metrics_into_card(model_dir, Path(doc["json_path"]).stem,
+                               [r for r in doc["rows"] if r.get("algorithm", "td") == "td"])
+    typer.echo(f"recorded in {model_dir}/card.json")
+
+
+def report(directory: Annotated[str, typer.Argument(help="folder of campaign JSON files")] = "out/evaluation",
+           update: Annotated[Optional[str], typer.Option(help="refresh the table blocks of this markdown file")] = None):
+    """Print the campaign results of a folder as markdown tables (or refresh a document's tables)."""
+    from ..evaluation.report import report as make_report
+    from ..evaluation.report import update_markdown
+
+    try:
+        if update:
+            typer.echo(f"refreshed {update_markdown(update, directory)} table(s) in {update}")
+        else:
+            typer.echo(make_report(directory))
+    except ValueError as e:
+        _fail(str(e))

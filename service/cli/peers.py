@@ -1,0 +1,165 @@
+"""The Zenoh peers beside the daemon: ``sim`` (the instrument simulator), ``router``, ``record``."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from .common import PresetOpt, SetOpt, _fail
+
+ZenohConfigOpt = Annotated[Optional[str], typer.Option(
+    "--zenoh-config", help="a json5 Zenoh session file (deploy/zenoh/: its router and login); --connect replaces "
+                           "its endpoints")]
+ConnectOpt = Annotated[Optional[str], typer.Option(
+    help="Zenoh endpoint(s) of the daemon or router, comma-separated (default: the --zenoh-config file's, or "
+         "tcp/127.0.0.1:7447)")]
+InstrumentOpt = Annotated[str, typer.Option(help="<inst> of the Zenoh keys")]
+
+
+def sim(
+    preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
+    instrument: InstrumentOpt = "sim",
+    rate: Annotated[float, typer.Option(help="frames per second")] = 20.0,
+    rms: Annotated[float, typer.Option(help="initial aberration, rad rms")] = 0.5,
+    drift: Annotated[float, typer.Option(help="aberration random walk, rad rms per sqrt(s)")] = 0.0,
+    burst_rate: Annotated[float, typer.Option(help="aberration bursts per second (average)")] = 0.0,
+    burst_rms: Annotated[float, typer.Option(help="rms of each burst, rad")] = 0.3,
+    seed: Annotated[int, typer.Option()] = 0,
+    connect: ConnectOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+):
+    """Run the instrument simulator: DM commands in, camera frames out over Zenoh."""
+    import numpy as np
+
+    from ..files import instrument_from_spec
+    from ..simulator import Simulator
+
+    if rate <= 0:
+        _fail(f"--rate must be positive, got {rate}")
+    try:
+        inst = instrument_from_spec(preset, set_, seed=seed)
+    except ValueError as e:
+        _fail(str(e))
+    inst.set_aberration(inst.random_aberration(rms, np.random.default_rng(seed)))
+    done = _until_signalled()
+    simulator = _opened(lambda conf: Simulator(inst, instrument, conf, rate, drift, seed, burst_rate_hz=burst_rate,
+                                               burst_rms_rad=burst_rms), Simulator.start, connect, zenoh_config)
+    try:
+        typer.echo(f"lowfc sim: {inst.config.name} at {rate} Hz on lowfc/{instrument}/camera/frame")
+        while not done.wait(1.0):
+            typer.echo(f"frame {simulator.frame_id}  command {simulator.command_id}  "
+                       f"residual {simulator.residual_rms_rad:.4f} rad rms")
+    finally:
+        simulator.stop()
+
+
+def router(
+    config: Annotated[str, typer.Option(help="router json5 configuration")] = "deploy/zenoh/router.json5",
+    listen: Annotated[Optional[str], typer.Option(help="listen endpoint(s) in place of the file's, comma-separated")] = None,
+):
+    """Run a Zenoh router (a router session of the zenoh package) until SIGTERM or Ctrl-C."""
+    import zenoh
+
+    from ..daemon.zenoh_config import router_config
+
+    try:
+        conf = router_config(config, None if listen is None else [e for e in listen.split(",") if e])
+        session = zenoh.open(conf)
+    except (ValueError, zenoh.ZError) as e:
+        _fail(f"router {config}: {e}")
+    done = _until_signalled()
+    typer.echo(f"lowfc router {session.zid()} listening on {conf.get_json('listen/endpoints')}", err=False)
+    try:
+        done.wait()
+    finally:
+        session.close()
+
+
+def record(
+    out: Annotated[str, typer.Argument(help="output path stem: writes STEM.fits and STEM.aot.fits")],
+    instrument: InstrumentOpt = "sim",
+    connect: ConnectOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    seconds: Annotated[float, typer.Option(help="how long to record")] = 10.0,
+    max_frames: Annotated[int, typer.Option(help="keep at most this many frames")] = 100_000,
+    preset: Annotated[Optional[str], typer.Option(help="instrument preset or file for the AOT file's optics "
+                                                       "(default: the daemon's status says)")] = None,
+):
+    """Record a loop session from Zenoh (frames, DM commands, telemetry) as FITS and AOT files."""
+    import time
+    from pathlib import Path
+
+    from ..files.telemetry_files import write_aot, write_fits
+    from ..recorder import Recorder
+
+    if seconds <= 0:
+        _fail(f"--seconds must be positive, got {seconds}")
+    rec = _opened(lambda conf: Recorder(instrument, conf, max_frames=max_frames), Recorder.open, connect,
+                  zenoh_config)
+    try:
+        time.sleep(seconds)
+    finally:
+        rec.close()
+    record_ = rec.record()
+    config = _optics(preset or record_.status.get("preset"))
+    stem = Path(out)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    fits_path = write_fits(record_, stem.with_suffix(".fits"))
+    aot_path = write_aot(record_, stem.with_suffix(".aot.fits"), config)
+    typer.echo(f"{len(record_.frames)} frames, {len(record_.commands)} commands, {len(record_.telemetry)} telemetry "
+               f"documents ({rec.bad_messages} undecodable{', truncated' if rec.truncated else ''}) -> {fits_path}, "
+               f"{aot_path}")
+
+
+def _optics(name: str | None):
+    """The instrument configuration of the AOT file: the preset or file named, if it loads; else None."""
+    from ..files import instrument_from_spec
+
+    if not name:
+        return None
+    try:
+        return instrument_from_spec(name).config
+    except ValueError:
+        return None
+
+
+def _client_config(connect: str | None, zenoh_config: str | None):
+    """A client session's configuration: the endpoints given, else the session file's, else the local daemon's."""
+    import zenoh
+
+    from ..daemon.zenoh_config import DEFAULT_ENDPOINT, make_config
+
+    endpoints = [e for e in (connect or "").split(",") if e] or ([] if zenoh_config else [DEFAULT_ENDPOINT])
+    try:
+        return make_config(listen=[], connect=endpoints, config_file=zenoh_config)
+    except (zenoh.ZError, ValueError, OSError) as e:
+        _fail(f"Zenoh configuration {zenoh_config}: {e}")
+
+
+def _opened(build, open_, connect: str | None, zenoh_config: str | None):
+    """A Zenoh client, ``build(configuration)``, opened with ``open_(client)``: a refused configuration or an
+    unreachable daemon or router ends on one line."""
+    import zenoh
+
+    conf = _client_config(connect, zenoh_config)
+    try:
+        client = build(conf)
+    except ValueError as e:
+        _fail(str(e))
+    try:
+        open_(client)
+    except zenoh.ZError as e:
+        _fail(f"cannot reach {connect or zenoh_config or 'tcp/127.0.0.1:7447'}: {e}")
+    return client
+
+
+def _until_signalled():
+    """An event that SIGTERM or SIGINT (Ctrl-C) sets."""
+    import signal
+    import threading
+
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    return done
