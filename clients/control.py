@@ -79,8 +79,11 @@ class ControlClient:
             body["model"] = model
         return self._call("PUT", "/estimator", body)
 
-    def set_gains(self, gain: float, leak: float = 1.0) -> Status:
-        return self._call("PUT", "/gains", {"gain": gain, "leak": leak})
+    def set_gains(self, gain: float | None = None, leak: float | None = None,
+                  first_step_gain: float | None = None) -> Status:
+        """Change the gains; one left None keeps the service's value."""
+        body = {k: v for k, v in (("gain", gain), ("leak", leak), ("first_step_gain", first_step_gain)) if v is not None}
+        return self._call("PUT", "/gains", body)
 
     def models(self) -> list[ModelSummary]:
         return self._call("GET", "/models", model=ModelList).models

@@ -73,7 +73,7 @@ def run_render(preset: str = "keck-nirc2-k", overrides: list[str] | None = None,
     table.add_column("aberrated", justify="right")
     table.add_column("corrected", justify="right")
     table.add_row("residual rms (rad)", f"{figures['injected_rms_rad']:.3f}", "0.000")
-    table.add_row("Strehl ratio (peak pixel)", f"{figures['strehl_aberrated']:.3f}", f"{figures['strehl_corrected']:.3f}")
+    table.add_row("Strehl ratio (on-axis)", f"{figures['strehl_aberrated']:.3f}", f"{figures['strehl_corrected']:.3f}")
     table.add_row("raw contrast, 3-8 lambda/D", f"{figures['raw_contrast_aberrated']:.2e}",
                   f"{figures['raw_contrast_corrected']:.2e}")
     console.print(table)

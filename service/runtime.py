@@ -64,6 +64,7 @@ class CorrectionService:
                 algorithm = None  # e.g. a saved hybrid whose TD model is gone: the first available one
         self.daemon = build_daemon(settings.instrument, self.instrument, zconf, algorithm=algorithm,
                                    gain=saved.get("gain", settings.gain), leak=saved.get("leak", settings.leak),
+                                   **{k: saved[k] for k in ("first_step_gain",) if k in saved},
                                    extra_estimators=extra, limits=settings.loop_limits(),
                                    heartbeat_timeout_s=settings.heartbeat_timeout_s)
         self.pipeline = self.daemon.pipeline
@@ -84,7 +85,7 @@ class CorrectionService:
         if not isinstance(data, dict):
             return {}
         state = {k: data[k] for k in ("algorithm", "model", "dm") if k in data}
-        for k in ("gain", "leak"):
+        for k in ("gain", "leak", "first_step_gain"):
             v = data.get(k)
             if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1:
                 state[k] = float(v)
@@ -123,7 +124,8 @@ class CorrectionService:
             td = self.pipeline.estimators.get("td")
             epoch, command_id, command = self.pipeline.offset()
             doc = {"algorithm": self.pipeline.algorithm, "gain": self.pipeline.controller.gain,
-                   "leak": self.pipeline.controller.leak, "model": getattr(td, "model_name", None),
+                   "leak": self.pipeline.controller.leak,
+                   "first_step_gain": self.pipeline.controller.first_step_gain, "model": getattr(td, "model_name", None),
                    "dm": {"epoch": epoch, "command_id": command_id, "command_rad": command.tolist(),
                           "units": "rad", "basis": "zernike-noll", "first_noll": self.instrument.first_noll}}
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
@@ -192,10 +194,15 @@ class CorrectionService:
         self.save_state()
         return self.status()
 
-    def set_gains(self, gain: float, leak: float) -> dict:
+    def set_gains(self, gain: float | None = None, leak: float | None = None,
+                  first_step_gain: float | None = None) -> dict:
+        """Change the controller's gains; one left None keeps its value."""
         with self.daemon.lock:
-            self.pipeline.controller.set_gains(gain, leak)
-        self.daemon.emit(PipelineEvent("gains", f"gain {gain}, leak {leak}", {"gain": gain, "leak": leak}))
+            ctl = self.pipeline.controller
+            ctl.set_gains(ctl.gain if gain is None else gain, leak, first_step_gain)
+            now = {"gain": ctl.gain, "leak": ctl.leak, "first_step_gain": ctl.first_step_gain}
+        self.daemon.emit(PipelineEvent("gains", f"gain {now['gain']}, leak {now['leak']}, first step "
+                                                f"{now['first_step_gain']}", now))
         self.save_state()
         return self.status()
 

@@ -14,8 +14,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["CameraStatus", "EstimateSummary", "Health", "Latency", "LoopHealth", "LoopLimitsStatus", "ModelList",
-           "ModelSummary", "ModesStatus", "Status"]
+__all__ = ["CameraStatus", "EstimateSummary", "Health", "LastOpened", "Latency", "LoopHealth", "LoopLimitsStatus",
+           "ModelList", "ModelSummary", "ModesStatus", "Status"]
 
 
 class _Doc(BaseModel):
@@ -79,6 +79,17 @@ class EstimateSummary(_Doc):
     sign_resolved: bool = Field(description="false on a single frame: the even modes' signs are a guess")
 
 
+class LastOpened(_Doc):
+    """Why the loop last opened: an operator's request, or what the loop found."""
+
+    reason: str = Field(description="operator, or the event that opened it: interlock (the residual grew), "
+                                    "refusals (consecutive refused frames), dm-not-following (frames name old "
+                                    "commands, or the integrator winds up), estimator-error")
+    message: str
+    frame_id: int | None = Field(description="the last frame taken when it opened")
+    commands_out: int = Field(description="commands published by then")
+
+
 class Latency(_Doc):
     p50_ms: float | None = Field(None, description="frame arrival to command put, median of the recent frames")
     p99_ms: float | None = None
@@ -89,14 +100,17 @@ class Status(_Doc):
 
     instrument: str = Field(description="<inst> of the Zenoh keys")
     preset: str
+    config_id: str = Field(description="hash of the instrument configuration the loop runs: a simulator's frames "
+                                       "carry theirs (instrument_config) and are refused when it differs")
     frame_shape: list[int] = Field(description="[ny, nx] of the frames it takes")
     dtypes: list[str] = Field(description="the frame dtypes it takes")
     modes: ModesStatus
     algorithms: list[str] = Field(description="what PUT /estimator takes now")
     state: Literal["closed", "open", "paused"]
     algorithm: str
-    gain: float
-    leak: float
+    gain: float = Field(description="integrator gain")
+    first_step_gain: float = Field(description="gain while the even modes' signs are unresolved (one frame)")
+    leak: float = Field(description="integrator leak (1: none)")
     model: str | None = Field(description="the Tokyo Drift model loaded, if any")
     td_precision: str | None
     td_views: str | None
@@ -109,6 +123,7 @@ class Status(_Doc):
     daemon_epoch: int | None
     camera: CameraStatus
     limits: LoopLimitsStatus
+    last_opened: LastOpened | None = Field(description="why the loop last opened (None: it never did)")
     last_estimate: EstimateSummary | None
     dropped: int = Field(description="frames replaced in the mailbox by a newer one before the loop took them")
     frames_received: int = Field(description="frames_in + dropped + frames_pending")

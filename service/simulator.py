@@ -9,6 +9,7 @@ slowly drifting aberration (random walk, rad rms per sqrt(s)) and the preset's d
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -19,7 +20,20 @@ from .daemon.codec import WireError, decode_command, encode_frame
 from .daemon.zenoh_config import close_session, declare_loop_publisher, key
 from .optics.instrument import Instrument
 
-__all__ = ["Simulator"]
+__all__ = ["Simulator", "daemon_configuration"]
+
+
+def daemon_configuration(zenoh_config, instrument_name: str, timeout_s: float = 5.0) -> dict | None:
+    """The ``lowfc/<inst>/config`` document of the daemon (its instrument configuration, ``config_id``
+    and preset), or None when no daemon answers within ``timeout_s``. zenoh.ZError: unreachable."""
+    s = zenoh.open(zenoh_config)
+    try:
+        for reply in s.get(key(instrument_name, "config"), timeout=timeout_s):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+    finally:
+        close_session(s, ())
+    return None
 
 
 class Simulator:
@@ -52,6 +66,7 @@ class Simulator:
         self.burst_rms_rad = float(burst_rms_rad)
         self.bursts = 0
         self.instrument = instrument
+        self._config_id = instrument.config.config_id  # on every frame: the daemon refuses another instrument's
         self.name = instrument_name
         self.rate_hz = float(rate_hz)
         self.drift = float(drift_rad_per_sqrt_s)
@@ -129,7 +144,7 @@ class Simulator:
             frame = self.instrument.frame()
             self.frame_id += 1
             payload, att = encode_frame(frame, self.frame_id, time.time_ns(), period, self.command_id, "simulator",
-                                        self.camera_epoch, self.command_epoch)
+                                        self.camera_epoch, self.command_epoch, self._config_id)
             self._pub.put(payload, attachment=att)
             next_t += period
             delay = next_t - time.perf_counter()

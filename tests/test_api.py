@@ -59,6 +59,7 @@ def test_bad_bodies_get_422_naming_the_field(settings, path, body, field):
 def test_gains_and_algorithm_persist_across_a_restart(settings):
     with TestClient(create_app(settings)) as c:
         assert c.put("/gains", json={"gain": 0.3, "leak": 0.99}, headers=AUTH).json()["gain"] == 0.3
+        assert c.put("/gains", json={"first_step_gain": 0.15}, headers=AUTH).json()["leak"] == 0.99
         assert c.put("/loop", json={"state": "closed"}, headers=AUTH).status_code == 200
         r = c.put("/estimator", json={"algorithm": "ff"}, headers=AUTH)
         assert r.status_code == 409 and "lyot" in r.json()["detail"]
@@ -66,7 +67,8 @@ def test_gains_and_algorithm_persist_across_a_restart(settings):
         assert r.status_code == 409 and "Tokyo Drift" in r.json()["detail"]
     with TestClient(create_app(settings)) as c:
         st = c.get("/status").json()
-        assert (st["gain"], st["leak"], st["state"]) == (0.3, 0.99, "open")  # restarts open
+        assert (st["gain"], st["leak"], st["first_step_gain"], st["state"]) == (0.3, 0.99, 0.15, "open")  # opens
+        assert st["last_opened"] is None  # it starts open: it never opened
 
 
 def test_reset_and_models(settings):

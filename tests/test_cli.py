@@ -24,6 +24,8 @@ def test_demo_closes_the_loop_and_prints_the_residual():
     assert "loop closed through PUT /loop" in res.stdout and "/docs" in res.stdout
     final = res.stdout.split("residual 0.400 -> ")[1].split(" rad rms")[0]
     assert float(final) < 0.1, res.stdout[-800:]
+    assert "converged: <= 0.1 rad rms from frame" in res.stdout.splitlines()[-1], res.stdout[-800:]
+    assert len(res.stdout.splitlines()) < 40  # a line when the residual moves, not one a frame
 
 
 def test_render_writes_a_png_and_prints_strehl_and_contrast(tmp_path):

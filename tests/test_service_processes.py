@@ -48,8 +48,8 @@ def test_serve_and_sim_close_the_loop_through_the_network(tmp_path):
         ctl = subprocess.run([exe(), "ctl", "loop", "closed", "--url", base], env={**env, "LOWFC_API_TOKEN": "nope"},
                              capture_output=True, text=True, timeout=60)
         assert ctl.returncode == 2 and "403" in ctl.stderr  # a wrong token is refused, and says so
-        ctl = subprocess.run([exe(), "ctl", "loop", "closed", "--url", base], env=env, capture_output=True, text=True,
-                             timeout=60)
+        ctl = subprocess.run([exe(), "ctl", "loop", "closed", "--json", "--url", base], env=env, capture_output=True,
+                             text=True, timeout=60)
         assert ctl.returncode == 0 and json.loads(ctl.stdout)["state"] == "closed", ctl.stderr
         bad = subprocess.run([exe(), "ctl", "gains", "1.5", "--url", base], env=env, capture_output=True, text=True,
                              timeout=60)
@@ -71,8 +71,8 @@ def test_serve_and_sim_close_the_loop_through_the_network(tmp_path):
             assert isinstance(typed, Status) and typed.state == "closed" and typed.last_estimate is not None
             assert isinstance(health, Health) and health.ok and [m.name for m in c.models()] == ["nirc2-vortex-20"]
             assert c.set_gains(0.4, 0.99).gain == 0.4
-        shown = subprocess.run([exe(), "ctl", "status", "--url", base], env=env, capture_output=True, text=True,
-                               timeout=60)
+        shown = subprocess.run([exe(), "ctl", "status", "--json", "--url", base], env=env, capture_output=True,
+                               text=True, timeout=60)
         assert Status.model_validate_json(shown.stdout).gain == 0.4, shown.stderr
     finally:
         for p in (sim, serve):

@@ -60,9 +60,18 @@ class EstimatorBody(BaseModel):
 
 
 class GainsBody(BaseModel):
+    """The controller's gains; a field left out keeps its value (at least one is given)."""
+
     model_config = ConfigDict(extra="forbid")
-    gain: float = Field(..., gt=0, le=1)
-    leak: float = Field(1.0, gt=0, le=1)
+    gain: float | None = Field(None, gt=0, le=1, description="integrator gain")
+    leak: float | None = Field(None, gt=0, le=1, description="integrator leak (1: none)")
+    first_step_gain: float | None = Field(None, gt=0, le=1, description="gain while the even signs are unresolved")
+
+    @model_validator(mode="after")
+    def _one_given(self):
+        if self.gain is None and self.leak is None and self.first_step_gain is None:
+            raise ValueError("give gain, leak or first_step_gain (a field left out keeps its value)")
+        return self
 
 
 class ModelBody(BaseModel):
@@ -143,7 +152,7 @@ def post_reset(svc: Service):
 
 @loop.put("/gains", dependencies=[Auth], responses=_errors(*MUTATING), response_model=Status)
 def put_gains(body: GainsBody, svc: Service):
-    return svc.set_gains(body.gain, body.leak)
+    return svc.set_gains(body.gain, body.leak, body.first_step_gain)
 
 
 def _load(svc, name: str):

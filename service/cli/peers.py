@@ -6,7 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import PresetOpt, SetOpt, _fail
+from .common import SetOpt, _fail
 
 ZenohConfigOpt = Annotated[Optional[str], typer.Option(
     "--zenoh-config", help="a json5 Zenoh session file (deploy/zenoh/: its router and login); --connect replaces "
@@ -18,7 +18,10 @@ InstrumentOpt = Annotated[str, typer.Option(help="<inst> of the Zenoh keys")]
 
 
 def sim(
-    preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None,
+    preset: Annotated[Optional[str], typer.Option(
+        "--preset", "-p", help="preset name or a .yaml/.json instrument file (default: the daemon's configuration, "
+                               "asked over Zenoh)")] = None,
+    set_: SetOpt = None,
     instrument: InstrumentOpt = "sim",
     rate: Annotated[float, typer.Option(help="frames per second")] = 20.0,
     rms: Annotated[float, typer.Option(help="initial aberration, rad rms")] = 0.5,
@@ -29,16 +32,24 @@ def sim(
     connect: ConnectOpt = None,
     zenoh_config: ZenohConfigOpt = None,
 ):
-    """Run the instrument simulator: DM commands in, camera frames out over Zenoh."""
+    """Run the instrument simulator: DM commands in, camera frames out over Zenoh.
+
+    It renders the daemon's instrument configuration unless --preset names another (the daemon then
+    refuses its frames: instrument-mismatch)."""
+    import math
+
     import numpy as np
 
     from ..files import instrument_from_spec
     from ..simulator import Simulator
 
-    if rate <= 0:
-        _fail(f"--rate must be positive, got {rate}")
+    for name, value, low in (("--rate", rate, 0.0), ("--rms", rms, None), ("--drift", drift, None),
+                             ("--burst-rate", burst_rate, None), ("--burst-rms", burst_rms, None)):
+        if not math.isfinite(value) or value < 0 or (low is not None and value <= low):
+            _fail(f"{name} must be a finite number {'> 0' if low is not None else '>= 0'}, got {value}")
     try:
-        inst = instrument_from_spec(preset, set_, seed=seed)
+        inst = (instrument_from_spec(preset, set_, seed=seed) if preset is not None
+                else _daemon_instrument(instrument, set_, seed, connect, zenoh_config))
     except ValueError as e:
         _fail(str(e))
     inst.set_aberration(inst.random_aberration(rms, np.random.default_rng(seed)))
@@ -102,6 +113,9 @@ def record(
     finally:
         rec.close()
     record_ = rec.record()
+    if not (record_.status or record_.frames or record_.commands or record_.telemetry):
+        _fail(f"nothing to record on lowfc/{instrument}/: no daemon answered lowfc/{instrument}/status and no frame, "
+              f"command or telemetry came in {seconds:g} s (is --instrument the daemon's LOWFC_INSTRUMENT?)")
     config = _optics(preset or record_.status.get("preset"))
     stem = Path(out)
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -110,6 +124,31 @@ def record(
     typer.echo(f"{len(record_.frames)} frames, {len(record_.commands)} commands, {len(record_.telemetry)} telemetry "
                f"documents ({rec.bad_messages} undecodable{', truncated' if rec.truncated else ''}) -> {fits_path}, "
                f"{aot_path}")
+
+
+def _daemon_instrument(instrument: str, overrides, seed: int, connect: str | None, zenoh_config: str | None):
+    """The Instrument of the daemon serving ``lowfc/<instrument>`` (its ``config`` queryable)."""
+    import zenoh
+
+    from ..files.instrument_files import instrument_from_config
+    from ..optics.presets import InstrumentConfig
+    from ..simulator import daemon_configuration
+
+    where = connect or zenoh_config or "tcp/127.0.0.1:7447"
+    try:
+        doc = daemon_configuration(_client_config(connect, zenoh_config), instrument)
+    except zenoh.ZError as e:
+        _fail(f"cannot reach {where}: {_zenoh_error(e)}")
+    except ValueError as e:
+        _fail(f"the daemon's configuration on lowfc/{instrument}/config is not JSON: {e}")
+    if doc is None:
+        _fail(f"no lowfc daemon answers on lowfc/{instrument}/config at {where}: start `lowfc serve` (with "
+              f"LOWFC_INSTRUMENT={instrument}), or give the instrument with --preset")
+    try:
+        config = InstrumentConfig.model_validate(doc["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        _fail(f"the daemon's configuration on lowfc/{instrument}/config is not an instrument configuration: {e}")
+    return instrument_from_config(config, overrides, seed=seed)
 
 
 def _optics(name: str | None):
@@ -150,8 +189,13 @@ def _opened(build, open_, connect: str | None, zenoh_config: str | None):
     try:
         open_(client)
     except zenoh.ZError as e:
-        _fail(f"cannot reach {connect or zenoh_config or 'tcp/127.0.0.1:7447'}: {e}")
+        _fail(f"cannot reach {connect or zenoh_config or 'tcp/127.0.0.1:7447'}: {_zenoh_error(e)}")
     return client
+
+
+def _zenoh_error(e) -> str:
+    """A Zenoh error without the Rust source location it ends with."""
+    return str(e).split("  at /")[0].rstrip(". ")
 
 
 def _until_signalled():

@@ -88,11 +88,15 @@ class Pipeline:
         A frame with more saturated pixels than this is rejected.
     limits : LoopLimits
         Plausibility limits and watchdogs (default: the safe defaults; ``LoopLimits.off()``: none).
+    instrument_config : (preset name, config_id) or None
+        The instrument configuration the estimators model: a frame that names another
+        ``instrument_config`` (a simulator of another instrument) is refused.
     """
 
     def __init__(self, estimators: dict[str, Estimator], algorithm: str, controller: IntegratorController,
                  calibration: FrameCalibration, accepted_dtypes=("uint16", "int32", "float32", "float64"),
-                 max_saturated_fraction: float = 0.25, limits: LoopLimits | None = None):
+                 max_saturated_fraction: float = 0.25, limits: LoopLimits | None = None,
+                 instrument_config: tuple[str, str] | None = None):
         if not estimators:
             raise ValueError("a pipeline needs at least one estimator")
         shapes = {e.frame_shape for e in estimators.values()}
@@ -108,9 +112,11 @@ class Pipeline:
         self.calibration = calibration
         self.accepted_dtypes = tuple(accepted_dtypes)
         self.max_saturated_fraction = float(max_saturated_fraction)
+        self.instrument_config = instrument_config
         self._algorithm = None
         self.set_algorithm(algorithm)
         self.state = LoopState.OPEN
+        self.last_opened: dict | None = None  # why the loop last opened (status)
         self.epoch = None  # the daemon's boot id, set by the daemon: its commands' daemon_epoch
         self.frames_in = 0
         self.commands_out = 0
@@ -167,9 +173,14 @@ class Pipeline:
         return PipelineEvent("model", f"{name} estimator installed{': ' + description if description else ''}",
                              {"algorithm": name, "model": description or None})
 
-    def set_state(self, state: LoopState | str) -> PipelineEvent:
+    def set_state(self, state: LoopState | str, why: PipelineEvent | None = None) -> PipelineEvent:
+        """Change the loop state; ``why``: the event that opens it (None: an operator's request)."""
         new = LoopState(state)
         old, self.state = self.state, new
+        if new is LoopState.OPEN and old is not LoopState.OPEN:
+            self.last_opened = {"reason": "operator" if why is None else why.kind,
+                                "message": "opened on request (PUT /loop)" if why is None else why.message,
+                                "frame_id": self.sequence.last_id, "commands_out": self.commands_out}
         if new is not LoopState.CLOSED:
             self.controller.monitor.reset()
         self.response.forget()
@@ -178,6 +189,10 @@ class Pipeline:
             self._forget_pairing()  # no stale pairing across a pause
             self.gate.forget()
         return PipelineEvent("loop", f"loop {old.value} -> {new.value}", {"state": new.value})
+
+    def _open(self, why: PipelineEvent) -> tuple[PipelineEvent, PipelineEvent]:
+        """Open the loop for a reason the loop found (the offset held): the state event and the reason's."""
+        return self.set_state(LoopState.OPEN, why), why
 
     def _forget_references(self) -> None:
         self.reference.forget()
@@ -251,10 +266,9 @@ class Pipeline:
             self._refusals = 0
             self._forget_references()  # learnt again from the next frames
             if self.state is LoopState.CLOSED:
-                events += (self.set_state(LoopState.OPEN),
-                           PipelineEvent("refusals", f"{n} consecutive frames refused (the last: {reason}): loop "
-                                                     "opened, offset held; the plausibility references are learnt "
-                                                     "again", {"refusals": n, "reason": reason}))
+                events += self._open(PipelineEvent(
+                    "refusals", f"{n} consecutive frames refused (the last: {reason}): loop opened, offset held; "
+                                "the plausibility references are learnt again", {"refusals": n, "reason": reason}))
         return StepResult(frame_id, False, reason, message, events=events)
 
     def _refuse(self, frame_id, refusal: Refusal, events=()) -> StepResult:
@@ -352,19 +366,22 @@ class Pipeline:
 
     def step(self, image: np.ndarray, frame_id: int, dm_command_id: int | None = None,
              t_acq_ns: int | None = None, *, camera_epoch=None, dm_command_epoch=None,
-             exposure_s: float | None = None, wall_ns: int | None = None, mono_ns: int | None = None) -> StepResult:
+             exposure_s: float | None = None, wall_ns: int | None = None, mono_ns: int | None = None,
+             instrument_config: str | None = None) -> StepResult:
         """Process one decoded frame (camera ADU, its dtype) and say what to publish.
 
         ``wall_ns`` (the daemon's clock, for the acquisition-time window) and ``mono_ns`` (a
         monotonic clock at arrival, for the watchdogs) come from the daemon; without them those
         checks are skipped. A frame_id that does not increase within a ``camera_epoch`` is refused
         (a duplicate or out of order); a new epoch is a camera restart: the frame is taken and the
-        pairing history forgotten.
+        pairing history forgotten. A frame whose ``instrument_config`` (a simulator's config_id) is
+        not this loop's is refused (``instrument-mismatch``).
         """
         self.frames_in += 1
         arrived = self._arrived(mono_ns, exposure_s)
         what = f"frame {frame_id}"
-        checked = self._check_frame(np.asarray(image), frame_id, t_acq_ns, camera_epoch, wall_ns, what)
+        checked = (self._other_instrument(instrument_config, what)
+                   or self._check_frame(np.asarray(image), frame_id, t_acq_ns, camera_epoch, wall_ns, what))
         if isinstance(checked, Refusal):
             return self._refuse(frame_id, checked, arrived)
         power, stats, mask, restart = checked
@@ -387,18 +404,34 @@ class Pipeline:
         if trip is None and response is not None:
             trip = PipelineEvent(response.reason, response.message + "; loop opened, offset held", response.data)
         if trip is not None:
-            return self._accept(frame_id, stats, events + (self.set_state(LoopState.OPEN), trip), est)
+            return self._accept(frame_id, stats, events + self._open(trip), est)
+        if in_effect is None and self._last_command_id is not None:
+            # the DM state of this frame is unknown (a restarted camera that names no command yet, a command
+            # of another daemon run): integrating the estimate on the latest command would compound, frame
+            # after frame, until the camera names one; the latest command is published again, for it to name
+            cid = self._register(self.controller.command_rad, mono_ns)
+            return self._accept(frame_id, stats, events, est, cid, self.controller.command_rad.copy())
         held = self.controller.command_rad.copy()
         step = self.controller.update(est, in_effect)
         if step.diverging:
             self.controller.reset(held)
-            events += (self.set_state(LoopState.OPEN),
-                       PipelineEvent("interlock", f"estimated residual grew for {self.controller.monitor.frames} "
-                                                  f"frames to {est.residual_rms_rad:.3f} rad: loop opened, offset held",
-                                     {"residual_rms_rad": est.residual_rms_rad}))
+            events += self._open(PipelineEvent(
+                "interlock", f"estimated residual grew for {self.controller.monitor.frames} frames to "
+                             f"{est.residual_rms_rad:.3f} rad: loop opened, offset held",
+                {"residual_rms_rad": est.residual_rms_rad}))
             return self._accept(frame_id, stats, events, est)
         cid = self._register(step.command_rad, mono_ns)
         return self._accept(frame_id, stats, events, est, cid, step.command_rad.copy())
+
+    def _other_instrument(self, config_id: str | None, what: str) -> Refusal | None:
+        if config_id is None or self.instrument_config is None or config_id == self.instrument_config[1]:
+            return None
+        name, mine = self.instrument_config
+        return Refusal("instrument-mismatch", f"{what} was rendered for instrument configuration {config_id}; this "
+                                              f"loop runs {name} ({mine}): the simulator or camera runs another "
+                                              "instrument or other settings (lowfc sim takes the daemon's "
+                                              "configuration when --preset is not given)",
+                       {"instrument_config": config_id, "config_id": mine})
 
     def _check_frame(self, a: np.ndarray, frame_id: int, t_acq_ns, camera_epoch, wall_ns, what: str):
         """A Refusal, or (power, flux statistics, saturation mask, restart) of a frame that may be used."""
@@ -438,10 +471,10 @@ class Pipeline:
             return Refusal(e.reason, str(e)), ()
         except Exception as e:  # an estimator bug must not take the daemon down
             self._forget_pairing()
-            opened = (self.set_state(LoopState.OPEN),) if self.state is LoopState.CLOSED else ()
             message = f"{self._algorithm} failed on {what}: {e!r}; loop opened"
-            return (Refusal("estimator-fault", message),
-                    opened + (PipelineEvent("estimator-error", message, {"algorithm": self._algorithm}),))
+            fault = PipelineEvent("estimator-error", message, {"algorithm": self._algorithm})
+            return Refusal("estimator-fault", message), (self._open(fault) if self.state is LoopState.CLOSED
+                                                         else (fault,))
         refusal = self.gate.check(est, in_effect, getattr(estimator, "quality_is_fit", False), what)
         if refusal is not None:
             return refusal, ()
@@ -493,6 +526,7 @@ class Pipeline:
         age = None if mono_ns is None or self._last_arrival_ns is None else (mono_ns - self._last_arrival_ns) / 1e9
         camera = "waiting" if self._last_arrival_ns is None else ("stalled" if self.camera_stalled else "ok")
         return {"state": self.state.value, "algorithm": self._algorithm, "gain": self.controller.gain,
+                "first_step_gain": self.controller.first_step_gain,
                 "model": getattr(td, "model_name", None), "td_precision": getattr(td, "precision", None),
                 "td_views": getattr(td, "views_used", None),
                 "leak": self.controller.leak, "frames_in": self.frames_in,
@@ -501,7 +535,7 @@ class Pipeline:
                 "last_command_id": self._last_command_id, "daemon_epoch": self.epoch,
                 "camera": {"state": camera, "frame_age_s": age, "epoch": self.sequence.epoch,
                            "timeout_s": self._timeout_s(self.limits.camera_timeout_s)},
-                "limits": asdict(self.limits),
+                "limits": asdict(self.limits), "last_opened": self.last_opened,
                 "last_estimate": None if self.last_estimate is None else {
                     "coefficients_rad": self.last_estimate.coefficients_rad.tolist(),
                     "residual_rms_rad": self.last_estimate.residual_rms_rad,

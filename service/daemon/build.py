@@ -39,7 +39,8 @@ def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: f
         algorithm = None  # e.g. a saved 'td' whose model is gone: the first available one
     ctl = IntegratorController(instrument.dm, gain=gain, leak=leak, first_step_gain=first_step_gain)
     return Pipeline(estimators, algorithm or algs[0], ctl, FrameCalibration.from_detector_config(instrument.config.detector),
-                    accepted_dtypes=("uint16", "int32", "float32", "float64"), limits=limits)
+                    accepted_dtypes=("uint16", "int32", "float32", "float64"), limits=limits,
+                    instrument_config=(instrument.config.name, instrument.config.config_id))
 
 
 def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, heartbeat_timeout_s: float = 5.0,
@@ -48,10 +49,16 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, hea
     cfg = instrument.config
 
     def describe():
-        return {"instrument": instrument_name, "preset": cfg.name, "frame_shape": list(instrument.frame_shape),
+        return {"instrument": instrument_name, "preset": cfg.name, "config_id": cfg.config_id,
+                "frame_shape": list(instrument.frame_shape),
                 "dtypes": list(pipeline.accepted_dtypes),
                 "modes": {"basis": "zernike-noll", "first_noll": instrument.first_noll, "count": instrument.num_modes},
                 "algorithms": selectable_algorithms(pipeline, instrument)}
 
-    return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, first_noll=instrument.first_noll,
+    def configuration():
+        return {"instrument": instrument_name, "preset": cfg.name, "config_id": cfg.config_id,
+                "config": cfg.model_dump(mode="json")}
+
+    return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, configuration=configuration,
+                  first_noll=instrument.first_noll,
                   frame_peak=instrument.unocculted_peak, heartbeat_timeout_s=heartbeat_timeout_s)

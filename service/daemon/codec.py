@@ -5,7 +5,8 @@ A frame is the raw image bytes (C order, little-endian) with a UTF-8 JSON attach
 "int32", "float32", "float64"), ``t_acq_ns`` (int, ns since the Unix epoch), ``exposure_s``,
 optional ``dm_command_id`` (the command in effect during the exposure) with ``dm_command_epoch``
 (the ``daemon_epoch`` of that command), ``camera_epoch`` (the camera's boot id: a new one is a
-restart, frame_id may count from 1 again) and ``camera``.
+restart, frame_id may count from 1 again), ``camera`` and ``instrument_config`` (a simulator's: the
+``config_id`` of the instrument configuration it renders; the daemon refuses another).
 
 A DM command is float64 little-endian modal coefficients with the attachment ``command_id``
 (increasing within a daemon epoch), ``daemon_epoch`` (the daemon's boot id), ``frame_id`` (the
@@ -121,11 +122,13 @@ class FrameMessage:
     camera: str | None = None
     camera_epoch: int | str | None = None
     dm_command_epoch: int | str | None = None
+    instrument_config: str | None = None
 
 
 def encode_frame(image: np.ndarray, frame_id: int, t_acq_ns: int, exposure_s: float,
                  dm_command_id: int | None = None, camera: str | None = None, camera_epoch: int | str | None = None,
-                 dm_command_epoch: int | str | None = None) -> tuple[bytes, bytes]:
+                 dm_command_epoch: int | str | None = None, instrument_config: str | None = None
+                 ) -> tuple[bytes, bytes]:
     """(payload, attachment) of a camera frame."""
     a = np.asarray(image)
     name = next((k for k, v in FRAME_DTYPES.items() if np.dtype(v) == a.dtype.newbyteorder("<")), None)
@@ -135,8 +138,9 @@ def encode_frame(image: np.ndarray, frame_id: int, t_acq_ns: int, exposure_s: fl
             "t_acq_ns": int(t_acq_ns), "exposure_s": float(exposure_s)}
     if dm_command_id is not None:
         meta["dm_command_id"] = int(dm_command_id)
-    if camera is not None:
-        meta["camera"] = str(camera)
+    for k, v in (("camera", camera), ("instrument_config", instrument_config)):
+        if v is not None:
+            meta[k] = str(v)
     for k, v in (("camera_epoch", camera_epoch), ("dm_command_epoch", dm_command_epoch)):
         if v is not None:
             meta[k] = v
@@ -163,8 +167,10 @@ def decode_frame(payload: bytes, attachment: bytes | None) -> FrameMessage:
     dm_command_id = _int(meta, "dm_command_id", what, required=False)
     camera, camera_epoch = _text(meta, "camera", what), _epoch(meta, "camera_epoch", what)
     dm_command_epoch = _epoch(meta, "dm_command_epoch", what)
+    instrument_config = _text(meta, "instrument_config", what)
     image = np.frombuffer(payload, dtype=FRAME_DTYPES[dtype]).reshape(shape).astype(np.dtype(dtype))
-    return FrameMessage(frame_id, image, t_acq_ns, exposure_s, dm_command_id, camera, camera_epoch, dm_command_epoch)
+    return FrameMessage(frame_id, image, t_acq_ns, exposure_s, dm_command_id, camera, camera_epoch, dm_command_epoch,
+                        instrument_config)
 
 
 @dataclass(frozen=True)

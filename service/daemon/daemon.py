@@ -6,7 +6,7 @@
 * runs ``Pipeline.step`` on the loop thread, with one BLAS thread;
 * publishes ``dm/command`` (absolute offsets, reliable, congestion control BLOCK),
   ``telemetry`` and ``events`` (JSON);
-* answers the ``status`` queryable and holds the ``alive/daemon`` liveliness token;
+* answers the ``status`` and ``config`` queryables and holds the ``alive/daemon`` liveliness token;
 * ``stop()`` (SIGTERM/SIGINT in ``run_forever``) ends the thread and closes the session.
 
 The loop thread cannot die: whatever a message holds, every exception in decoding,
@@ -130,6 +130,9 @@ class Daemon:
     zenoh_config : zenoh.Config
     describe : callable returning a dict
         Static part of the status document (instrument, preset, modes...).
+    configuration : callable returning a dict, or None
+        The ``config`` queryable's document: the instrument configuration the loop runs (a simulator
+        renders it: ``lowfc sim`` without ``--preset``).
     heartbeat_timeout_s : float
         The loop thread is stuck when its heartbeat is older than this: /health answers 503 and
         systemd's watchdog is no longer fed.
@@ -138,7 +141,8 @@ class Daemon:
     TICK_S = 0.5  # the supervisor's period (or half systemd's watchdog period, if shorter)
 
     def __init__(self, instrument: str, pipeline: Pipeline, zenoh_config, describe=None, first_noll: int = 2,
-                 frame_peak: float | None = None, frame_interval_s: float = 0.25, heartbeat_timeout_s: float = 5.0):
+                 frame_peak: float | None = None, frame_interval_s: float = 0.25, heartbeat_timeout_s: float = 5.0,
+                 configuration=None):
         self.instrument = instrument
         self.pipeline = pipeline
         self.epoch = time.time_ns()  # this run's boot id: the daemon_epoch of its commands
@@ -152,6 +156,7 @@ class Daemon:
         self.first_noll = int(first_noll)
         self._config = zenoh_config
         self._describe = describe or (lambda: {})
+        self._configuration = configuration
         self.lock = threading.RLock()  # guards the pipeline against the control plane
         self._slot = LatestSlot()
         self._stop = threading.Event()
@@ -184,7 +189,9 @@ class Daemon:
         self._pub_evt = s.declare_publisher(k("events"), congestion_control=zenoh.CongestionControl.BLOCK,
                                             reliability=zenoh.Reliability.RELIABLE)
         self._sub = s.declare_subscriber(k("camera/frame"), self._on_frame)
-        self._queryable = s.declare_queryable(k("status"), self._on_status)
+        self._queryable = s.declare_queryable(k("status"), lambda q: self._reply(q, self.status))
+        self._config_queryable = (None if self._configuration is None else
+                                  s.declare_queryable(k("config"), lambda q: self._reply(q, self._configuration)))
         self._token = s.liveliness().declare_token(k("alive/daemon"))
         self._heartbeat_ns = time.monotonic_ns()
         self._thread = threading.Thread(target=self._loop, name="lowfc-loop", daemon=True)
@@ -205,8 +212,8 @@ class Daemon:
                 t.join(timeout=2.0)
         self._run_ticks()  # the last state, e.g. the DM offset, persisted once more
         if self._session is not None:
-            close_session(self._session, (self._token, self._queryable, self._sub, self._pub_cmd, self._pub_tel,
-                                          self._pub_evt))
+            close_session(self._session, (self._token, self._queryable, self._config_queryable, self._sub,
+                                          self._pub_cmd, self._pub_tel, self._pub_evt))
             self._session = None
 
     def __enter__(self):
@@ -268,11 +275,12 @@ class Daemon:
             self._fault("receive", e)
         self._slot.put(item)
 
-    def _on_status(self, query) -> None:
+    def _reply(self, query, document) -> None:
+        """Answer a queryable with ``document()`` as JSON."""
         try:
-            query.reply(query.key_expr, json.dumps(self.status()).encode())
+            query.reply(query.key_expr, json.dumps(document()).encode())
         except Exception as e:  # Zenoh's thread: a failed reply is counted, never raised
-            self._fault("status", e)
+            self._fault(str(query.key_expr).rsplit("/", 1)[-1], e)
 
     def add_listener(self, fn) -> None:
         """fn(kind, document) for every telemetry and event document (the SSE stream uses it)."""
@@ -338,7 +346,7 @@ class Daemon:
                 result = self.pipeline.step(msg.image, msg.frame_id, msg.dm_command_id, msg.t_acq_ns,
                                             camera_epoch=msg.camera_epoch, dm_command_epoch=msg.dm_command_epoch,
                                             exposure_s=msg.exposure_s, wall_ns=time.time_ns(),
-                                            mono_ns=time.monotonic_ns())
+                                            mono_ns=time.monotonic_ns(), instrument_config=msg.instrument_config)
         except Exception as e:  # a pipeline bug: the frame is refused (counted once), nothing is commanded
             with self.lock:
                 message = f"frame {msg.frame_id}: {e!r}"

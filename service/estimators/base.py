@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Estimator", "FrameCalibration", "FrameError", "ModalEstimate", "diversity_probe", "validate_frame"]
+__all__ = ["Estimator", "FrameCalibration", "FrameError", "ModalEstimate", "check_power", "diversity_probe",
+           "validate_frame"]
 
 
 class FrameError(ValueError):
@@ -41,6 +42,23 @@ def validate_frame(frame, shape: tuple[int, int], what: str = "frame") -> np.nda
         raise FrameError("non-finite", f"{what} contains {bad} NaN or infinite pixel(s)")
     if not np.any(a > 0):
         raise FrameError("empty", f"{what} has no positive pixel (no light)")
+    return a
+
+
+#: The most pixel power a frame can sum to: the power entering the pupil is 1, and noise and a
+#: background left in it add a little; camera ADU or photon counts sum to thousands and more.
+MAX_FRAME_POWER = 4.0
+
+
+def check_power(a: np.ndarray, what: str = "frame") -> np.ndarray:
+    """``a`` when it can be pixel power; a FrameError ('units') when it sums to far more than the power
+    entering the pupil (raw ADU or photons handed to an estimator)."""
+    total = float(np.sum(a))
+    if total > MAX_FRAME_POWER:
+        raise FrameError("units", f"{what} sums to {total:.4g} times the power entering the pupil (at most about "
+                                  "1): an estimator takes pixel power, and this looks like camera ADU or photon "
+                                  "counts; convert it with FrameCalibration.to_power, (ADU x gain - background) / "
+                                  "photons_per_frame")
     return a
 
 
@@ -142,8 +160,9 @@ class Estimator(ABC):
 
     def check_inputs(self, frame, previous, dm_change_rad):
         """Validate the three inputs; returns them as float64 arrays (previous/change may be None)."""
-        p = validate_frame(frame, self.frame_shape, "frame")
-        prev = None if previous is None else validate_frame(previous, self.frame_shape, "previous frame")
+        p = check_power(validate_frame(frame, self.frame_shape, "frame"), "frame")
+        prev = None if previous is None else check_power(validate_frame(previous, self.frame_shape, "previous frame"),
+                                                         "previous frame")
         d = None if dm_change_rad is None else self.check_change(dm_change_rad)
         if (prev is None) != (d is None):
             raise FrameError("pairing", "a previous frame and the DM change since it come together, or neither")

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import registry
 from .base import Estimator, ModalEstimate
 from .model import LinearFieldModel, build_linear_model
 from .sequential import SequentialCore
@@ -46,7 +47,7 @@ class FastAndFurious(Estimator):
     def from_instrument(cls, instrument, **options) -> "FastAndFurious":
         if instrument.system.coronagraph != "none":
             raise ValueError(f"F&F is defined without a coronagraph; this instrument has "
-                             f"{instrument.system.coronagraph!r}: use 2f2f (symmetric masks) or td")
+                             f"{instrument.system.coronagraph!r}: use {registry.suggest(instrument.system.coronagraph, 'ff')}")
         return cls(build_linear_model(instrument, "exact"), **options)
 
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import registry
 from ..optics.grids import flip_index
 from ..optics.propagator import BatchedPropagator
 from ..optics.system import PHASE_MASKS
@@ -75,7 +76,7 @@ def build_linear_model(instrument, variant: str = "exact") -> LinearFieldModel:
     system = instrument.system
     if system.coronagraph in PHASE_MASKS:
         raise ValueError(f"F&F and 2F2F need a real-even (amplitude) coronagraph; {system.coronagraph!r} is a phase "
-                         "mask: use Tokyo Drift")
+                         f"mask: use {registry.suggest(system.coronagraph)}")
     mono = replace(system, wavelengths=np.ones(1), weights=np.ones(1))
     prop = BatchedPropagator(mono)
     a = mono.pupil_field.astype(np.complex128)

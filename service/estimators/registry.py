@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from .base import Estimator
 
 __all__ = ["EstimatorSpec", "at_start", "make_estimator", "names", "on_request", "register", "selectable", "spec",
-           "unregister"]
+           "suggest", "unregister"]
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,14 @@ def selectable(installed: Iterable[str], coronagraph: str) -> list[str]:
     extra = {s.name for s in _REGISTRY.values() if s.on_request and s.applies_to(coronagraph)
              and (not s.needs_td_model or "td" in have)}
     return sorted(have | extra)
+
+
+def suggest(coronagraph: str, but: str | None = None) -> str:
+    """The estimators that apply to a coronagraph, for a refusal to name: those that need no training
+    first (``model``), e.g. "model (no training), td (a trained model), hybrid (a trained model)"."""
+    specs = sorted((s for s in _REGISTRY.values() if s.applies_to(coronagraph) and s.name != but),
+                   key=lambda s: (s.needs_td_model, s.on_request, s.name))
+    return ", ".join(f"{s.name} ({'a trained model' if s.needs_td_model else 'no training'})" for s in specs)
 
 
 def make_estimator(name: str, instrument, td: Estimator | None = None, **options) -> Estimator:

@@ -133,6 +133,12 @@ def resolve_instrument_config(spec: str, overrides: list[str] | None = None) -> 
 
 def instrument_from_spec(spec: str, overrides: list[str] | None = None, *, seed: int | None = None) -> Instrument:
     """Build an ``Instrument`` from a preset or file, reading a user pupil if it has one."""
-    config = resolve_instrument_config(spec, overrides)
+    return instrument_from_config(resolve_instrument_config(spec, overrides), seed=seed)
+
+
+def instrument_from_config(config: InstrumentConfig, overrides: list[str] | None = None, *,
+                           seed: int | None = None) -> Instrument:
+    """Build an ``Instrument`` from a configuration (e.g. a daemon's), reading a user pupil if it has one."""
+    config = apply_overrides(config, overrides)
     user = read_pupil_file(config.pupil.path) if config.pupil.kind == "user" else None
     return Instrument(config, seed=seed, user_pupil=user)

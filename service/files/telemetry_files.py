@@ -27,6 +27,7 @@ one "actuator" per corrected mode). The commands and estimates are in the FITS f
 from __future__ import annotations
 
 import datetime as _dt
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,7 +102,7 @@ def write_fits(record: LoopRecord, path) -> Path:
         fits.Column("dm_command_id", "K", array=[-1 if f.dm_command_id is None else f.dm_command_id
                                                 for f in record.frames]),
     ], name="FRAMETAB"))
-    cmds = np.array([c.coefficients_rad for c in record.commands]).reshape(-1, n)
+    cmds = np.array([c.coefficients_rad for c in record.commands], dtype=np.float64).reshape(len(record.commands), n)
     hdu = fits.ImageHDU(cmds, name="COMMANDS")
     hdu.header["BUNIT"] = "rad"
     hdus.append(hdu)
@@ -163,5 +164,7 @@ def write_aot(record: LoopRecord, path, config=None) -> Path:
                             date_beginning=_dt.datetime.fromisoformat(start), date_end=_dt.datetime.fromisoformat(end),
                             main_telescope=tel, sources=[aotpy.ScienceStar(uid="science target")],
                             scoring_cameras=[camera], wavefront_correctors=[dm])
-    system.write_to_file(str(path), overwrite=True)
+    with warnings.catch_warnings():  # aotpy notes every empty table (no WFS, no loop rows): not news
+        warnings.filterwarnings("ignore", message=".*contains no data", module="aotpy")
+        system.write_to_file(str(path), overwrite=True)
     return path

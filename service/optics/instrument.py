@@ -141,8 +141,18 @@ class Instrument:
 
     # -- figures of merit ----------------------------------------------------------------
     def strehl(self, dm_command_rad=None) -> float:
-        """Peak of the unocculted image over that of the unaberrated one."""
-        return float(self.image(dm_command_rad, coronagraph=False).max() / self.unocculted_peak)
+        """The on-axis Strehl ratio for a DM command (default: the current one): the on-axis intensity of
+        the unocculted image over the unaberrated one, |sum A exp(i phi lambda_0/lambda)|^2 / (sum A)^2
+        over the pupil through the Lyot stop (A), weighted over the band. Never above 1; exp(-sigma^2)
+        at small phase (Marechal); a tip or tilt lowers it (the peak leaves the axis)."""
+        cmd = self.dm_command_rad if dm_command_rad is None else self.dm.clip(dm_command_rad)[0]
+        phase = self.phases(self.aberration_rad + cmd)[0].numpy().astype(np.float64)
+        a = np.asarray(self.system.pupil, dtype=np.float64)
+        if self.system.lyot_stop is not None:
+            a = a * np.asarray(self.system.lyot_stop, dtype=np.float64)
+        on_axis = sum(w * abs(np.sum(a * np.exp(1j * phase / lam))) ** 2
+                      for lam, w in zip(self.system.wavelengths, self.system.weights))
+        return float(min(on_axis / np.sum(a) ** 2, 1.0))  # |sum a e^(i phi)| <= sum a; min: the last bit
 
     def raw_contrast(self, dm_command_rad=None, r_in_lod: float = 3.0, r_out_lod: float = 8.0) -> float:
         """Mean coronagraphic intensity in an annulus, over the unocculted unaberrated peak.

@@ -11,6 +11,7 @@ sizes as fractions of D, phases and DM strokes in radians rms at lambda_0.
 
 from __future__ import annotations
 
+import hashlib
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -215,6 +216,23 @@ class InstrumentConfig(_Strict):
     @property
     def frame_shape(self) -> tuple[int, int]:
         return (self.detector.num_px, self.detector.num_px)
+
+    @property
+    def config_id(self) -> str:
+        """A short hash (16 hex digits) of every field but the name and description: the identity that a
+        simulator's frames carry (``instrument_config``) and the daemon checks, so that frames of another
+        instrument, or of the same preset with other settings, are refused."""
+        doc = _canonical(self.model_dump(mode="json", exclude={"name", "description"}))
+        return hashlib.sha256(repr(doc).encode()).hexdigest()[:16]
+
+
+def _canonical(value):
+    """A mapping's items sorted, recursively, lists as tuples: a repr that does not depend on key order."""
+    if isinstance(value, dict):
+        return tuple((k, _canonical(value[k])) for k in sorted(value))
+    if isinstance(value, (list, tuple)):
+        return tuple(_canonical(v) for v in value)
+    return value
 
 
 _NIRC2 = dict(fpm_catalogue_mas=NIRC2_FOCAL_PLANE_MASKS_MAS, fpm_catalogue_source=NIRC2_FPM_SOURCE,

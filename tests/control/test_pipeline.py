@@ -160,6 +160,23 @@ def test_a_restarted_camera_that_names_commands_is_not_paired_until_it_names_one
     assert [c is None for c in spy.changes] == [True, False, True, True, True, True]
 
 
+def test_frames_of_an_unknown_dm_state_republish_the_last_command_instead_of_integrating(pipeline, instrument):
+    """A restarted camera names no command until its DM has one: each of its frames then measures a DM
+    state the loop does not know, and integrating each on the latest command would compound (a camera
+    behind the loop sends several). The latest command is published again, unchanged, for it to name."""
+    spy, pipe = _spied(pipeline, instrument)
+    f = instrument.frame()
+    r1 = pipe.step(f, 1, None, t_acq_ns=1, camera_epoch=1)
+    r2 = pipe.step(f, 2, r1.command_id, t_acq_ns=2, camera_epoch=1)
+    held = r2.command_rad.copy()
+    again = [pipe.step(f, k, None, t_acq_ns=2 + k, camera_epoch=2) for k in (1, 2, 3)]  # restarted, naming none
+    assert len({r.command_id for r in again}) == 3  # each published, each a new id the camera can name
+    for r in again:
+        np.testing.assert_array_equal(r.command_rad, held)
+    moved = pipe.step(f, 4, again[-1].command_id, t_acq_ns=9, camera_epoch=2)  # named: integration resumes
+    assert not np.allclose(moved.command_rad, held)
+
+
 def test_a_restarted_camera_that_never_names_commands_sees_the_last_one(pipeline, instrument):
     spy, pipe = _spied(pipeline, instrument)
     f = instrument.frame()

@@ -149,7 +149,10 @@ def test_a_restarted_simulator_is_followed(setup):
         events = []
         daemon.add_listener(lambda kind, doc: events.append(doc) if kind == "event" else None)
         with sim2:
-            assert wait_for(lambda: sim2.residual_rms_rad < 0.05, timeout=60), (sim2.residual_rms_rad, daemon.status())
+            assert wait_for(lambda: sim2.residual_rms_rad < 0.05, timeout=60), (
+                sim2.residual_rms_rad, {k: daemon.status()[k] for k in ("state", "rejected", "commands_out",
+                                                                        "last_opened", "last_estimate")},
+                [e["message"] for e in events])
         assert any(e["kind"] == "camera-restart" for e in events), [e["kind"] for e in events]
         assert daemon.status()["rejected"].get("out-of-order", 0) == 0
 

@@ -84,7 +84,7 @@ def test_first_frame_has_unresolved_signs(two_f, ff, lyot_instrument, ff_instrum
 @pytest.mark.parametrize("which", ["ff", "two_f"])
 def test_bad_frames_are_refused_with_a_clear_error(which, request):
     est = request.getfixturevalue(which)
-    good = np.ones(est.frame_shape)
+    good = np.full(est.frame_shape, 1e-4)  # pixel power: the frame sums to 0.41 of the pupil's
     cases = [
         (np.ones((32, 32)), "shape", "has shape (32, 32), the estimator expects (64, 64)"),
         (np.where(np.eye(64, dtype=bool), np.nan, 1.0), "non-finite", "64 NaN or infinite"),
@@ -103,11 +103,12 @@ def test_bad_frames_are_refused_with_a_clear_error(which, request):
         est.estimate(good, good, np.zeros(3))
 
 
-def test_vortex_is_refused_by_2f2f():
+def test_vortex_is_refused_by_2f2f_naming_what_works_without_training():
     inst = Instrument(get_preset("keck-nirc2-lp-vortex"))
-    with pytest.raises(ValueError, match="phase mask: use Tokyo Drift"):
+    with pytest.raises(ValueError, match=r"phase mask: use model \(no training\), td \(a trained model\)") as e:
         TwoFastTwoFurious.from_instrument(inst)
-    with pytest.raises(ValueError, match="defined without a coronagraph"):
+    assert "2f2f" not in str(e.value).split("use ")[1]
+    with pytest.raises(ValueError, match=r"defined without a coronagraph.*use model \(no training\), td"):
         make_estimator("ff", inst)
 
 
@@ -139,7 +140,7 @@ def test_masked_pixels_are_ignored(lyot_instrument, two_f):
     mask = np.zeros(inst.frame_shape, dtype=bool)
     mask[30:34, 30:34] = True
     spoiled = p.copy()
-    spoiled[mask] = 1.0  # a hot patch, flagged
+    spoiled[mask] = 0.1  # a hot patch, flagged (five times the unocculted peak)
     clean = two_f.estimate(p, prev, change).coefficients_rad
     masked = two_f.estimate(spoiled, prev, change, mask=mask).coefficients_rad
     assert np.linalg.norm(masked - clean) < 0.2 * np.linalg.norm(clean)
@@ -154,3 +155,16 @@ def test_frame_calibration_round_trips_the_detector(lyot_instrument):
     adu = det.expected_electrons(image) / det.gain_e_per_adu
     np.testing.assert_allclose(calib.to_power(adu), image, rtol=1e-9, atol=1e-15)
     assert calib.saturated(np.array([65535, 10])).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("which", ["two_f", "ff"])
+def test_raw_camera_adu_is_refused_as_a_unit_error_and_its_calibration_is_taken(which, request):
+    est = request.getfixturevalue(which)
+    inst = request.getfixturevalue("lyot_instrument" if which == "two_f" else "ff_instrument")
+    inst.set_aberration(inst.random_aberration(0.2, np.random.default_rng(5)))
+    adu = inst.frame(np.zeros(inst.num_modes))  # uint16 ADU, as the camera gives them
+    with pytest.raises(FrameError, match="looks like camera ADU.*FrameCalibration.to_power") as e:
+        est.estimate(adu)
+    assert e.value.reason == "units"
+    power = FrameCalibration.from_detector_config(inst.config.detector).to_power(adu)
+    assert est.estimate(power).residual_rms_rad < 1.0  # the same frame, calibrated

@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from lowfc.optics.instrument import Instrument
 from lowfc.optics.presets import get_preset
@@ -72,3 +74,46 @@ def test_aberration_outside_the_corrected_modes_changes_the_image(nirc2):
     nirc2.set_aberration(np.zeros(20), extra_phase_rad=high)
     assert np.abs(nirc2.image() - clean).max() > 1e-4 * nirc2.unocculted_peak
     assert nirc2.residual_rms_rad == 0.0  # the corrected-mode residual does not see it
+
+
+_STREHL_INSTRUMENTS = {}
+
+
+def _strehl_instrument(preset: str) -> Instrument:
+    if preset not in _STREHL_INSTRUMENTS:
+        cfg = get_preset(preset)
+        if preset == "keck-nirc2-k":  # and in a band: the phase scales as lambda_0/lambda
+            cfg = cfg.model_copy(update={"band": cfg.band.model_copy(update={"num_wavelengths": 3,
+                                                                             "bandwidth_fraction": 0.2,
+                                                                             "center_um": 2.2})})
+        _STREHL_INSTRUMENTS[preset] = Instrument(cfg, seed=0)
+    return _STREHL_INSTRUMENTS[preset]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(preset=st.sampled_from(["keck-nirc2-k", "keck-nirc2-lp-vortex"]),
+       coefficients=st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=20, max_size=20),
+       scale=st.sampled_from([1e-3, 0.05, 0.3, 1.0, 3.0]))
+def test_the_strehl_ratio_never_exceeds_one_and_is_marechal_at_small_phase(preset, coefficients, scale):
+    inst = _strehl_instrument(preset)
+    c = np.asarray(coefficients) * scale
+    inst.set_aberration(c)
+    s = inst.strehl(np.zeros(inst.num_modes))
+    assert 0.0 <= s <= 1.0
+    # the phase variance over the light that reaches the camera (pupil through the Lyot stop), piston removed
+    a = inst.system.pupil * (1.0 if inst.system.lyot_stop is None else inst.system.lyot_stop)
+    phase = c @ inst.modes
+    mean = np.sum(a * phase) / np.sum(a)
+    var = np.sum(a * (phase - mean) ** 2) / np.sum(a)
+    w, lam = inst.system.weights, inst.system.wavelengths
+    if np.sum(w * var / lam**2) < 0.01:  # small phase: S = exp(-sigma^2) to second order
+        assert s == pytest.approx(np.sum(w * np.exp(-var / lam**2)), abs=2e-4)
+
+
+def test_pure_tip_lowers_the_strehl_ratio_as_its_phase_rms_says(nirc2):
+    tip = np.zeros(20)
+    tip[0] = 0.3
+    nirc2.set_aberration(tip)
+    s = nirc2.strehl(np.zeros(20))
+    assert s < 1.0  # was 1.0175 as the peak pixel over a peak centred between pixels
+    assert nirc2.strehl(-tip) == pytest.approx(1.0, abs=1e-6)
