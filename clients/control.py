@@ -86,7 +86,11 @@ class ControlClient:
         return self._call("PUT", "/gains", body)
 
     def models(self) -> list[ModelSummary]:
-        return self._call("GET", "/models", model=ModelList).models
+        return self.model_list().models
+
+    def model_list(self) -> ModelList:
+        """The models and the directory they are in."""
+        return self._call("GET", "/models", model=ModelList)
 
     def load_model(self, name: str) -> Status:
         return self._call("POST", "/models/load", {"name": name})

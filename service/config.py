@@ -18,9 +18,22 @@ from typing_extensions import Annotated
 from .control.limits import LoopLimits
 from .daemon.zenoh_config import DEFAULT_ENDPOINT
 
-__all__ = ["Settings"]
+__all__ = ["Settings", "source_tree_path"]
 
 _LIMITS = LoopLimits()
+_SOURCE_TREE = Path(__file__).resolve().parent.parent  # the repository, when lowfc runs from its source tree
+
+
+def source_tree_path(*parts: str) -> Path | None:
+    """A path of the source tree lowfc runs from (an editable install: its models/, deploy/), None where
+    lowfc is installed from a wheel or the path is not there. Defaults resolve from it, not from the
+    working directory."""
+    p = _SOURCE_TREE.joinpath(*parts)
+    return p if (_SOURCE_TREE / "pyproject.toml").is_file() and p.exists() else None
+
+
+def default_models_dir() -> Path:
+    return source_tree_path("models") or Path("models").resolve()
 
 
 def _split(v):
@@ -59,7 +72,9 @@ class Settings(BaseSettings):
     def _hosts(cls, v):
         return _split(v)
 
-    models_dir: Path = Path("models")
+    models_dir: Path = Field(default_factory=default_models_dir,
+                             description="the models directory (default: the models/ of the source tree lowfc runs "
+                                         "from, else ./models)")
     cache_dir: Path | None = Field(None, description="where a Tokyo Drift model's ONNX graph, exported from its weights "
                                                      "on first load, is kept (default: $XDG_CACHE_HOME/lowfc or "
                                                      "~/.cache/lowfc)")

@@ -146,3 +146,4 @@ class ModelSummary(_Doc):
 
 class ModelList(_Doc):
     models: list[ModelSummary]
+    models_dir: str | None = Field(None, description="the service's models directory (LOWFC_MODELS_DIR)")

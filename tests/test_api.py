@@ -75,7 +75,7 @@ def test_reset_and_models(settings):
     with TestClient(create_app(settings)) as c:
         st = c.post("/loop/reset", headers=AUTH).json()
         assert st["commands_out"] == 1
-        assert c.get("/models").json() == {"models": []}
+        assert c.get("/models").json() == {"models": [], "models_dir": str(settings.models_dir)}
         r = c.post("/models/load", json={"name": "nirc2-vortex-20"}, headers=AUTH)
         assert r.status_code == 404 and "no model" in r.json()["detail"]
 

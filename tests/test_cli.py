@@ -39,8 +39,9 @@ def test_render_writes_a_png_and_prints_strehl_and_contrast(tmp_path):
 def test_render_refuses_bad_input_with_a_clear_message(tmp_path):
     res = lowfc("render", "--set", "coronagraph.fpm=corona7", "--out", str(tmp_path / "x.png"))
     assert res.returncode == 2 and "coronagraph.fpm 'corona7' is not in" in res.stderr
-    res = lowfc("render", "--rms", "-1", "--out", str(tmp_path / "x.png"))
-    assert res.returncode == 2 and "--rms must be >= 0" in res.stderr
+    for bad in ("-1", "nan"):
+        res = lowfc("render", "--rms", bad, "--out", str(tmp_path / "x.png"))
+        assert res.returncode == 2 and "--rms must be a finite number >= 0" in res.stderr
     assert not (tmp_path / "x.png").exists()
 
 
@@ -88,7 +89,7 @@ def test_bench_estimators_writes_the_documented_json(tmp_path):
     fits = {(r["algorithm"], r["case"]) for r in rows if r["algorithm"] in ("model", "hybrid")}
     assert fits == {(a, c) for a in ("model", "hybrid") for c in ("closed loop", "independent pairs")}
     res = lowfc("bench", "estimators", "--algorithms", "td", "--model", str(tmp_path / "none"))
-    assert res.returncode == 2 and "not a model directory" in res.stderr
+    assert res.returncode == 2 and "no model directory" in res.stderr and "none" in res.stderr
 
 
 def test_bench_train_times_both_layouts_and_bf16_of_the_shipped_network(tmp_path):

@@ -5,7 +5,10 @@ an omitted gain keeps its value, ``lowfc ctl`` finds the service by LOWFC_API_PO
 
 from __future__ import annotations
 
+import os
 import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -13,6 +16,8 @@ from lowfc.schemas import Status
 from tests.net import free_port, wait_for
 from tests.safety import Serve, serve_env
 from tests.test_service_processes import exe
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +27,8 @@ def serve(tmp_path_factory):
     s.stop()
 
 
-def lowfc(*args, env=None, timeout=60) -> subprocess.CompletedProcess:
-    return subprocess.run([exe(), *args], env=env, capture_output=True, text=True, timeout=timeout)
+def lowfc(*args, env=None, timeout=120, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([exe(), *args], env=env, capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
 def one_line_error(res: subprocess.CompletedProcess, *words: str) -> None:
@@ -100,7 +105,8 @@ def test_ctl_finds_the_service_by_its_port_and_prints_a_few_lines_or_the_documen
     doc = lowfc("ctl", "status", "--json", env=env)
     assert Status.model_validate_json(doc.stdout).instrument == "night"
     models = lowfc("ctl", "models", env=env)  # this service's models directory is empty
-    assert models.returncode == 0 and "no models" in models.stdout
+    assert models.returncode == 0 and f"no models in the service's models directory {serve.env['LOWFC_MODELS_DIR']}" \
+        in models.stdout
     one_line_error(lowfc("ctl", "status", env={**env, "LOWFC_API_PORT": str(free_port())}),
                    "cannot reach the control plane")
     one_line_error(lowfc("ctl", "status", env={**env, "LOWFC_API_PORT": "http"}), "LOWFC_API_PORT")
@@ -113,6 +119,18 @@ def test_a_409_lists_what_the_status_lists(serve):
     assert listed == serve.status()["algorithms"] and "model" in listed
     refused = lowfc("ctl", "estimator", "ff", env=ctl_env(serve))
     one_line_error(refused, "409", "available: " + ", ".join(listed))
+
+
+def test_defaults_resolve_from_the_installation_not_the_working_directory(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LOWFC_")}
+    shown = subprocess.run([sys.executable, "-c", "from lowfc.config import Settings; print(Settings().models_dir)"],
+                           env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert Path(shown.stdout.strip()) == ROOT / "models", shown.stderr  # this test runs from the source tree
+    bench = lowfc("bench", "estimators", "--algorithms", "td", "--frames", "64", "--repeats", "2", env=env,
+                  cwd=tmp_path)
+    assert bench.returncode == 0 and "td" in bench.stdout, bench.stderr
+    router = lowfc("router", "--listen", f"tcp/127.0.0.1:{free_port()}", env=env, cwd=tmp_path)
+    one_line_error(router, "router " + str(ROOT / "deploy" / "zenoh" / "router.json5"), "dictionary file")
 
 
 def test_cli_errors_on_a_closed_port_or_an_empty_record_are_one_line(serve, tmp_path):

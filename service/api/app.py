@@ -189,7 +189,7 @@ def put_estimator(body: EstimatorBody, svc: Service):
 
 @models.get("/models", responses=_errors(), response_model=ModelList)
 def get_models(svc: Service):
-    return {"models": svc.models()}
+    return {"models": svc.models(), "models_dir": str(svc.settings.models_dir)}
 
 
 @models.post("/models/load", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409), response_model=Status)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -46,12 +47,18 @@ def bench_estimators(
     algorithms: AlgorithmsOpt = None,
     modes: Annotated[int, typer.Option(help="corrected modes")] = 20,
     repeats: Annotated[int, typer.Option(help="timed estimates per case")] = 200,
-    model: Annotated[str, typer.Option(help="td: the model directory (its own instrument and frame size); several "
-                                         "comma-separated: their ensemble")] =
-        "models/nirc2-vortex-20",
+    model: Annotated[Optional[str], typer.Option(
+        help="td: the model directory (its own instrument and frame size); several comma-separated: their "
+             "ensemble [default: nirc2-vortex-20 of the models directory, LOWFC_MODELS_DIR]", show_default=False)
+    ] = None,
 ):
     """Per-frame estimate time (median, p99) of each algorithm, one BLAS thread."""
+    import os
+
     from ..bench import estimators
+    from ..config import default_models_dir
+
+    model = model or str(Path(os.environ.get("LOWFC_MODELS_DIR") or default_models_dir()) / "nirc2-vortex-20")
 
     algs = _choose(algorithms, estimators.default_algorithms())
     try:

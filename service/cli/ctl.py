@@ -74,11 +74,11 @@ def _metric(m) -> list[str]:
     return out
 
 
-def model_lines(models) -> list[str]:
-    if not models:
-        return ["no models in the service's models directory (LOWFC_MODELS_DIR)"]
+def model_lines(listed) -> list[str]:
+    if not listed.models:
+        return [f"no models in the service's models directory {listed.models_dir or ''} (LOWFC_MODELS_DIR)"]
     out = []
-    for m in models:
+    for m in listed.models:
         if m.error:
             out.append(f"{m.name}: unusable ({m.error})")
             continue
@@ -146,4 +146,4 @@ def ctl_models(load: Annotated[Optional[str], typer.Option(help="load this model
     if load:
         _ctl(url, token, as_json, lambda c: c.load_model(load))
     else:
-        _ctl(url, token, as_json, lambda c: c.models(), model_lines)
+        _ctl(url, token, as_json, lambda c: c.model_list(), model_lines)

@@ -66,19 +66,28 @@ def sim(
 
 
 def router(
-    config: Annotated[str, typer.Option(help="router json5 configuration")] = "deploy/zenoh/router.json5",
+    config: Annotated[Optional[str], typer.Option(
+        help="router json5 configuration [default: deploy/zenoh/router.json5 of the source tree]",
+        show_default=False)] = None,
     listen: Annotated[Optional[str], typer.Option(help="listen endpoint(s) in place of the file's, comma-separated")] = None,
 ):
     """Run a Zenoh router (a router session of the zenoh package) until SIGTERM or Ctrl-C."""
     import zenoh
 
+    from ..config import source_tree_path
     from ..daemon.zenoh_config import router_config
 
+    if config is None:
+        found = source_tree_path("deploy", "zenoh", "router.json5")
+        if found is None:
+            _fail("no router configuration: give --config (a json5 file in mode router; see deploy/zenoh/ of the "
+                  "lowfc repository)")
+        config = str(found)
     try:
         conf = router_config(config, None if listen is None else [e for e in listen.split(",") if e])
         session = zenoh.open(conf)
     except (ValueError, zenoh.ZError) as e:
-        _fail(f"router {config}: {e}")
+        _fail(f"router {config}: {_zenoh_error(e)}")
     done = _until_signalled()
     typer.echo(f"lowfc router {session.zid()} listening on {conf.get_json('listen/endpoints')}", err=False)
     try:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Optional
 
 import typer
@@ -22,8 +23,9 @@ def demo(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None, rms: RmsOpt = 
 
     from ..demo import run_demo
 
-    if rms < 0 or seconds <= 0 or rate <= 0:
-        _fail("--rms must be >= 0, --seconds and --rate positive")
+    if not (rms >= 0 and seconds > 0 and rate > 0) or not all(map(math.isfinite, (rms, seconds, rate))):
+        _fail(f"--rms must be a finite number >= 0, --seconds and --rate finite and positive; got {rms}, {seconds}, "
+              f"{rate}")
     stop = threading.Event()
     try:
         run_demo(preset, set_, rms_rad=rms, seconds=seconds, rate_hz=rate, seed=seed, stop=stop)
@@ -39,8 +41,8 @@ def render(preset: PresetOpt = "keck-nirc2-k", set_: SetOpt = None, rms: RmsOpt 
     """Render an instrument with an injected aberration to a PNG; print Strehl and raw contrast."""
     from ..render import run_render
 
-    if rms < 0:
-        _fail(f"--rms must be >= 0, got {rms}")
+    if not (rms >= 0 and math.isfinite(rms)):
+        _fail(f"--rms must be a finite number >= 0, got {rms}")
     try:
         run_render(preset, set_, rms_rad=rms, seed=seed, out=out)
     except ValueError as e:
@@ -70,6 +72,9 @@ def serve(
                                     api_port=port, model=model, models_dir=models_dir,
                                     td_precision=td_precision, td_views=td_views))
     service = _started_service(settings)
+    if not service.models():
+        typer.secho(f"warning: the models directory {settings.models_dir} holds no model (LOWFC_MODELS_DIR, "
+                    "--models-dir)", fg=typer.colors.YELLOW, err=True)
     app_ = create_app(settings, service)
     typer.echo(f"lowfc serve: instrument {settings.instrument}, preset {settings.preset}; Zenoh listens on "
                f"{', '.join(settings.zenoh_listen) or '-'}; dashboard http://{settings.api_host}:{settings.api_port}/, "

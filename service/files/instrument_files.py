@@ -95,6 +95,9 @@ def apply_overrides(config: InstrumentConfig, overrides: list[str] | None) -> In
                 raise InstrumentFileError(f"override {item!r}: {part!r} is not a section of the instrument")
             node = node[part]
         node[parts[-1]] = value
+    keys = [item.split("=", 1)[0].strip() for item in overrides]
+    if "description" not in keys and config.description:  # the description says what was changed
+        data["description"] = f"{config.description} (with {', '.join(i.strip() for i in overrides)})"
     return load_instrument_config(data, where="instrument overrides")
 
 

@@ -200,9 +200,12 @@ def load_card(directory) -> ModelCard:
     """A model directory's card, typed and migrated (ModelDirectoryError naming what is wrong)."""
     d = Path(directory)
     try:
-        present = (d / CARD).exists()
+        exists, present = d.is_dir(), (d / CARD).exists()
     except OSError as e:
         raise ModelDirectoryError(f"{d} cannot be read: {e}") from None
+    if not exists:
+        raise ModelDirectoryError(f"no model directory {d}" + ("" if d.parent.is_dir() else
+                                                              f" (nor a folder {d.parent})"))
     if not present:
         raise ModelDirectoryError(f"{d} is not a model directory: {CARD} is missing")
     p = _inside(d, CARD)

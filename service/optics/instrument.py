@@ -91,8 +91,11 @@ class Instrument:
     def set_aberration(self, coefficients_rad, extra_phase_rad: np.ndarray | None = None) -> None:
         """Set the true aberration: modal coefficients, plus an optional pupil phase outside them."""
         c = np.asarray(coefficients_rad, dtype=np.float64)
-        if c.shape != (self.num_modes,) or not np.all(np.isfinite(c)):
-            raise ValueError(f"an aberration has {self.num_modes} finite coefficients, got shape {c.shape}")
+        if c.shape != (self.num_modes,):
+            raise ValueError(f"an aberration has {self.num_modes} coefficients, got shape {c.shape}")
+        if not np.all(np.isfinite(c)):
+            raise ValueError(f"an aberration's coefficients must be finite, got {np.count_nonzero(~np.isfinite(c))} "
+                             "NaN or infinite")
         if extra_phase_rad is not None:
             extra_phase_rad = np.asarray(extra_phase_rad, dtype=np.float64).ravel()
             if extra_phase_rad.size != self.system.pupil_grid.size:

@@ -48,6 +48,15 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def _refuse_unused(section: str, config: BaseModel, used_by: dict[str, tuple[str, ...]]) -> None:
+    """A ValueError naming a field set away from its default where ``config.kind`` does not use it
+    (``used_by``: field -> the kinds that use it)."""
+    for f, users in used_by.items():
+        if config.kind not in users and getattr(config, f) != type(config).model_fields[f].default:
+            raise ValueError(f"{section}.{f} = {getattr(config, f)!r} does nothing with {section}.kind "
+                             f"{config.kind!r} (only with {' or '.join(repr(u) for u in users)}): remove it")
+
+
 class PupilConfig(_Strict):
     """Telescope pupil. Sizes in units of the pupil diameter D."""
 
@@ -64,6 +73,11 @@ class PupilConfig(_Strict):
             raise ValueError("pupil.path is required when pupil.kind is 'user' (a FITS or .npy file)")
         if self.kind != "user" and self.path:
             raise ValueError(f"pupil.path is only used with pupil.kind 'user', not {self.kind!r}")
+        _refuse_unused("pupil", self, {"obstruction_ratio": ("obstructed",), "num_spiders": ("obstructed",),
+                                       "spider_width": ("obstructed",), "keck_gap_padding": ("keck",)})
+        if (self.num_spiders > 0) != (self.spider_width > 0):
+            raise ValueError(f"pupil.num_spiders {self.num_spiders} with pupil.spider_width {self.spider_width:g} "
+                             "draws no spider: give both, or neither")
         return self
 
 
@@ -109,6 +123,9 @@ class CoronagraphConfig(_Strict):
             raise ValueError(f"coronagraph.{given[0]} is only used with kind 'lyot', not {self.kind!r}")
         if self.charge % 2:
             raise ValueError(f"coronagraph.charge must be even (2, 4, ...), got {self.charge}")
+        vortices = ("vortex", "vector-vortex")
+        _refuse_unused("coronagraph", self, {"charge": vortices, "vortex_q": vortices,
+                                             "vvc_leakage": ("vector-vortex",)})
         return self
 
 

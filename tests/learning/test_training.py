@@ -642,3 +642,5 @@ def test_the_onnx_graph_is_exported_once_into_the_cache_and_rebuilt_when_stale(t
     assert res.exit_code == 0 and (tmp_path / "g.onnx").read_bytes() == model_dir.onnx_graph(model), res.output
     res = CliRunner().invoke(app, ["models", "export", str(tmp_path)])
     assert res.exit_code == 2 and "card.json is missing" in res.output
+    res = CliRunner().invoke(app, ["models", "export", str(tmp_path / "no-such-model")])
+    assert res.exit_code == 2 and f"no model directory {tmp_path / 'no-such-model'}" in res.output

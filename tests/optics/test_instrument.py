@@ -54,8 +54,10 @@ def test_bad_commands_are_refused_and_lose_nothing(nirc2):
         with pytest.raises(ValueError, match=msg):
             nirc2.frame(bad)
     np.testing.assert_array_equal(nirc2.dm_command_rad, good)
-    with pytest.raises(ValueError, match="20 finite coefficients"):
+    with pytest.raises(ValueError, match="20 coefficients, got shape"):
         nirc2.set_aberration(np.zeros(3))
+    with pytest.raises(ValueError, match="must be finite, got 1 NaN"):
+        nirc2.set_aberration(np.r_[np.nan, np.zeros(19)])
     np.testing.assert_array_equal(nirc2.aberration_rad, np.full(20, 0.01))
 
 

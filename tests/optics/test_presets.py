@@ -61,6 +61,13 @@ def test_every_preset_builds_and_renders(name):
     ({"band": {"name": "Q"}}, "band.name 'Q'"),
     ({"pupil": {"kind": "user"}}, "pupil.path is required"),
     ({"coronagraph": {"kind": "lyot", "fpm": "corona100", "spot_size": 3}}, "coronagraph.spot_size"),
+    # settings that would do nothing
+    ({"pupil": {"kind": "keck", "num_spiders": 4}}, "pupil.num_spiders = 4 does nothing with pupil.kind 'keck'"),
+    ({"pupil": {"kind": "obstructed", "num_spiders": 4}}, "pupil.num_spiders 4 with pupil.spider_width 0 draws no"),
+    ({"pupil": {"kind": "circular", "keck_gap_padding": 3}}, "pupil.keck_gap_padding = 3.0 does nothing"),
+    ({"coronagraph": {"kind": "vortex", "vvc_leakage": 0.01}}, "coronagraph.vvc_leakage = 0.01 does nothing with "
+                                                               "coronagraph.kind 'vortex'"),
+    ({"coronagraph": {"kind": "lyot", "fpm": "corona100", "charge": 4}}, "coronagraph.charge = 4 does nothing"),
 ])
 def test_a_wrong_field_is_refused_with_its_name(update, field):
     data = {**get_preset("keck-nirc2-k").model_dump(), **update}
@@ -69,3 +76,11 @@ def test_a_wrong_field_is_refused_with_its_name(update, field):
     text = str(err.value).replace("\n", " ")
     dotted = [".".join(str(p) for p in e["loc"]) for e in err.value.errors()]
     assert field in text or any(field == d for d in dotted), (field, text)
+
+
+def test_an_override_is_named_in_the_description():
+    from lowfc.files import apply_overrides
+
+    cfg = apply_overrides(get_preset("subaru-vampires"), ["band.name=F750"])
+    assert cfg.description.endswith("(with band.name=F750)") and cfg.band.name == "F750"
+    assert apply_overrides(cfg, ["description=mine"]).description == "mine"
