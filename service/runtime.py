@@ -9,8 +9,11 @@ state file wins over the settings (``LOWFC_MODEL``, ``LOWFC_GAIN``...), which ar
 a first start. A restarted daemon starts with the loop open and takes over the last offset
 (``Pipeline.restore``): closing the loop again continues from where the DM is.
 
-The model-based estimators (``model``, ``hybrid``) are built when first selected (a few
-seconds: one propagation per pupil sample), outside the lock, while the loop runs on.
+The model-based estimators (``model``, ``hybrid``) are built when first selected (tens of
+seconds the first time: one propagation per pupil sample; its field operator is then kept in
+the cache, ``LOWFC_CACHE_DIR``, keyed by the instrument configuration, and the next build
+takes seconds), on a thread of its own while the loop runs on: ``PUT /estimator`` answers at
+once, and ``/status`` shows ``building`` until the estimator is installed and switched to.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -37,10 +41,17 @@ class ModelNotFound(LookupError):
     """No such model directory in the models directory."""
 
 
+class BuildInProgress(RuntimeError):
+    """Another estimator is being built: one build at a time."""
+
+
 class CorrectionService:
     def __init__(self, settings: Settings):
         self.settings = settings
         self.instrument = instrument_from_spec(settings.preset, settings.overrides)
+        self.building: dict | None = None  # the estimator being built on request: status.building
+        self._build_lock = threading.Lock()
+        self._requested: str | None = None  # the algorithm asked for last (a build switches only to it)
         saved = self._load_state()
         self._running = False
         self._start_events: list[PipelineEvent] = []
@@ -152,7 +163,10 @@ class CorrectionService:
 
     # -- control -------------------------------------------------------------------------
     def status(self) -> dict:
-        return self.daemon.status()
+        b = self.building
+        building = None if b is None else {"algorithm": b["algorithm"], "state": b["state"], "message": b["message"],
+                                           "elapsed_s": self._build_age(b)}
+        return {**self.daemon.status(), "building": building}
 
     def set_loop(self, state: str) -> dict:
         with self.daemon.lock:
@@ -175,24 +189,76 @@ class CorrectionService:
             raise ValueError(f"{algorithm} needs a Tokyo Drift model: POST /models/load, or give one as 'model'")
         if algorithm == "model" and self._model_based is not None:
             return self._model_based
-        options = {"model_based": self._build_on_request("model", None)} if algorithm == "hybrid" else {}
+        if algorithm == "hybrid":
+            options = {"model_based": self._build_on_request("model", None)}
+        else:
+            from .files.operator_store import OperatorStore
+
+            options = {"operator_store": OperatorStore(self.settings.cache_dir)}
         est = make_estimator(algorithm, self.instrument, td=td, **options)
         if algorithm == "model":
             self._model_based = est
         return est
 
     def set_algorithm(self, algorithm: str) -> dict:
-        if algorithm in registry.on_request() and algorithm not in self.pipeline.estimators:
-            with self.daemon.lock:
-                td = self.pipeline.estimators.get("td")
-            est = self._build_on_request(algorithm, td)  # seconds, outside the lock: the loop runs on
-            with self.daemon.lock:
-                self.daemon.emit(self.pipeline.install_estimator(algorithm, est, "model-based"))
+        """Switch the estimator from the next frame. One built on request and not built yet is built on a
+        thread (status.building), and switched to when it is ready unless another was asked for since;
+        BuildInProgress while another one builds, ValueError where it cannot be built (a hybrid with no
+        Tokyo Drift model)."""
+        with self.daemon.lock:
+            td = self.pipeline.estimators.get("td")
+            built = algorithm in self.pipeline.estimators
+        if algorithm in registry.on_request() and not built:
+            if registry.spec(algorithm).needs_td_model and td is None:
+                raise ValueError(f"{algorithm} needs a Tokyo Drift model: POST /models/load, or give one as 'model'")
+            with self._build_lock:
+                now = self.building
+                if now is not None and now["state"] == "building":
+                    if now["algorithm"] != algorithm:
+                        raise BuildInProgress(f"{now['algorithm']} is being built (for {self._build_age(now):.0f} s): "
+                                              f"switch to {algorithm} once it is done")
+                    return self.status()
+                self._requested = algorithm
+                self.building = {"algorithm": algorithm, "state": "building", "since_ns": time.monotonic_ns(),
+                                 "message": f"building {algorithm}; the loop runs {self.pipeline.algorithm} meanwhile"}
+            self.daemon.emit(PipelineEvent("building", self.building["message"], {"algorithm": algorithm}))
+            threading.Thread(target=self._build_then_switch, args=(algorithm, td), name=f"lowfc-build-{algorithm}",
+                             daemon=True).start()
+            return self.status()
+        self._requested = algorithm
         with self.daemon.lock:
             event = self.pipeline.set_algorithm(algorithm)
         self.daemon.emit(event)
         self.save_state()
         return self.status()
+
+    @staticmethod
+    def _build_age(building: dict) -> float:
+        return (time.monotonic_ns() - building["since_ns"]) / 1e9
+
+    def _build_then_switch(self, algorithm: str, td) -> None:
+        """The build thread: build, install, switch (if still asked for); a failure is said in status.building."""
+        t0 = time.monotonic()
+        try:
+            est = self._build_on_request(algorithm, td)
+            with self.daemon.lock:
+                installed = self.pipeline.install_estimator(algorithm, est, "model-based")
+                switch = self._requested == algorithm
+                event = self.pipeline.set_algorithm(algorithm) if switch else None
+        except Exception as e:  # a failed build must not be silent, nor take anything down
+            with self._build_lock:
+                self.building = {**self.building, "state": "failed",
+                                 "message": f"{algorithm} could not be built: {e}; the loop runs "
+                                            f"{self.pipeline.algorithm}"}
+            self.daemon.emit(PipelineEvent("build-failed", self.building["message"], {"algorithm": algorithm}))
+            return
+        with self._build_lock:
+            self.building = None
+        self.daemon.emit(PipelineEvent(installed.kind, f"{installed.message} (built in {time.monotonic() - t0:.1f} s)",
+                                       installed.data))
+        if event is not None:
+            self.daemon.emit(event)
+            self.save_state()
 
     def set_gains(self, gain: float | None = None, leak: float | None = None,
                   first_step_gain: float | None = None) -> dict:

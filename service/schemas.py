@@ -14,7 +14,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["CameraStatus", "EstimateSummary", "Health", "LastOpened", "Latency", "LoopHealth", "LoopLimitsStatus",
+__all__ = ["Building", "CameraStatus", "EstimateSummary", "Health", "LastOpened", "Latency", "LoopHealth", "LoopLimitsStatus",
            "ModelList", "ModelSummary", "ModesStatus", "Status"]
 
 
@@ -90,6 +90,15 @@ class LastOpened(_Doc):
     commands_out: int = Field(description="commands published by then")
 
 
+class Building(_Doc):
+    """An estimator being built on request (PUT /estimator model or hybrid): the loop runs the previous one."""
+
+    algorithm: str
+    state: Literal["building", "failed"] = Field(description="failed: it could not be built (message says why)")
+    message: str
+    elapsed_s: float = Field(description="seconds since the build started")
+
+
 class Latency(_Doc):
     p50_ms: float | None = Field(None, description="frame arrival to command put, median of the recent frames")
     p99_ms: float | None = None
@@ -123,6 +132,8 @@ class Status(_Doc):
     daemon_epoch: int | None
     camera: CameraStatus
     limits: LoopLimitsStatus
+    building: Building | None = Field(None, description="an estimator being built on request; switched to when "
+                                                      "built (None: none)")
     last_opened: LastOpened | None = Field(description="why the loop last opened (None: it never did)")
     last_estimate: EstimateSummary | None
     dropped: int = Field(description="frames replaced in the mailbox by a newer one before the loop took them")

@@ -51,7 +51,7 @@ def stack(tmp_path):
     try:
         _wait_http(base + "/health", procs[0])
         procs.append(subprocess.Popen([exe(), "sim", "--instrument", "dash", "--rate", "20", "--rms", "0.4",
-                                       "--connect", f"tcp/127.0.0.1:{zport}", "--set", "detector.photons_per_frame=1e8"],
+                                       "--connect", f"tcp/127.0.0.1:{zport}"],
                                       env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
         yield base, procs, env
     finally:
@@ -107,12 +107,20 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
                 const seen = new Set(); for (let i = 0; i < c.length; i += 4 * 97) seen.add(c[i] * 65536 + c[i + 1] * 256 + c[i + 2]);
                 return seen.size; }""")
             assert frame_px > 5  # an image, not a blank canvas
+            # the controls show the values the service runs, set elsewhere (REST), not the page's defaults
+            auth = {"Authorization": "Bearer tok"}
+            assert httpx.put(base + "/gains", json={"gain": 0.35, "leak": 0.995}, headers=auth).status_code == 200
+            page.wait_for_function("document.getElementById('gain').value === '0.35' && "
+                                   "document.getElementById('leak').value === '0.995'", timeout=10_000)
             page.fill("#gain", "0.3")
             page.click("#btn-gains")
             page.wait_for_function("document.getElementById('v-gains').textContent.startsWith('0.3')", timeout=10_000)
             assert httpx.get(base + "/status").json()["gain"] == 0.3
             page.click("#btn-open")
             page.wait_for_function("document.body.dataset.state === 'open'", timeout=10_000)
+            page.wait_for_function("document.getElementById('v-opened').textContent.startsWith('operator')",
+                                   timeout=10_000)  # why the loop last opened
+            assert page.input_value("#leak") == "0.995"  # a gain sent keeps the leak (PUT /gains with both)
             assert page.locator("#events li").count() >= 2
             page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
             shot = os.environ.get("LOWFC_DASHBOARD_SCREENSHOT")
@@ -136,3 +144,36 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
     # and of the requests that found the service gone at the end
     assert all("status of 403" in e or "ERR_CONNECTION_REFUSED" in e or "ERR_INCOMPLETE_CHUNKED" in e
                or "EventSource" in e for e in errors), errors
+
+
+def test_the_api_docs_render_offline_and_declare_the_bearer_scheme(stack):
+    """/docs with every request off this machine refused (an observatory network without internet)."""
+    from playwright.sync_api import sync_playwright
+
+    base, _, _ = stack
+    outside = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+        try:
+            page = browser.new_page()
+
+            def local_only(route):
+                if route.request.url.startswith(base):
+                    route.continue_()
+                else:
+                    outside.append(route.request.url)
+                    route.abort()
+
+            page.route("**/*", local_only)
+            page.goto(base + "/docs")
+            page.wait_for_selector(".swagger-ui .info .title", timeout=20_000)
+            assert "lowfc control plane" in page.inner_text(".swagger-ui .info .title")
+            page.wait_for_selector(".opblock-summary-path[data-path='/gains']", timeout=10_000)
+            assert page.locator("button.authorize").count() == 1  # the bearer scheme: an Authorize button
+        finally:
+            browser.close()
+    assert outside == [], outside
+    doc = httpx.get(base + "/openapi.json").json()
+    assert doc["components"]["securitySchemes"]["bearer"] == {
+        "type": "http", "scheme": "bearer", "description": doc["components"]["securitySchemes"]["bearer"]["description"]}
+    assert doc["paths"]["/gains"]["put"]["security"] == [{"bearer": []}] and "security" not in doc["paths"]["/status"]["get"]

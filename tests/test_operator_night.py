@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def serve(tmp_path_factory):
-    s = Serve(serve_env(tmp_path_factory.mktemp("night"), "night"))
+    tmp = tmp_path_factory.mktemp("night")
+    s = Serve(serve_env(tmp, "night", cache_dir=tmp / "cache"))
     yield s
     s.stop()
 
@@ -146,3 +147,14 @@ def test_cli_errors_on_a_closed_port_or_an_empty_record_are_one_line(serve, tmp_
     one_line_error(lowfc("record", str(tmp_path / "r"), "--seconds", "1", "--connect", closed), "cannot reach")
     for bad in (["--rms", "-1"], ["--rms", "nan"], ["--rate", "0"]):
         one_line_error(lowfc("sim", *bad, "--connect", closed), bad[0], "must be a finite number")
+
+
+def test_switching_to_the_model_based_fit_answers_at_once_with_a_building_state(serve):
+    """Last here: it leaves the service on 'model'."""
+    res = lowfc("ctl", "estimator", "model", env=ctl_env(serve))
+    assert res.returncode == 0 and "building model" in res.stdout and res.stdout.startswith("loop open · 2f2f"), \
+        res.stdout + res.stderr
+    assert serve.status()["building"]["state"] == "building"
+    assert wait_for(lambda: serve.status()["algorithm"] == "model", timeout=180, step=0.2), serve.status()["building"]
+    st = serve.status()
+    assert st["building"] is None and list((Path(serve.env["LOWFC_CACHE_DIR"]) / "model-based").glob("*.npz"))

@@ -16,8 +16,9 @@ from typing import Annotated, Literal
 
 from pathlib import Path
 
-from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -112,9 +113,14 @@ def _service(request: Request) -> CorrectionService:
 Service = Annotated[CorrectionService, Depends(_service)]
 
 
-def _auth(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
-    """The bearer token (RequestGuard checks it first, before the body is read; this is the route's own check)."""
-    refusal = bearer_refusal(request.app.state.settings.api_token, authorization)
+_BEARER = HTTPBearer(auto_error=False, scheme_name="bearer",
+                     description="the service's LOWFC_API_TOKEN, on every mutating request when one is configured")
+
+
+def _auth(request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Depends(_BEARER)] = None) -> None:
+    """The bearer token (RequestGuard checks it first, before the body is read; this is the route's own check).
+    ``_BEARER`` declares the scheme in the OpenAPI document; the raw header is what is checked."""
+    refusal = bearer_refusal(request.app.state.settings.api_token, request.headers.get("authorization"))
     if refusal is not None:
         raise HTTPException(*refusal, headers={"WWW-Authenticate": "Bearer"} if refusal[0] == 401 else None)
 
@@ -167,8 +173,11 @@ def _load(svc, name: str):
         raise HTTPException(409, f"model {name!r} refused, the running estimator is unchanged: {e}") from None
 
 
-@estimator.put("/estimator", dependencies=[Auth], responses=_errors(*MUTATING, 404, 409), response_model=Status)
-def put_estimator(body: EstimatorBody, svc: Service):
+@estimator.put("/estimator", dependencies=[Auth], response_model=Status, responses={
+    **_errors(*MUTATING, 404, 409),
+    202: {"model": Status, "description": "model or hybrid not built yet: being built (status.building), switched to "
+                                          "when built"}})
+def put_estimator(body: EstimatorBody, svc: Service, response: Response):
     spec = registry.spec(body.algorithm)
     if body.model is not None:  # with an algorithm that runs a TD model only: EstimatorBody says so (422)
         _load(svc, body.model)
@@ -176,10 +185,17 @@ def put_estimator(body: EstimatorBody, svc: Service):
         raise HTTPException(409, f"{body.algorithm} needs a Tokyo Drift model and none is loaded: POST /models/load, "
                                  "or give one here as 'model'")
     if spec.on_request:
+        from ..runtime import BuildInProgress
+
         try:
-            return svc.set_algorithm(body.algorithm)
+            status = svc.set_algorithm(body.algorithm)
+        except BuildInProgress as e:
+            raise HTTPException(409, str(e)) from None
         except ValueError as e:
             raise HTTPException(409, f"{body.algorithm} cannot be built for this instrument: {e}") from None
+        if status["building"] is not None and status["building"]["state"] == "building":
+            response.status_code = 202  # accepted: switched to when built (status.building until then)
+        return status
     if body.algorithm not in svc.pipeline.estimators:
         raise HTTPException(409, f"{body.algorithm} does not apply to this instrument's "
                                  f"{svc.instrument.system.coronagraph} coronagraph; available: "
@@ -281,11 +297,29 @@ def create_app(settings: Settings | None = None, service: CorrectionService | No
         finally:
             svc.stop()
 
-    app = FastAPI(title="lowfc control plane", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="lowfc control plane", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Low-order wavefront control: loop state, algorithm, gains, models, telemetry.")
     app.state.settings = settings
     app.add_middleware(RequestGuard, settings=settings)  # outside the routes: refusals before any body is read
     for r in (health, loop, estimator, models, telemetry, dashboard):
         app.include_router(r)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    _offline_docs(app)
     return app
+
+
+def _offline_docs(app: FastAPI) -> None:
+    """/docs: Swagger UI 5 (it reads OpenAPI 3.1) from the assets the fastapi-offline package installs, with
+    no CDN: an observatory's network may have no internet."""
+    from importlib.resources import files
+
+    from fastapi.openapi.docs import get_swagger_ui_html
+
+    app.mount("/docs-assets", StaticFiles(directory=str(files("fastapi_offline") / "static")), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs():
+        return get_swagger_ui_html(openapi_url=app.openapi_url, title=f"{app.title}: API",
+                                   swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                                   swagger_css_url="/docs-assets/swagger-ui.css",
+                                   swagger_favicon_url="/docs-assets/favicon.png")

@@ -56,6 +56,9 @@ def status_lines(st) -> list[str]:
                      + ("" if est.sign_resolved else ", even signs unresolved"))
     if st.latency.p50_ms is not None:
         lines.append(f"latency p50 {st.latency.p50_ms:.2f} ms, p99 {st.latency.p99_ms:.2f} ms")
+    if st.building is not None:
+        lines.append(f"{st.building.state} {st.building.algorithm} ({st.building.elapsed_s:.0f} s): "
+                     f"{st.building.message}")
     if st.last_opened is not None:
         lines.append(f"last opened ({st.last_opened.reason}): {st.last_opened.message}")
     if not st.loop.ok:

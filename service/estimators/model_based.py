@@ -69,16 +69,19 @@ a bias well above this one, worst with higher orders present).
 
 from __future__ import annotations
 
+import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 
+import hcipy
 import numpy as np
 
 from ..optics.propagator import BatchedPropagator
 from ..optics.zernike import make_zernike_modes, noll_parity
 from .base import Estimator, ModalEstimate, diversity_probe
 
-__all__ = ["FieldChannel", "FieldOperator", "ModelBased", "SEED_WITH", "build_field_operator"]
+__all__ = ["FieldChannel", "FieldOperator", "ModelBased", "OPERATOR_BUILD", "SEED_WITH", "build_field_operator",
+           "operator_key"]
 
 SEED_WITH = ("auto", "2f2f", None)
 
@@ -227,6 +230,18 @@ def _bilinear(fine_grid, samples: np.ndarray, coarse_grid):
     vals = np.stack([(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty], axis=1).ravel()
     support, cols = np.unique(cols, return_inverse=True)
     return sparse.csr_matrix((vals, (rows, cols)), shape=(len(samples), len(support))), support
+
+
+#: The field operator's build: bumped when build_field_operator changes what it computes, so that a
+#: cached operator (``operator_key``) of an older build is not used.
+OPERATOR_BUILD = 1
+
+
+def operator_key(config, **params) -> str:
+    """The name of a configuration's field operator in a cache: a hash of the build, the configuration
+    (``config_id``), the build's parameters and the hcipy that propagated it."""
+    what = (OPERATOR_BUILD, config.config_id, sorted(params.items()), hcipy.__version__)
+    return hashlib.sha256(repr(what).encode()).hexdigest()[:32]
 
 
 def build_field_operator(config, *, pupil_px: int | None = 64, extra_noll: tuple[int, int] | None = None,
@@ -401,16 +416,26 @@ class ModelBased(Estimator):
 
     @classmethod
     def from_instrument(cls, instrument, *, pupil_px: int | None = 64, extra_noll=None, polychromatic: bool = False,
-                        rtol: float = 1e-3, config=None, seed_with: str | None = "auto", **options) -> "ModelBased":
+                        rtol: float = 1e-3, config=None, seed_with: str | None = "auto", operator_store=None,
+                        **options) -> "ModelBased":
         """Built on the instrument's configuration (or ``config``: what the estimator believes).
 
         ``seed_with``: 'auto' seeds every fit with 2F2F's estimate where 2F2F is defined (an amplitude
         coronagraph or none; not a phase mask), '2f2f' insists on it, None seeds with nothing.
+        ``operator_store``: where the field operator (tens of seconds to build) is kept between runs, an
+        object with ``get(key)`` and ``put(key, operator)`` (``lowfc.files.operator_store``), keyed by
+        ``operator_key``.
         """
         if seed_with not in SEED_WITH:
             raise ValueError(f"seed_with must be one of {SEED_WITH}, got {seed_with!r}")
         cfg = instrument.config if config is None else config
-        op = build_field_operator(cfg, pupil_px=pupil_px, extra_noll=extra_noll, polychromatic=polychromatic, rtol=rtol)
+        params = dict(pupil_px=pupil_px, extra_noll=extra_noll, polychromatic=polychromatic, rtol=rtol)
+        key = None if operator_store is None else operator_key(cfg, **params)
+        op = None if key is None else operator_store.get(key)
+        if op is None:
+            op = build_field_operator(cfg, **params)
+            if key is not None:
+                operator_store.put(key, op)
         det = cfg.detector
         options.setdefault("photons_per_frame", det.photons_per_frame)
         options.setdefault("read_noise_e", det.read_noise_e)

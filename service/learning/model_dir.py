@@ -117,9 +117,9 @@ def save_model(directory, net: TokyoDriftNet, card: dict | ModelCard) -> ModelCa
 def onnx_cache_dir(root=None) -> Path:
     """Where exported graphs are kept: under ``root`` if given (the service's ``LOWFC_CACHE_DIR`` setting), else
     ``LOWFC_CACHE_DIR``, else ``$XDG_CACHE_HOME/lowfc``, else ``~/.cache/lowfc``."""
-    root = root or os.environ.get("LOWFC_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "lowfc")
-    return Path(root) / "onnx"
+    from ..files.operator_store import cache_root
+
+    return cache_root(root) / "onnx"
 
 
 def _cache_key(card: ModelCard) -> str:

@@ -187,7 +187,7 @@ def test_cli_on_policy_data_and_fine_tuning(tiny_model, tmp_path):
     assert res.returncode == 2 and "--loop-gain is LOW,HIGH" in res.stderr
     res = lowfc("data", "generate", str(tmp_path / "y"), "--preset", str(inst), "--pairs", "40", "--shard-size", "20",
                 "--policy", str(tmp_path / "nothing"))
-    assert res.returncode == 2 and "not a model directory" in res.stderr
+    assert res.returncode == 2 and "no model directory" in res.stderr and "nothing" in res.stderr
     res = lowfc("train", "--data", str(data), "--out", str(out), "--search", "2", "--init", str(tiny_model))
     assert res.returncode == 2 and "takes no --init" in res.stderr
     res = lowfc("train", "--data", str(data), "--out", str(tmp_path / "z"), "--loop-recipe", "ideal")

@@ -35,7 +35,21 @@ def service_settings(tmp_path, tiny_model):
     inst_file.write_text(tiny_config().model_dump_json())
     endpoint = free_endpoint()
     return Settings(instrument="tdtest", preset=str(inst_file), zenoh_listen=[endpoint], models_dir=models,
-                    state_file=tmp_path / "state.json", api_token="tok"), endpoint
+                    state_file=tmp_path / "state.json", api_token="tok", cache_dir=tmp_path / "cache"), endpoint
+
+
+def switched(c, algorithm: str, timeout: float = 120) -> dict:
+    """PUT /estimator for one built on request: answered at once (202, status.building), then switched to."""
+    r = c.put("/estimator", json={"algorithm": algorithm}, headers=AUTH)
+    if r.status_code == 202:
+        assert r.json()["building"]["algorithm"] == algorithm and r.json()["building"]["state"] == "building"
+        assert wait_for(lambda: c.get("/status").json()["algorithm"] == algorithm, timeout=timeout, step=0.1), \
+            c.get("/status").json()["building"]
+    else:
+        assert r.status_code == 200, r.text
+    st = c.get("/status").json()
+    assert st["algorithm"] == algorithm and st["building"] is None
+    return st
 
 
 def test_a_vortex_service_starts_on_the_model_that_fits_and_refuses_bad_ones(service_settings):
@@ -88,16 +102,17 @@ def test_model_and_hybrid_over_rest_close_the_loop_over_zenoh(service_settings):
     with TestClient(create_app(settings)) as c:
         r = c.put("/estimator", json={"algorithm": "model", "model": "tiny-vortex"}, headers=AUTH)
         assert r.status_code == 422 and any("'td' or 'hybrid'" in e["msg"] for e in r.json()["detail"])
-        st = c.put("/estimator", json={"algorithm": "model"}, headers=AUTH).json()
-        assert st["algorithm"] == "model" and "model" in st["algorithms"]
+        st = switched(c, "model")
+        assert "model" in st["algorithms"]
         assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
         sim = Simulator(inst, "tdtest", make_config(listen=[], connect=[endpoint]), rate_hz=40.0)
         with sim:
             assert wait_for(lambda: inst.residual_rms_rad < 0.05, timeout=60), inst.residual_rms_rad
         st = c.get("/status").json()
         assert st["rejected"] == {} and st["last_estimate"]["residual_rms_rad"] < 0.1
-        st = c.put("/estimator", json={"algorithm": "hybrid", "model": "tiny-vortex"}, headers=AUTH).json()
-        assert st["algorithm"] == "hybrid" and st["model"] == "tiny-vortex"
+        assert c.post("/models/load", json={"name": "tiny-vortex"}, headers=AUTH).status_code == 200
+        st = switched(c, "hybrid")
+        assert st["model"] == "tiny-vortex"
     assert json.loads(settings.state_file.read_text())["algorithm"] == "hybrid"
     with TestClient(create_app(settings)) as c:
         st = c.get("/status").json()
@@ -113,7 +128,7 @@ def test_the_hybrid_needs_a_td_model(tmp_path):
         assert r.status_code == 409 and "Tokyo Drift model" in r.json()["detail"]
         st = c.get("/status").json()
         assert st["algorithm"] == "2f2f" and st["algorithms"] == ["2f2f", "model"]  # no hybrid without a model
-        assert c.put("/estimator", json={"algorithm": "model"}, headers=AUTH).json()["algorithm"] == "model"
+        switched(c, "model")
 
 
 def _small_lyot(tmp_path):
@@ -149,3 +164,58 @@ def test_the_shipped_model_runs_the_nirc2_loop_over_zenoh_with_the_views_asked_f
         st = c.get("/status").json()
         assert st["rejected"] == {} and len(st["last_estimate"]["coefficients_rad"]) == 20
     assert inst.residual_rms_rad < 0.2  # from 0.4 rad: the loop corrects (gain 0.5, a probe first)
+
+
+def test_a_model_build_answers_at_once_and_the_next_start_takes_the_cached_operator(service_settings, monkeypatch):
+    """PUT /estimator model answers before the fit is built (202, status.building, an event), the loop runs the
+    previous estimator meanwhile; the field operator is kept in the cache, keyed by the instrument, and the next
+    service's build takes it instead of building again."""
+    from lowfc.estimators import model_based
+
+    settings, _ = service_settings
+    builds, real = [], model_based.build_field_operator
+
+    def counted(*a, **k):
+        builds.append(a[0].config_id)
+        return real(*a, **k)
+
+    monkeypatch.setattr(model_based, "build_field_operator", counted)
+    with TestClient(create_app(settings)) as c:
+        r = c.put("/estimator", json={"algorithm": "model"}, headers=AUTH)
+        assert r.status_code == 202 and r.json()["algorithm"] == "td"  # still TD while it builds
+        assert "the loop runs td meanwhile" in r.json()["building"]["message"]
+        again = c.put("/estimator", json={"algorithm": "model"}, headers=AUTH)  # the same build, not a second
+        assert again.status_code in (200, 202)
+        if again.status_code == 202:
+            other = c.put("/estimator", json={"algorithm": "hybrid"}, headers=AUTH)
+            assert other.status_code == 409 and "model is being built" in other.json()["detail"]
+        assert wait_for(lambda: c.get("/status").json()["algorithm"] == "model", timeout=120, step=0.1)
+    assert len(builds) == 1
+    assert len(list((settings.cache_dir / "model-based").glob("*.npz"))) == 1
+    with TestClient(create_app(settings)) as c:  # the saved algorithm is built at start: from the cache
+        assert c.get("/status").json()["algorithm"] == "model"
+    assert len(builds) == 1
+    # a damaged cache file is not trusted: it is built again
+    (f,) = (settings.cache_dir / "model-based").glob("*.npz")
+    f.write_bytes(f.read_bytes()[:-100])
+    with TestClient(create_app(settings)) as c:
+        assert c.get("/status").json()["algorithm"] == "model"
+    assert len(builds) == 2
+
+
+def test_a_failed_build_is_said_and_the_loop_runs_on(service_settings, monkeypatch):
+    from lowfc.estimators import model_based
+
+    settings, _ = service_settings
+
+    def broken(*a, **k):
+        raise ValueError("no memory for the operator")
+
+    monkeypatch.setattr(model_based, "build_field_operator", broken)
+    with TestClient(create_app(settings)) as c:
+        assert c.put("/estimator", json={"algorithm": "model"}, headers=AUTH).status_code == 202
+        assert wait_for(lambda: (c.get("/status").json()["building"] or {}).get("state") == "failed", timeout=30)
+        st = c.get("/status").json()
+        assert st["algorithm"] == "td" and "no memory for the operator" in st["building"]["message"]
+        monkeypatch.undo()
+        switched(c, "model")  # asked again, it is built again

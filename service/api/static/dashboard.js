@@ -167,9 +167,16 @@ function showStatus(st) {
   $("first-noll").textContent = st.modes.first_noll;
   $("state").textContent = st.state; $("state").dataset.state = st.state;
   $("v-state").textContent = st.state;
-  $("v-algorithm").textContent = st.algorithm;
+  const b = st.building;
+  $("v-algorithm").textContent = st.algorithm + (b ? ` (${b.state} ${b.algorithm}, ${b.elapsed_s.toFixed(0)} s)` : "");
+  $("v-algorithm").title = b ? b.message : "";
+  const opened = st.last_opened;
+  $("v-opened").textContent = opened ? `${opened.reason}: ${opened.message}` : "never";
   $("v-model").textContent = st.model || "none";
   $("v-gains").textContent = `${st.gain} / ${st.leak}`;
+  // the controls show what the service runs, except a field the operator is editing
+  for (const [id, value] of [["gain", st.gain], ["leak", st.leak]]) live($(id), String(value));
+  if (st.model) live($("model"), st.model);
   $("v-counts").textContent = `${st.frames_in} / ${st.commands_out}`;
   const cam = st.camera || {};
   $("v-camera").textContent = cam.state ? `${cam.state}${cam.frame_age_s != null ? ` · last frame ${cam.frame_age_s.toFixed(1)} s ago` : ""}` : "-";
@@ -194,6 +201,10 @@ function showStatus(st) {
   }
   if (document.activeElement !== sel) sel.value = st.algorithm;
   document.body.dataset.state = st.state;
+}
+
+function live(el, value) {
+  if (document.activeElement !== el && el.dataset.edited !== "true") el.value = value;
 }
 
 function setConnected(ok, why) {
@@ -280,11 +291,15 @@ function wire() {
   }
   $("btn-reset").addEventListener("click", () => send("POST", "/loop/reset"));
   $("btn-algorithm").addEventListener("click", () => send("PUT", "/estimator", { algorithm: $("algorithm").value }));
+  for (const id of ["gain", "leak", "model"]) $(id).addEventListener("input", (e) => { e.target.dataset.edited = "true"; });
+  // a field set is live again; one refused keeps what the operator typed
+  const sent = (...ids) => (doc) => { if (doc) ids.forEach((id) => { $(id).dataset.edited = ""; }); };
   $("btn-gains").addEventListener("click", () =>
-    send("PUT", "/gains", { gain: parseFloat($("gain").value), leak: parseFloat($("leak").value) }));
+    send("PUT", "/gains", { gain: parseFloat($("gain").value), leak: parseFloat($("leak").value) })
+      .then(sent("gain", "leak")));
   $("btn-model").addEventListener("click", () => {
     const name = $("model").value;
-    if (name) send("POST", "/models/load", { name });
+    if (name) send("POST", "/models/load", { name }).then(sent("model"));
   });
 }
 
