@@ -97,7 +97,8 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
             page.wait_for_function(f"Number(document.body.dataset.telemetry || 0) >= {t0 + 10}", timeout=30_000)
             page.wait_for_function("document.getElementById('v-residual').textContent.includes('rad')", timeout=10_000)
             drawn = page.evaluate("""() => {
-                const c = document.getElementById('residual').getContext('2d').getImageData(0, 0, 640, 180).data;
+                const cv = document.getElementById('residual');  // the newest point at the right edge
+                const c = cv.getContext('2d').getImageData(0, 0, cv.width, cv.height).data;
                 let curve = 0;  // pixels of the curve's colour (#5fb3ff), not the grey floor line or the labels
                 for (let i = 0; i < c.length; i += 4) if (c[i + 2] > 200 && c[i] < 150 && c[i + 1] > 120) curve++;
                 return curve; }""")
@@ -126,6 +127,16 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
             shot = os.environ.get("LOWFC_DASHBOARD_SCREENSHOT")
             if shot:
                 page.screenshot(path=shot, full_page=True)
+            # a page opened later draws what happened before it from GET /telemetry/history, against time
+            hist = httpx.get(base + "/telemetry/history").json()["points"]
+            assert len(hist) > 20 and all(b["t_ns"] - a["t_ns"] >= 1e8 for a, b in zip(hist, hist[1:]))
+            assert any(p["residual_rms_rad"] is not None for p in hist)
+            late = browser.new_page(viewport={"width": 1400, "height": 1100})
+            late.goto(base + "/")
+            late.wait_for_function("Number(document.body.dataset.history || 0) > 20", timeout=20_000)
+            first_ms, span_s = late.evaluate("[hist.t[0], (hist.t[hist.t.length - 1] - hist.t[0]) / 1000]")
+            assert first_ms <= hist[0]["t_ns"] / 1e6 + 200 and span_s > 2, (first_ms, span_s)  # from before it opened
+            late.close()
             # the service goes away with the page open: it still stops promptly, and the page says so
             serve = procs[0]
             serve.terminate()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 from contextlib import asynccontextmanager
 from typing import Annotated, Literal
 
@@ -214,6 +215,14 @@ def post_model_load(body: ModelBody, svc: Service):
 
 
 KEEPALIVE_S = 15.0
+
+
+@telemetry.get("/telemetry/history", responses=_errors())
+def get_history(svc: Service, seconds: float = Query(600.0, gt=0, le=600.0, description="how far back, s")):
+    """The recent telemetry, for a dashboard to draw what happened before it opened: at most one point every
+    0.1 s over the last 10 minutes, each ``{t_ns, residual_rms_rad, latency_ms, estimate_rad, state}``."""
+    now = time.time_ns()
+    return {"now_ns": now, "seconds": seconds, "points": svc.daemon.history.since(now, seconds)}
 
 
 @telemetry.get("/telemetry/stream", responses=_errors())

@@ -33,6 +33,7 @@ import zenoh
 from ..control.pipeline import Pipeline, PipelineEvent, StepResult
 from . import systemd
 from .codec import CommandMessage, WireError, decode_frame, encode_command
+from .history import TelemetryHistory
 from .zenoh_config import close_session, declare_loop_publisher, key
 
 __all__ = ["Daemon", "LatestSlot", "frame_document"]
@@ -168,6 +169,7 @@ class Daemon:
         self.frame_peak = frame_peak  # pixel power of the unocculted peak: frames shown as contrast
         self.frame_interval_s = float(frame_interval_s)
         self._last_frame_doc = 0.0
+        self.history = TelemetryHistory()  # the last 10 minutes, for dashboards that open later
 
     @property
     def session(self):
@@ -292,6 +294,8 @@ class Daemon:
 
     def _send(self, publisher, kind: str, doc: dict) -> None:
         publisher.put(json.dumps(doc).encode())
+        if kind == "telemetry":
+            self.history.add(doc)
         self._notify(kind, doc)
 
     def emit(self, event: PipelineEvent) -> None:
@@ -382,7 +386,8 @@ class Daemon:
             "residual_rms_rad": None if est is None or est.probe_rad is not None else est.residual_rms_rad,
             "probe": est is not None and est.probe_rad is not None,
             "quality": None if est is None else est.quality, "latency_ms": latency_ms,
-            "command_rad": None if result.command_rad is None else result.command_rad.tolist()})
+            "command_rad": None if result.command_rad is None else result.command_rad.tolist(),
+            "t_ns": time.time_ns()})
 
     def _maybe_frame_doc(self, msg) -> None:
         """A decimated picture of the camera frame for dashboards (listeners only, never on Zenoh)."""

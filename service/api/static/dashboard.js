@@ -2,8 +2,9 @@
 // Plain canvas drawing, no library, nothing fetched from outside the control plane.
 "use strict";
 
-const HISTORY = 300;            // points kept in the time plots
-const hist = { t: [], residual: [], latency: [], estimates: [] };
+const SPAN_MS = 600_000;        // the time plots: the last 10 minutes (GET /telemetry/history on load)
+const MIN_DT_MS = 100;          // at most a point every 0.1 s, as the service keeps them
+const hist = { t: [], residual: [], latency: [], estimates: [] };  // t: the service's clock, ms
 const view = { status: null, lastCounts: null, frames: 0, telemetry: 0, streamOpen: false };
 const $ = (id) => document.getElementById(id);
 
@@ -72,9 +73,31 @@ function drawColorbar(lo, hi) {
   }
 }
 
+// x of a time (ms, the service's clock) on a plot of width w: the newest point at the right edge, the
+// window as long as the history (at least a minute, at most SPAN_MS)
+function timeAxis(w) {
+  const n = hist.t.length, end = n ? hist.t[n - 1] : 0;
+  const span = Math.min(SPAN_MS, Math.max(60_000, n ? end - hist.t[0] : 0));
+  return { x: (t) => w - ((end - t) / span) * w, span };
+}
+
+function drawTimeTicks(ctx, w, h, axis) {
+  const steps = [10e3, 30e3, 60e3, 120e3, 300e3];
+  const step = steps.find((s) => axis.span / s <= 6) || 600e3;
+  ctx.fillStyle = "#8a96a3"; ctx.strokeStyle = "#2a3440"; ctx.font = "10px sans-serif";
+  for (let dt = 0; dt <= axis.span; dt += step) {
+    const x = w - (dt / axis.span) * w;
+    ctx.beginPath(); ctx.moveTo(x, 0); ctx.lineTo(x, h - 12); ctx.stroke();
+    const label = dt === 0 ? "now" : (dt < 60e3 ? `-${dt / 1e3} s` : `-${dt / 60e3} min`);
+    if (x > 60) ctx.fillText(label, Math.min(x - 12, w - 24), h - 2);
+  }
+}
+
 function drawLines(id, series, { log = false, colors = ["#5fb3ff", "#ffb35f"], floor = null } = {}) {
   const cv = fit($(id)), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
   clear(ctx, w, h);
+  const axis = timeAxis(w);
+  drawTimeTicks(ctx, w, h, axis);
   const vals = series.flat().filter((v) => Number.isFinite(v) && (!log || v > 0));
   if (!vals.length) return;
   let lo = Math.min(...vals), hi = Math.max(...vals);
@@ -87,10 +110,12 @@ function drawLines(id, series, { log = false, colors = ["#5fb3ff", "#ffb35f"], f
   }
   series.forEach((s, k) => {
     ctx.strokeStyle = colors[k % colors.length]; ctx.beginPath();
+    let pen = false;  // a gap (no estimate: open loop, a refusal) breaks the line
     s.forEach((v, i) => {
-      if (!Number.isFinite(v) || (log && v <= 0)) return;
-      const x = (i / Math.max(HISTORY - 1, 1)) * w;
-      i === 0 ? ctx.moveTo(x, Y(v)) : ctx.lineTo(x, Y(v));
+      if (!Number.isFinite(v) || (log && v <= 0)) { pen = false; return; }
+      const x = axis.x(hist.t[i]);
+      pen ? ctx.lineTo(x, Y(v)) : ctx.moveTo(x, Y(v));
+      pen = true;
     });
     ctx.stroke();
   });
@@ -102,19 +127,24 @@ function drawLines(id, series, { log = false, colors = ["#5fb3ff", "#ffb35f"], f
 function drawModes() {
   const cv = fit($("modes")), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
   clear(ctx, w, h);
-  const est = hist.estimates;
-  if (!est.length) return;
-  const m = est[est.length - 1].length;
+  const est = hist.estimates, last = est.filter((e) => e).pop();
+  if (!last) return;
+  const m = last.length, axis = timeAxis(w);
   let amax = 1e-6;
-  est.forEach((e) => e.forEach((v) => { amax = Math.max(amax, Math.abs(v)); }));
-  const cw = w / HISTORY, rh = (h - 12) / m;
-  est.forEach((e, i) => e.forEach((v, k) => {
-    const c = lerpStops(DIVERGING, 0.5 + 0.5 * v / amax);
-    ctx.fillStyle = `rgb(${c[0]},${c[1]},${c[2]})`;
-    ctx.fillRect(i * cw, k * rh, Math.ceil(cw), Math.ceil(rh));
-  }));
+  est.forEach((e) => e && e.forEach((v) => { amax = Math.max(amax, Math.abs(v)); }));
+  const rh = (h - 24) / m;
+  est.forEach((e, i) => {
+    if (!e || e.length !== m) return;
+    const x0 = axis.x(hist.t[i]), x1 = i + 1 < est.length ? axis.x(hist.t[i + 1]) : w;
+    e.forEach((v, k) => {
+      const c = lerpStops(DIVERGING, 0.5 + 0.5 * v / amax);
+      ctx.fillStyle = `rgb(${c[0]},${c[1]},${c[2]})`;
+      ctx.fillRect(x0, k * rh, Math.max(1, Math.ceil(x1 - x0)), Math.ceil(rh));
+    });
+  });
+  drawTimeTicks(ctx, w, h, axis);
   ctx.fillStyle = "#8a96a3"; ctx.font = "11px sans-serif";
-  ctx.fillText(`colour: -${amax.toPrecision(2)} .. +${amax.toPrecision(2)} rad; rows: modes, columns: time`, 4, h - 1);
+  ctx.fillText(`colour: -${amax.toPrecision(2)} .. +${amax.toPrecision(2)} rad; rows: modes`, 4, h - 14);
 }
 
 function drawCommand(cmd) {
@@ -137,19 +167,44 @@ function drawCommand(cmd) {
 function onTelemetry(doc) {
   view.telemetry += 1;
   document.body.dataset.telemetry = String(view.telemetry);
-  if (doc.residual_rms_rad != null) {
-    push(hist.residual, doc.residual_rms_rad);
-    if (doc.estimate_rad) push(hist.estimates, doc.estimate_rad);
-    $("v-residual").textContent = `${doc.residual_rms_rad.toFixed(3)} rad rms`;
-  }
-  if (doc.latency_ms != null) push(hist.latency, doc.latency_ms);
+  if (doc.residual_rms_rad != null) $("v-residual").textContent = `${doc.residual_rms_rad.toFixed(3)} rad rms`;
   if (doc.command_rad) drawCommand(doc.command_rad);
+  if (record(doc)) drawTimePlots();
+}
+
+// one point of the time plots (a telemetry document or a point of the history); false: too soon after the last
+function record(p) {
+  if (p.t_ns == null) return false;
+  const t = p.t_ns / 1e6, n = hist.t.length;
+  if (n && t - hist.t[n - 1] < MIN_DT_MS) return false;
+  hist.t.push(t);
+  hist.residual.push(p.residual_rms_rad != null ? p.residual_rms_rad : NaN);
+  hist.latency.push(p.latency_ms != null ? p.latency_ms : NaN);
+  hist.estimates.push(p.residual_rms_rad != null && p.estimate_rad ? p.estimate_rad : null);
+  while (hist.t.length && hist.t[0] < t - SPAN_MS) Object.values(hist).forEach((a) => a.shift());
+  return true;
+}
+
+function drawTimePlots() {
   drawLines("residual", [hist.residual], { log: true, floor: 0.1 });
   drawLines("latency", [hist.latency]);
   drawModes();
 }
 
-function push(arr, v) { arr.push(v); if (arr.length > HISTORY) arr.shift(); }
+async function loadHistory() {
+  try {
+    const r = await fetch("/telemetry/history", { cache: "no-store" });
+    if (!r.ok) return;
+    const { points } = await r.json();
+    // the history comes before what the stream brought meanwhile: merge by time
+    const live = hist.t.map((t, i) => ({ t_ns: t * 1e6, residual_rms_rad: hist.residual[i], latency_ms: hist.latency[i],
+                                        estimate_rad: hist.estimates[i] }));
+    Object.values(hist).forEach((a) => { a.length = 0; });
+    [...points, ...live].sort((a, b) => a.t_ns - b.t_ns).forEach(record);
+    document.body.dataset.history = String(points.length);
+    drawTimePlots();
+  } catch (e) { /* the status poll reports the connection */ }
+}
 
 function logEvent(doc, bad = false) {
   const li = document.createElement("li");
@@ -304,6 +359,7 @@ function wire() {
 }
 
 wire();
+loadHistory();
 connect();
 pollStatus();
 loadModels();
