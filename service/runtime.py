@@ -226,6 +226,9 @@ class CorrectionService:
                              daemon=True).start()
             return self.status()
         self._requested = algorithm
+        with self._build_lock:
+            if self.building is not None and self.building["state"] == "failed":
+                self.building = None  # the operator chose another: the failure is in the events
         with self.daemon.lock:
             event = self.pipeline.set_algorithm(algorithm)
         self.daemon.emit(event)
@@ -246,11 +249,10 @@ class CorrectionService:
                 switch = self._requested == algorithm
                 event = self.pipeline.set_algorithm(algorithm) if switch else None
         except Exception as e:  # a failed build must not be silent, nor take anything down
+            message = f"{algorithm} could not be built: {e}; the loop runs {self.pipeline.algorithm}"
             with self._build_lock:
-                self.building = {**self.building, "state": "failed",
-                                 "message": f"{algorithm} could not be built: {e}; the loop runs "
-                                            f"{self.pipeline.algorithm}"}
-            self.daemon.emit(PipelineEvent("build-failed", self.building["message"], {"algorithm": algorithm}))
+                self.building = {**self.building, "state": "failed", "message": message}
+            self.daemon.emit(PipelineEvent("build-failed", message, {"algorithm": algorithm}))
             return
         with self._build_lock:
             self.building = None

@@ -194,8 +194,8 @@ def put_estimator(body: EstimatorBody, svc: Service, response: Response):
             raise HTTPException(409, str(e)) from None
         except ValueError as e:
             raise HTTPException(409, f"{body.algorithm} cannot be built for this instrument: {e}") from None
-        if status["building"] is not None and status["building"]["state"] == "building":
-            response.status_code = 202  # accepted: switched to when built (status.building until then)
+        if status["building"] is not None and status["building"]["algorithm"] == body.algorithm:
+            response.status_code = 202  # accepted: switched to when built (status.building says how it goes)
         return status
     if body.algorithm not in svc.pipeline.estimators:
         raise HTTPException(409, f"{body.algorithm} does not apply to this instrument's "

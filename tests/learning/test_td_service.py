@@ -217,5 +217,7 @@ def test_a_failed_build_is_said_and_the_loop_runs_on(service_settings, monkeypat
         assert wait_for(lambda: (c.get("/status").json()["building"] or {}).get("state") == "failed", timeout=30)
         st = c.get("/status").json()
         assert st["algorithm"] == "td" and "no memory for the operator" in st["building"]["message"]
+        st = c.put("/estimator", json={"algorithm": "td"}, headers=AUTH).json()  # the operator moves on
+        assert st["building"] is None and st["algorithm"] == "td"
         monkeypatch.undo()
         switched(c, "model")  # asked again, it is built again
