@@ -12,10 +12,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def lowfc(*args, timeout=300):
+def lowfc(*args, timeout=300, columns=120):
     exe = shutil.which("lowfc") or str(Path(sys.executable).with_name("lowfc"))
     return subprocess.run([exe, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
-                          env={**os.environ, "COLUMNS": "120"})
+                          env={**os.environ, "COLUMNS": str(columns)})
+
+
+def fits_80_columns(stdout: str) -> bool:
+    """Every line of a command's console output within 80 columns and no cell cut short."""
+    return all(len(line) <= 80 for line in stdout.splitlines()) and "…" not in stdout
 
 
 def test_demo_closes_the_loop_and_prints_the_residual():
@@ -48,8 +53,13 @@ def test_render_refuses_bad_input_with_a_clear_message(tmp_path):
 def test_bench_propagate_writes_the_documented_json(tmp_path):
     out = tmp_path / "bench.json"
     res = lowfc("bench", "propagate", "--pupils", "64", "--wavelengths", "1,2", "--coronagraphs", "none,lyot",
-                "--batch", "4", "--repeats", "1", "--json", str(out))
+                "--batch", "4", "--repeats", "1", "--json", str(out), columns=80)
     assert res.returncode == 0, res.stderr
+    assert fits_80_columns(res.stdout), res.stdout
+    progress = res.stderr.splitlines()  # off a terminal: a line as each case starts, with the ETA
+    assert progress[0] == "bench propagate (none, pupil 64 px, 1 wavelength(s)): 0/4 cases, 0 s elapsed, ETA unknown"
+    assert progress[3].startswith("bench propagate (lyot, pupil 64 px, 2 wavelength(s)): 3/4 cases, ")
+    assert "ETA" in progress[3] and "unknown" not in progress[3]
     data = json.loads(out.read_text())
     assert len(data["cases"]) == 4
     keys = {"coronagraph", "pupil_px", "wavelengths", "batch", "psf_per_s", "hcipy_psf_per_s", "max_err_rel_peak"}
@@ -72,8 +82,9 @@ def test_presets_show_is_a_loadable_instrument_file(tmp_path):
 
 def test_bench_estimators_writes_the_documented_json(tmp_path):
     out = tmp_path / "est.json"
-    res = lowfc("bench", "estimators", "--frames", "64", "--repeats", "5", "--json", str(out))
+    res = lowfc("bench", "estimators", "--frames", "64", "--repeats", "5", "--json", str(out), columns=80)
     assert res.returncode == 0, res.stderr
+    assert fits_80_columns(res.stdout), res.stdout
     rows = json.loads(out.read_text())["rows"]
     assert {r["algorithm"] for r in rows} == {"ff", "2f2f", "td", "model", "hybrid"}
     for r in rows:
@@ -95,8 +106,9 @@ def test_bench_estimators_writes_the_documented_json(tmp_path):
 def test_bench_train_times_both_layouts_and_bf16_of_the_shipped_network(tmp_path):
     out = tmp_path / "train.json"
     res = lowfc("bench", "train", "--model", "models/nirc2-vortex-20", "--batch", "16", "--steps", "2",
-                "--repeats", "1", "--threads", "1", "--json", str(out))
+                "--repeats", "1", "--threads", "1", "--json", str(out), columns=80)
     assert res.returncode == 0, res.stderr
+    assert fits_80_columns(res.stdout) and "bench train (" in res.stderr and ": 0/6 runs" in res.stderr
     doc = json.loads(out.read_text())
     assert doc["settings"]["network"]["in_channels"] == 3 and doc["settings"]["torch_threads"] == 1
     card = json.loads((ROOT / "models/nirc2-vortex-20/card.json").read_text())
@@ -111,8 +123,11 @@ def test_bench_train_times_both_layouts_and_bf16_of_the_shipped_network(tmp_path
 
 
 def test_evaluate_runs_a_reduced_campaign_and_refuses_bad_options(tmp_path):
-    res = lowfc("evaluate", "2f2f-variants", "--trials", "2", "--iterations", "2", "--out", str(tmp_path))
+    res = lowfc("evaluate", "2f2f-variants", "--trials", "2", "--iterations", "2", "--out", str(tmp_path), columns=80)
     assert res.returncode == 0, res.stderr
+    # 2 variants x 5 rms levels x 2 iterations; the table one line a row (10) within 80 columns
+    assert res.stderr.splitlines()[0] == "2f2f-variants: 0/20 loop iterations, 0 s elapsed, ETA unknown"
+    assert fits_80_columns(res.stdout) and sum(line.startswith("│") for line in res.stdout.splitlines()) == 10
     assert (tmp_path / "2f2f-variants.json").exists() and (tmp_path / "2f2f-variants.png").exists()
     res = lowfc("evaluate", "2f2f-vs-everything", "--out", str(tmp_path))
     assert res.returncode == 2 and "unknown campaign" in res.stderr
@@ -123,8 +138,9 @@ def test_evaluate_runs_a_reduced_campaign_and_refuses_bad_options(tmp_path):
 def test_bench_loop_writes_the_documented_json(tmp_path):
     out = tmp_path / "loop.json"
     res = lowfc("bench", "loop", "--frames", "64", "--algorithms", "ff", "--seconds", "1", "--latency-frames", "20",
-                "--json", str(out))
+                "--json", str(out), columns=80)
     assert res.returncode == 0, res.stderr
+    assert fits_80_columns(res.stdout) and "bench loop (ff, 64x64 px, 1 s of throughput): 0/1 cases" in res.stderr
     doc = json.loads(out.read_text())
     assert doc["zenoh_echo_p50_ms"] > 0
     (row,) = doc["rows"]
@@ -137,3 +153,15 @@ def test_train_refuses_to_make_data_into_several_directories(tmp_path):
                 "--pairs", "100")
     assert res.returncode == 2 and "several --data directories" in res.stderr
     assert not (tmp_path / "m").exists() and not (tmp_path / "a").exists()
+
+
+def test_bench_build_times_the_operator_built_then_read_from_the_cache(tmp_path):
+    out = tmp_path / "build.json"
+    res = lowfc("bench", "build", "--presets", "keck-nirc2-k", "--json", str(out), columns=80)
+    assert res.returncode == 0, res.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["preset"] == "keck-nirc2-k" and row["identical"] and row["file_mb"] > 0
+    assert row["built_s"] > 0 and row["cached_s"] > 0 and row["speedup"] == pytest.approx(row["built_s"] / row["cached_s"])
+    assert fits_80_columns(res.stdout) and "same" in res.stdout and "bench build (keck-nirc2-k" in res.stderr
+    res = lowfc("bench", "build", "--presets", "keck-nirc2-nothing")
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and len(res.stderr.splitlines()) == 1

@@ -202,35 +202,40 @@ def time_td(model_dir: str, repeats: int = 200, seed: int = 0) -> list[dict]:
 def run(json_path: str | None = None, *, algorithms=None, frames=(64, 128), modes: int = 20,
         repeats: int = 200, model: str = DEFAULT_MODEL, console=None) -> dict:
     from rich.console import Console
-    from rich.table import Table
     from threadpoolctl import threadpool_limits
+
+    from ..progress import ProgressReport
+    from ..tables import fitted_table
 
     console = console or Console()
     rows, shared = [], {}
-    with threadpool_limits(limits=1, user_api="blas"):
-        for alg in algorithms or default_algorithms():
+    todo = []  # (algorithm, frame size or None: one case on the model's instrument)
+    for alg in algorithms or default_algorithms():
+        spec = registry.spec(alg)
+        todo += [(alg, None)] if spec.build is None or spec.on_request else [(alg, n) for n in frames]
+    def label(case):
+        alg, n = case
+        return f"{alg}, {n}x{n} px" if n else f"{alg}, the instrument of {model}"
+
+    bar = ProgressReport("bench estimators", len(todo), unit="cases", announce=False)
+    with threadpool_limits(limits=1, user_api="blas"), bar:
+        for alg, n in bar.each(todo, label):
             spec = registry.spec(alg)
             if spec.build is None:  # Tokyo Drift itself: the model directory's network
-                with console.status(f"estimators: td ({model})"):
-                    rows += time_td(model, repeats)
-                continue
-            if spec.on_request:  # the model-based fit and the hybrid, on the TD model's instrument
-                with console.status(f"estimators: {alg} (builds its optical model first)"):
-                    rows += time_model_based(alg, model, repeats, shared=shared)
-                continue
-            for n in frames:
-                with console.status(f"estimators: {alg}, {n}x{n}"):
-                    rows.append(time_algorithm(alg, n, modes, repeats))
+                rows += time_td(model, repeats)
+            elif spec.on_request:  # the model-based fit and the hybrid, on the TD model's instrument
+                rows += time_model_based(alg, model, repeats, shared=shared)
+            else:
+                rows.append(time_algorithm(alg, n, modes, repeats))
     result = {"benchmark": "estimators", "settings": {"blas_threads": 1, "repeats": repeats, "rms_rad": 0.5,
                                                       "dm_change_rms_rad": 0.1},
               "machine": machine_info(), "rows": rows}
-    table = Table(title="lowfc bench estimators (one BLAS thread, one frame at a time)")
-    for col in ("algorithm", "frame px", "modes", "median ms", "p99 ms", "runtime", "case", "weights MB"):
-        table.add_column(col, justify="right")
-    for r in rows:
-        table.add_row(r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}",
-                      r.get("runtime", "numpy"), r.get("case", ""), f"{r['weights_mb']:.1f}" if "weights_mb" in r else "")
-    console.print(table)
+    heads = ["algorithm", "frame px", "modes", "median ms", "p99 ms", "runtime", "case", "weights MB"]
+    cells = [[r["algorithm"], str(r["frame_px"]), str(r["modes"]), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}",
+              r.get("runtime", "numpy"), r.get("case", ""), f"{r['weights_mb']:.1f}" if "weights_mb" in r else ""]
+             for r in rows]
+    console.print(fitted_table("lowfc bench estimators: one BLAS thread, one frame at a time", heads, cells,
+                               left=(0, 5, 6), fold=(1, 2, 5)))
     for r in rows:
         if "max_abs_dev_from_fp32_rad" in r:
             console.print(f"td {r['case']}: estimates within {r['max_abs_dev_from_fp32_rad']:.2g} rad of the float32 graph's "

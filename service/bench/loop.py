@@ -228,29 +228,28 @@ def run_case(algorithm: str, frame_px: int, seconds: float = 60.0, latency_frame
 def run(json_path: str | None = None, *, algorithms=None, frames=(64, 128), seconds: float = 60.0,
         latency_frames: int = 300, offer_hz: float = OFFER_HZ, console=None) -> dict:
     from rich.console import Console
-    from rich.table import Table
+
+    from ..progress import ProgressReport
+    from ..tables import fitted_table
 
     console = console or Console()
     rows = []
-    for alg in algorithms or default_algorithms():
-        for n in frames:
-            if _loaded(alg) and n != 64:
-                continue  # the shipped model reads 64 x 64 frames
-            with console.status(f"loop: {alg}, {n}x{n}, {seconds:g} s of throughput"):
-                rows.append(run_case(alg, n, seconds, latency_frames, offer_hz=offer_hz))
+    # the shipped model reads 64 x 64 frames: a loaded model runs at that size only
+    todo = [(alg, n) for alg in algorithms or default_algorithms() for n in frames if not (_loaded(alg) and n != 64)]
+    with ProgressReport("bench loop", len(todo), unit="cases", announce=False) as bar:
+        for alg, n in bar.each(todo, lambda c: f"{c[0]}, {c[1]}x{c[1]} px, {seconds:g} s of throughput"):
+            rows.append(run_case(alg, n, seconds, latency_frames, offer_hz=offer_hz))
     floor = float(np.median([r["echo_p50_ms"] for r in rows]))
     result = {"benchmark": "loop", "zenoh_echo_p50_ms": floor, "machine": machine_info(),
               "settings": {"throughput_seconds": seconds, "latency_frames": latency_frames, "blas_threads_loop": 1,
                            "offer_hz": offer_hz, "ring_frames": RING_FRAMES},
               "rows": rows}
-    table = Table(title=f"lowfc bench loop (Zenoh echo floor p50 {floor:.3f} ms)")
-    for col in ("algorithm", "frame px", "p50 ms", "p99 ms", "frames/s", "offered/s", "dropped", "estimator ms",
-                "RSS MB before/after"):
-        table.add_column(col, justify="right")
-    for r in rows:
-        table.add_row(r["algorithm"], str(r["frame_px"]), f"{r['p50_ms']:.2f}", f"{r['p99_ms']:.2f}",
-                      f"{r['frames_per_s']:.0f}", f"{r['offered_per_s']:.0f}", str(r["dropped"]),
-                      f"{r['estimator_median_ms']:.2f}", f"{r['rss_mb_before']:.0f}/{r['rss_mb_after']:.0f}")
-    console.print(table)
+    heads = ["algorithm", "frame px", "p50/p99 ms", "frames per s", "dropped", "estimate ms", "RSS MB, start and end"]
+    cells = [[r["algorithm"], str(r["frame_px"]), f"{r['p50_ms']:.2f}/{r['p99_ms']:.2f}", f"{r['frames_per_s']:.0f}",
+              str(r["dropped"]), f"{r['estimator_median_ms']:.2f}", f"{r['rss_mb_before']:.0f}/{r['rss_mb_after']:.0f}"]
+             for r in rows]
+    offered = "as fast as possible" if not offer_hz else f"{offer_hz:g} frames/s offered"
+    console.print(fitted_table(f"lowfc bench loop: {offered}, Zenoh echo floor p50 {floor:.3f} ms", heads, cells,
+                               left=(0,), fold=(1,)))
     write_json(result, json_path, console)
     return result

@@ -81,24 +81,24 @@ def run_case(algorithm: str, frame_px: int, frames: int = 600, block: int = 50) 
 
 def run(json_path: str | None = None, *, algorithms=None, frames=(64,), repeats: int = 600, console=None) -> dict:
     from rich.console import Console
-    from rich.table import Table
     from threadpoolctl import threadpool_limits
+
+    from ..progress import ProgressReport
+    from ..tables import fitted_table
 
     console = console or Console()
     rows = []
-    with threadpool_limits(limits=1, user_api="blas"):
-        for alg in algorithms or default_algorithms():
-            for n in frames:
-                with console.status(f"pipeline: {alg}, {n}x{n}"):
-                    rows.extend(run_case(alg, n, repeats))
+    todo = [(alg, n) for alg in algorithms or default_algorithms() for n in frames]
+    bar = ProgressReport("bench pipeline", len(todo), unit="cases", announce=False)
+    with threadpool_limits(limits=1, user_api="blas"), bar:
+        for alg, n in bar.each(todo, lambda c: f"{c[0]}, {c[1]}x{c[1]} px"):
+            rows.extend(run_case(alg, n, repeats))
     result = {"benchmark": "pipeline", "machine": machine_info(),
               "settings": {"frames_per_case": repeats, "blas_threads": 1, "start_rms_rad": 0.3}, "rows": rows}
-    table = Table(title="lowfc bench pipeline: Pipeline.step per frame, closed loop")
-    for col in ("algorithm", "frame px", "limits", "median us", "p99 us", "refused", "residual rad"):
-        table.add_column(col, justify="right")
-    for r in rows:
-        table.add_row(r["algorithm"], str(r["frame_px"]), r["limits"], f"{r['median_us']:.0f}", f"{r['p99_us']:.0f}",
-                      str(r["refused"]), f"{r['residual_rms_rad']:.4f}")
-    console.print(table)
+    heads = ["algorithm", "frame px", "limits", "median us", "p99 us", "refused", "residual rad"]
+    cells = [[r["algorithm"], str(r["frame_px"]), r["limits"], f"{r['median_us']:.0f}", f"{r['p99_us']:.0f}",
+              str(r["refused"]), f"{r['residual_rms_rad']:.4f}"] for r in rows]
+    console.print(fitted_table("lowfc bench pipeline: Pipeline.step per frame, closed loop", heads, cells,
+                               left=(0, 2), fold=(1,)))
     write_json(result, json_path, console)
     return result

@@ -77,17 +77,18 @@ def run_case(coronagraph: str, pupil_px: int, wavelengths: int, *, batch: int = 
 def run(json_path: str | None = None, *, pupils=(128, 256), wavelengths=(1, 5), coronagraphs=CORONAGRAPHS,
         batch: int = 64, repeats: int = 5, torch_threads: int | None = None, console=None) -> dict:
     from rich.console import Console
-    from rich.table import Table
+
+    from ..progress import ProgressReport
+    from ..tables import fitted_table
 
     console = console or Console()
     threads = set_torch_threads(torch_threads)
     cases = []
-    for cg in coronagraphs:
-        for n in pupils:
-            for w in wavelengths:
-                screens = 16 if n <= 128 else 8
-                with console.status(f"propagate: {cg}, pupil {n}, {w} wavelength(s)"):
-                    cases.append(run_case(cg, n, w, batch=batch, hcipy_screens=min(screens, batch), repeats=repeats))
+    todo = [(cg, n, w) for cg in coronagraphs for n in pupils for w in wavelengths]
+    with ProgressReport("bench propagate", len(todo), unit="cases", announce=False) as bar:
+        for cg, n, w in bar.each(todo, lambda c: f"{c[0]}, pupil {c[1]} px, {c[2]} wavelength(s)"):
+            screens = 16 if n <= 128 else 8
+            cases.append(run_case(cg, n, w, batch=batch, hcipy_screens=min(screens, batch), repeats=repeats))
     result = {
         "benchmark": "propagate",
         "settings": {"preset": "keck-nirc2-k", "frame_px": 64, "modes": 20, "rms_rad": 0.5, "dtype": "complex64",
@@ -96,14 +97,10 @@ def run(json_path: str | None = None, *, pupils=(128, 256), wavelengths=(1, 5), 
         "machine": machine_info(),
         "cases": cases,
     }
-    table = Table(title=f"lowfc bench propagate (torch {threads} thread(s); hcipy one at a time, BLAS 1 thread)")
-    for col in ("coronagraph", "pupil px", "wavelengths", "batch", "torch PSF/s", "hcipy PSF/s", "speed-up",
-                "max err / peak"):
-        table.add_column(col, justify="right")
-    for r in cases:
-        table.add_row(r["coronagraph"], str(r["pupil_px"]), str(r["wavelengths"]), str(r["batch"]),
-                      f"{r['psf_per_s']:.0f}", f"{r['hcipy_psf_per_s']:.1f}", f"{r['speedup']:.1f}x",
-                      f"{r['max_err_rel_peak']:.1e}")
-    console.print(table)
+    heads = ["coronagraph", "pupil px", "wavelengths", "batch", "torch PSF/s", "hcipy PSF/s", "speed-up", "max err / peak"]
+    cells = [[r["coronagraph"], str(r["pupil_px"]), str(r["wavelengths"]), str(r["batch"]), f"{r['psf_per_s']:.0f}",
+              f"{r['hcipy_psf_per_s']:.1f}", f"{r['speedup']:.1f}x", f"{r['max_err_rel_peak']:.1e}"] for r in cases]
+    console.print(fitted_table(f"lowfc bench propagate: torch {threads} thread(s); hcipy one at a time, BLAS 1 thread",
+                               heads, cells, left=(0,), fold=(1, 2, 3)))
     write_json(result, json_path, console)
     return result

@@ -212,6 +212,7 @@ def run(json_path: str | None = None, *, seconds: float = 600.0, rate_hz: float 
     from ..daemon.codec import encode_frame
     from ..daemon.zenoh_config import make_config
     from ..files import instrument_from_spec
+    from ..progress import ProgressReport
 
     if seconds <= 0 or rate_hz <= 0 or render_hz <= 0 or not (0 <= malformed <= 1 and 0 <= implausible <= 1):
         raise ValueError("seconds, rate and render rate must be positive, the fractions in [0, 1]")
@@ -235,27 +236,29 @@ def run(json_path: str | None = None, *, seconds: float = 600.0, rate_hz: float 
                 raise RuntimeError("the loop did not close")
             t0 = time.perf_counter()
             next_sample, frame_id = t0, 0
-            while (now := time.perf_counter()) - t0 < seconds:
-                frame_id += 1
-                draw = rng.random()
-                if draw < malformed:
-                    kind = list(MALFORMED)[rng.integers(len(MALFORMED))]
-                    camera.put(*MALFORMED[kind](camera.frame, frame_id))
-                    bad_ids.add(frame_id)
-                elif draw < malformed + implausible:
-                    kind = list(IMPLAUSIBLE)[rng.integers(len(IMPLAUSIBLE))]
-                    image, t_acq = IMPLAUSIBLE[kind](camera.frame, rng)
-                    camera.put(*encode_frame(image, frame_id, time.time_ns() if t_acq is None else t_acq, 0.001,
-                                             None, "soak", camera.epoch))
-                    bad_ids.add(frame_id)
-                else:
-                    kind = "good" if camera.good(frame_id) else "held"
-                kinds[kind] = kinds.get(kind, 0) + 1
-                sent += kind != "held"
-                if now >= next_sample:
-                    next_sample += 1.0
-                    samples.append(_sample(http, base, proc.pid, now - t0, inst))
-                time.sleep(max(0.0, t0 + frame_id / rate_hz - time.perf_counter()))
+            with ProgressReport("bench soak", seconds, unit="s of camera") as bar:
+                while (now := time.perf_counter()) - t0 < seconds:
+                    frame_id += 1
+                    draw = rng.random()
+                    if draw < malformed:
+                        kind = list(MALFORMED)[rng.integers(len(MALFORMED))]
+                        camera.put(*MALFORMED[kind](camera.frame, frame_id))
+                        bad_ids.add(frame_id)
+                    elif draw < malformed + implausible:
+                        kind = list(IMPLAUSIBLE)[rng.integers(len(IMPLAUSIBLE))]
+                        image, t_acq = IMPLAUSIBLE[kind](camera.frame, rng)
+                        camera.put(*encode_frame(image, frame_id, time.time_ns() if t_acq is None else t_acq, 0.001,
+                                                 None, "soak", camera.epoch))
+                        bad_ids.add(frame_id)
+                    else:
+                        kind = "good" if camera.good(frame_id) else "held"
+                    kinds[kind] = kinds.get(kind, 0) + 1
+                    sent += kind != "held"
+                    if now >= next_sample:
+                        next_sample += 1.0
+                        samples.append(_sample(http, base, proc.pid, now - t0, inst))
+                        bar.update(now - t0)
+                    time.sleep(max(0.0, t0 + frame_id / rate_hz - time.perf_counter()))
             elapsed = time.perf_counter() - t0
             deadline = time.time() + 10
             while time.time() < deadline:  # the last frames through the mailbox

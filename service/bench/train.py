@@ -60,18 +60,22 @@ def _case(config, layout: str, precision: str, batch: int, steps: int, seed: int
 
 
 def run_cases(config, cases=CASES, *, batch: int = 256, steps: int = 10, repeats: int = 3,
-              seed: int = 0) -> list[dict]:
+              seed: int = 0, progress=None) -> list[dict]:
     """Time every (layout, precision) case, the cases taking turns in each repeat (a shared
-    machine's drift hits them alike); best of ``repeats`` after one untimed run each."""
+    machine's drift hits them alike); best of ``repeats`` after one untimed run each.
+    ``progress()`` is called after each of the (repeats + 1) x cases runs."""
     if batch < 1 or steps < 1 or repeats < 1:
         raise ValueError(f"batch, steps and repeats must be >= 1, got {batch}, {steps} and {repeats}")
     runs = {case: _case(config, *case, batch, steps, seed) for case in cases}
     best = {case: float("inf") for case in cases}
+    tick = progress or (lambda: None)
     for fn, _ in runs.values():
         fn()
+        tick()
     for _ in range(repeats):
         for case, (fn, _) in runs.items():
             best[case] = min(best[case], best_time_s(fn, 1, warmup=0))
+            tick()
     return [{"layout": layout, "precision": precision, "batch": batch, "steps": steps,
              "parameters": runs[(layout, precision)][1],
              "samples_per_s": batch * steps / best[(layout, precision)],
@@ -82,13 +86,16 @@ def run_cases(config, cases=CASES, *, batch: int = 256, steps: int = 10, repeats
 def run(json_path: str | None = None, *, model: str | None = None, batch: int = 256, steps: int = 10,
         repeats: int = 3, torch_threads: int | None = None, console=None) -> dict:
     from rich.console import Console
-    from rich.table import Table
+
+    from ..progress import ProgressReport
+    from ..tables import fitted_table
 
     console = console or Console()
     threads = set_torch_threads(torch_threads)
     config = _network_config(model)
-    with console.status("train: " + ", ".join(f"{layout} {precision}" for layout, precision in CASES)):
-        cases = run_cases(config, batch=batch, steps=steps, repeats=repeats)
+    with ProgressReport("bench train", (repeats + 1) * len(CASES), unit="runs", announce=False) as bar:
+        bar.case(", ".join(f"{layout} {precision}" for layout, precision in CASES) + ", in turns")
+        cases = run_cases(config, batch=batch, steps=steps, repeats=repeats, progress=bar.advance)
     base = cases[0]["samples_per_s"]
     for c in cases:
         c["speedup"] = c["samples_per_s"] / base
@@ -101,13 +108,10 @@ def run(json_path: str | None = None, *, model: str | None = None, batch: int = 
         "machine": machine_info(),
         "cases": cases,
     }
-    table = Table(title=f"lowfc bench train ({result['settings']['parameters']:,} parameters, batch {batch}, "
-                        f"torch {threads} thread(s))")
-    for col in ("layout", "precision", "samples/s", "ms per step", "speed-up"):
-        table.add_column(col, justify="right")
-    for c in cases:
-        table.add_row(c["layout"], c["precision"], f"{c['samples_per_s']:.0f}", f"{c['ms_per_step']:.1f}",
-                      f"{c['speedup']:.2f}x")
-    console.print(table)
+    cells = [[c["layout"], c["precision"], f"{c['samples_per_s']:.0f}", f"{c['ms_per_step']:.1f}", f"{c['speedup']:.2f}x"]
+             for c in cases]
+    console.print(fitted_table(f"lowfc bench train: {result['settings']['parameters']:,} parameters, batch {batch}, "
+                               f"torch {threads} thread(s)", ["layout", "precision", "samples/s", "ms per step",
+                                                              "speed-up"], cells, left=(0, 1)))
     write_json(result, json_path, console)
     return result

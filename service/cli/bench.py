@@ -148,6 +148,23 @@ def bench_pipeline(
     pipeline.run(json_path, algorithms=algs, frames=sizes, repeats=repeats)
 
 
+@bench_app.command("build")
+def bench_build(
+    json_path: JsonOpt = None,
+    presets: Annotated[str, typer.Option(help="comma-separated presets")] = "keck-nirc2-k,keck-nirc2-lp-vortex",
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="override an instrument field (every preset)")] = None,
+):
+    """The model-based fit's field operator: built (an empty cache), then read from the on-disk cache as a
+    restarted service reads it; seconds, file size, and the same operator both ways."""
+    from ..bench import build
+
+    try:
+        build.run(json_path, presets=tuple(p.strip() for p in presets.split(",") if p.strip()),
+                  overrides=tuple(set_ or ()))
+    except ValueError as e:
+        _fail(str(e))
+
+
 @bench_app.command("soak")
 def bench_soak(
     json_path: JsonOpt = None,

@@ -58,21 +58,25 @@ def data_generate(
 ):
     """Make Tokyo Drift training pairs (resumable: shards on disk are kept)."""
     from rich.console import Console
-    from rich.progress import Progress
 
-    from ..learning.dataset import generate
+    from ..learning.dataset import generate, shard_path
     from ..learning.workflow import make_dataset
+    from ..progress import ProgressReport
 
     try:
         spec = _dataset_spec(preset, set_, recipe, pairs, shard_size, seed, policy, loop_steps, loop_gain)
-        with Progress(transient=True) as bar:
-            task = bar.add_task("shards", total=spec.num_shards)
+        if shards:
+            a, _, b = shards.partition("-")
+            ks = list(range(int(a), int(b or a) + 1))
+        else:
+            ks = list(range(spec.num_shards))
+        missing = sum(not shard_path(directory, k).exists() for k in ks)  # those on disk are kept
+        with ProgressReport(f"data generate ({len(ks) - missing} shard(s) on disk)", missing,
+                            unit="shards to make") as bar:
             if shards:
-                a, _, b = shards.partition("-")
-                ks = list(range(int(a), int(b or a) + 1))
-                res = generate(directory, spec, ks, progress=lambda k: bar.advance(task))
+                res = generate(directory, spec, ks, progress=lambda k: bar.advance())
             else:
-                res = make_dataset(directory, spec, workers, lambda d, n: bar.update(task, completed=d))
+                res = make_dataset(directory, spec, workers, lambda d, n: bar.update(d))
     except typer.Exit:  # a RuntimeError too: a refusal already said
         raise
     except (ValueError, RuntimeError) as e:

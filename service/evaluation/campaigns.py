@@ -51,7 +51,7 @@ from .closed_loop import CONVERGED_RMS_RAD, LoopSettings, render_frames, run_tri
 
 __all__ = ["CAMPAIGNS", "run_campaign"]
 
-_NO_CORONAGRAPH = ["coronagraph.kind=none", "coronagraph.fpm=null", "coronagraph.lyot_stop.kind=none"]
+_NO_CORONAGRAPH = ["coronagraph.kind=none"]  # the preset's mask and Lyot stop are reset with it
 
 
 def _rms_levels(lo=0.5, hi=1.5, step=0.1):
@@ -125,13 +125,15 @@ def campaign_2f2f_vs_rms(trials=100, seed=0, photons=None, variant="exact", iter
                                             "estimate_ms_median": times if len(times) > 1 else next(iter(times.values()))}), rows
 
 
+VARIANTS, VARIANT_LEVELS = ("exact", "literal"), (0.1, 0.3, 0.5, 0.8, 1.1)  # 2f2f-variants: the variants and rms (rad)
+
+
 def campaign_2f2f_variants(trials=50, seed=0, photons=None, iterations=20, progress=None):
     config = apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons))
     settings = LoopSettings(iterations=iterations, noise=photons is not None)
-    levels = [0.1, 0.3, 0.5, 0.8, 1.1]
     rows = []
-    for variant in ("exact", "literal"):
-        vrows, _ = _rms_sweep(config, "2f2f", levels, trials, seed, settings, {"variant": variant}, progress)
+    for variant in VARIANTS:
+        vrows, _ = _rms_sweep(config, "2f2f", VARIANT_LEVELS, trials, seed, settings, {"variant": variant}, progress)
         rows += [{**r, "variant": variant} for r in vrows]
     return _header(config, settings, "2f2f (exact and literal)", {"mask": "corona100", "x": "initial rms (rad)"}), rows
 
@@ -199,14 +201,17 @@ def campaign_ff_vs_rms(trials=100, seed=0, photons=None, iterations=20, progress
     return _header(config, settings, "+".join(algorithms), extra), rows
 
 
+FIRST_STEP_RULES, FIRST_STEP_LEVELS = ("fit", "sign-of-x"), (0.9, 1.1, 1.3, 1.5)  # first-step: per F&F and 2F2F
+
+
 def campaign_first_step(trials=60, seed=0, photons=None, iterations=20, progress=None):
     """Both first-step rules for the even signs ('fit' and 'sign-of-x'), F&F and 2F2F."""
     settings = LoopSettings(iterations=iterations, noise=photons is not None)
     rows = []
     for algorithm, config in (("ff", ff_config(photons)),
                               ("2f2f", apply_overrides(get_preset("keck-nirc2-k"), _noise_overrides(photons)))):
-        for rule in ("fit", "sign-of-x"):
-            vrows, _ = _rms_sweep(config, algorithm, [0.9, 1.1, 1.3, 1.5], trials, seed, settings,
+        for rule in FIRST_STEP_RULES:
+            vrows, _ = _rms_sweep(config, algorithm, FIRST_STEP_LEVELS, trials, seed, settings,
                                      {"first_step": rule}, progress)
             rows += [{**r, "variant": f"{algorithm} first_step={rule}"} for r in vrows]
     return _header(config, settings, "ff and 2f2f, both first-step rules",
@@ -481,12 +486,60 @@ def _plot_modes(header: dict, rows: list[dict], path: Path, plt) -> None:
     plt.close(fig)
 
 
+def campaign_steps(name: str, **kwargs) -> int:
+    """How many times the campaign ``name`` calls its ``progress`` with these arguments (its defaults
+    for the others): loop iterations of each sweep point, or one per rms level for td-modes."""
+    import inspect
+
+    args = inspect.signature(CAMPAIGNS[name]).bind_partial(**kwargs)
+    args.apply_defaults()
+    a = args.arguments
+    sweeps = {"td-modes": len(a.get("rms_levels", ())),
+              "2f2f-vs-rms": len(a.get("algorithms", ())) * len(_rms_levels()),
+              "ff-vs-rms": len(a.get("algorithms", ())) * len(_rms_levels()),
+              "2f2f-vs-mask": len(NIRC2_FOCAL_PLANE_MASKS_MAS),
+              "2f2f-variants": len(VARIANTS) * len(VARIANT_LEVELS),
+              "first-step": 2 * len(FIRST_STEP_RULES) * len(FIRST_STEP_LEVELS)}
+    if name == "td-modes":
+        return sweeps[name]
+    runs = sweeps.get(name, len(a.get("algorithms", ())))  # td, td-robust, model-based: one run per algorithm
+    return runs * int(a["iterations"])
+
+
+# The console's columns (header, row key, format), labels first; the per-mode medians stay in the JSON and the report.
+_CONSOLE_LABELS = (("algorithm", "algorithm"), ("variant", "variant"), ("mask", "mask"), ("frame px", "frame_px"))
+_CONSOLE_NUMBERS = (("converged", "converged_fraction", "{:.2f}"), ("mean±sem (rad)", "final_rms_mean", None),
+                    ("median (rad)", "final_rms_median", "{:.3f}"), ("pripy conv.", "pripy_converged_fraction", "{:.2f}"),
+                    ("pripy median", "pripy_final_rms_median", "{:.3f}"), ("slope", "slope", "{:.2f}"),
+                    ("correlation", "correlation", "{:.2f}"), ("sign accuracy", "sign_accuracy", "{:.2f}"))
+
+
+def console_table(name: str, header: dict, rows: list[dict]):
+    """A campaign's rows as a console table that fits 80 columns, one line a row: x (named by the
+    header, e.g. the initial rms in rad), then the final residual rms (rad) over the trials (converged
+    fraction, mean±standard error, median) or the per-mode response of td-modes."""
+    from ..tables import fitted_table
+
+    labels = [(h, k) for h, k in _CONSOLE_LABELS if any(k in r for r in rows)]
+    numbers = [(h, k, f) for h, k, f in _CONSOLE_NUMBERS if any(k in r for r in rows)]
+    cells = []
+    for r in rows:
+        line = [f"{r['x']:.3g}" if isinstance(r["x"], float) else str(r["x"])]
+        line += [str(r.get(k, "")) for _, k in labels]
+        line += ["" if k not in r else f"{r[k]:.3f}±{r['final_rms_sem']:.3f}" if f is None else f.format(r[k])
+                 for _, k, f in numbers]
+        cells.append(line)
+    heads = [str(header.get("x", "x")).split(",")[0]] + [h for h, _ in labels] + [h for h, _, _ in numbers]
+    return fitted_table(f"{name}: {header['algorithm']}, {rows[0]['trials']} trials a point", heads, cells,
+                        left=tuple(range(1, 1 + len(labels))))
+
+
 def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int | None = None, seed: int = 0,
                  photons: float | None = None, console=None, **options) -> dict:
     """Run a campaign, write ``<out>/<name>.json`` and ``.png``, and return the document."""
     from rich.console import Console
-    from rich.progress import Progress
-    from rich.table import Table
+
+    from ..progress import ProgressReport
 
     if name not in CAMPAIGNS:
         raise ValueError(f"unknown campaign {name!r}; choose from {', '.join(CAMPAIGNS)}")
@@ -498,9 +551,9 @@ def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int 
             raise ValueError(f"--trials must be at least 2 (a standard error needs two), got {trials}")
         kwargs["trials"] = trials
     t0 = time.perf_counter()
-    with Progress(console=console, transient=True) as bar:
-        task = bar.add_task(name, total=None)
-        header, rows = fn(progress=lambda: bar.advance(task), **kwargs)
+    unit = "rms levels" if name == "td-modes" else "loop iterations"
+    with ProgressReport(name, campaign_steps(name, **kwargs), unit=unit) as bar:
+        header, rows = fn(progress=bar.advance, **kwargs)
     header = {"campaign": name, "seed": seed, "elapsed_s": round(time.perf_counter() - t0, 1), **header}
     doc = {"header": header, "rows": rows}
     out = Path(out_dir)
@@ -516,12 +569,6 @@ def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int 
     json_path, png_path = out / f"{name}{suffix}.json", out / f"{name}{suffix}.png"
     json_path.write_text(json.dumps(doc, indent=2))
     _plot(name, header, rows, png_path)
-    table = Table(title=f"{name} ({header['algorithm']}, {rows[0]['trials']} trials a point)")
-    cols = [k for k in rows[0] if k not in ("trials",)]
-    for c in cols:
-        table.add_column(c, justify="right")
-    for r in rows:
-        table.add_row(*[f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols])
-    console.print(table)
+    console.print(console_table(name, header, rows))
     console.print(f"wrote {json_path} and {png_path}")
     return {**doc, "json_path": str(json_path)}

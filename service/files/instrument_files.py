@@ -41,9 +41,14 @@ def load_instrument_config(data: dict, where: str = "instrument") -> InstrumentC
     base = data.pop("preset", None)
     if base is not None:
         try:
-            merged = _deep_merge(get_preset(base).model_dump(), data)
+            start = get_preset(base).model_dump()
         except ValueError as e:
             raise InstrumentFileError(f"{where}: {e}") from None
+        given = {f"coronagraph.{k}" for k in (data.get("coronagraph") or {})}
+        merged = _deep_merge(start, data)
+        reset = reset_for_coronagraph_kind(start, merged, given)
+        if reset and "description" not in data and merged.get("description"):
+            merged["description"] += f" ({reset})"
         data = merged
     try:
         return InstrumentConfig.model_validate(data)
@@ -71,6 +76,32 @@ def load_instrument_file(path: str | Path) -> InstrumentConfig:
     return config
 
 
+# The coronagraph fields that mean something for some kinds only (the others refuse them)
+_KIND_FIELDS = {"fpm": ("lyot",), "fpm_radius_lod": ("lyot",), "fpm_diameter_mas": ("lyot",),
+                "charge": ("vortex", "vector-vortex"), "vortex_q": ("vortex", "vector-vortex"),
+                "vvc_leakage": ("vector-vortex",), "lyot_stop": ("lyot", "vortex", "vector-vortex")}
+
+
+def reset_for_coronagraph_kind(before: dict, after: dict, given: set[str]) -> str:
+    """Where ``after`` (a configuration's mapping) changes ``coronagraph.kind`` from ``before``'s, put
+    the fields of the old kind that the new one does not use back to their defaults (the preset's
+    mask and Lyot stop do not survive ``kind: none``), unless they are in ``given`` (set by the user,
+    then validated as given). Returns what was reset, as a phrase ('' when nothing was)."""
+    from ..optics.presets import CoronagraphConfig
+
+    old, new = before["coronagraph"]["kind"], after["coronagraph"]["kind"]
+    if old == new:
+        return ""
+    defaults = CoronagraphConfig(kind="none").model_dump()
+    reset = [k for k, kinds in _KIND_FIELDS.items() if new not in kinds and f"coronagraph.{k}" not in given
+             and after["coronagraph"].get(k) != defaults[k]]
+    for k in reset:
+        after["coronagraph"][k] = defaults[k]
+    if not reset:
+        return ""
+    return f"coronagraph.kind {old} -> {new}: {', '.join('coronagraph.' + k for k in reset)} reset"
+
+
 def _deep_merge(base: dict, update: dict) -> dict:
     out = dict(base)
     for k, v in update.items():
@@ -96,8 +127,12 @@ def apply_overrides(config: InstrumentConfig, overrides: list[str] | None) -> In
             node = node[part]
         node[parts[-1]] = value
     keys = [item.split("=", 1)[0].strip() for item in overrides]
+    given = {k for k in keys} | {f"coronagraph.{k}" for k in data["coronagraph"]
+                                 if any(key.startswith(f"coronagraph.{k}.") for key in keys)}
+    reset = reset_for_coronagraph_kind(config.model_dump(), data, given)
     if "description" not in keys and config.description:  # the description says what was changed
-        data["description"] = f"{config.description} (with {', '.join(i.strip() for i in overrides)})"
+        data["description"] = (f"{config.description} (with {', '.join(i.strip() for i in overrides)}"
+                               + (f"; {reset})" if reset else ")"))
     return load_instrument_config(data, where="instrument overrides")
 
 

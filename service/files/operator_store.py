@@ -18,7 +18,7 @@ import numpy as np
 
 from ..estimators.model_based import FieldChannel, FieldOperator
 
-__all__ = ["OperatorStore", "cache_root"]
+__all__ = ["OperatorStore", "cache_root", "operator_digest"]
 
 _FORMAT = 1  # the file layout below; a change makes every older file a miss
 
@@ -46,6 +46,11 @@ def _digest(arrays: dict[str, np.ndarray]) -> str:
         a = np.ascontiguousarray(arrays[k])
         h.update(k.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
     return h.hexdigest()
+
+
+def operator_digest(op: FieldOperator) -> str:
+    """The sha256 of an operator's arrays (what a cached file is checked against)."""
+    return _digest(_arrays(op))
 
 
 class OperatorStore:

@@ -163,9 +163,8 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     includes, and a dataset the initial model's list holds (the loops of earlier rounds) adds
     only its training. A card from before the list counts none, so its datasets count again.
     """
-    from rich.progress import Progress
-
     from ..optics.instrument import Instrument
+    from ..progress import ProgressReport
     from .model_dir import WEIGHTS, save_model
     from .symmetry import training_flip_group, training_symmetries
     from .train import Ranks, train
@@ -177,32 +176,31 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     if not ranks.root:
         console = None
     t0 = time.perf_counter()
-    with Progress(console=console, transient=True, disable=not ranks.root) as bar:
-        gen = _make_data(data_dir, spec, workers, bar)
-        spec = read_spec(data_dir)
-        if len(data_dirs) > 1:
-            arrays, shards = datasets(data_dirs, settings.data_keys())
-            rank_shards, loaded = None, shards
-        else:
-            shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
-            arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
-        inst = Instrument(spec.instrument_config, seed=0)
-        norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
-        net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes,
-                                in_channels=norm.channels, **(net_kwargs or {}))
-        init, init_card = None, None
-        if init_model is not None:
-            init_card, init_net, net_cfg, norm = _initial_network(init_model, inst, norm)
-            init = (f"{init_card.name} {init_card.file_sha256(WEIGHTS)}", init_net.state_dict())
-            resolves = init_card.flip_group().size > 0
-            if resolves != settings.resolve_flip:
-                raise ValueError(f"{init_model} {'resolves' if resolves else 'does not resolve'} the invisible sign "
-                                 f"flip: fine-tune it {'with' if resolves else 'without'} --resolve-flip")
-        symmetries = training_symmetries(inst, settings)
-        flip_group = training_flip_group(inst, settings, symmetries)
-        task = bar.add_task("training", total=settings.epochs)
-        result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings, checkpoint_dir(data_dir, out_dir),
-                       resume, progress=lambda e: bar.update(task, completed=e),
+    gen = _make_data(data_dir, spec, workers, disable=not ranks.root)
+    spec = read_spec(data_dir)
+    if len(data_dirs) > 1:
+        arrays, shards = datasets(data_dirs, settings.data_keys())
+        rank_shards, loaded = None, shards
+    else:
+        shards = [k for k in range(spec.num_shards) if shard_path(data_dir, k).exists()]
+        arrays, rank_shards, loaded = _rank_part(data_dir, spec, shards, settings, ranks, rank_data)
+    inst = Instrument(spec.instrument_config, seed=0)
+    norm = settings.normalisation(inst.unocculted_peak, spec.recipe.log_floor)
+    net_cfg = NetworkConfig(frame_shape=tuple(inst.frame_shape), num_modes=inst.num_modes,
+                            in_channels=norm.channels, **(net_kwargs or {}))
+    init, init_card = None, None
+    if init_model is not None:
+        init_card, init_net, net_cfg, norm = _initial_network(init_model, inst, norm)
+        init = (f"{init_card.name} {init_card.file_sha256(WEIGHTS)}", init_net.state_dict())
+        resolves = init_card.flip_group().size > 0
+        if resolves != settings.resolve_flip:
+            raise ValueError(f"{init_model} {'resolves' if resolves else 'does not resolve'} the invisible sign "
+                             f"flip: fine-tune it {'with' if resolves else 'without'} --resolve-flip")
+    symmetries = training_symmetries(inst, settings)
+    flip_group = training_flip_group(inst, settings, symmetries)
+    with ProgressReport("training", settings.epochs, unit="epochs", disable=not ranks.root) as bar:
+        result = train(arrays, [spec.shard_size] * len(shards), net_cfg, norm, settings,
+                       checkpoint_dir(data_dir, out_dir), resume, progress=bar.update,
                        epoch_callback=_epoch_printer(console), symmetries=symmetries, rank_shards=rank_shards,
                        init=init, flip_group=flip_group, in_place=True)
     data = _data_record(data_dirs, gen, workers)
@@ -229,12 +227,15 @@ def _check_request(data_dirs, spec, ranks, rank_data: str) -> None:
                          "one job per shard range), then run lowfc train --data under torchrun")
 
 
-def _make_data(data_dir, spec, workers: int, bar) -> dict:
+def _make_data(data_dir, spec, workers: int, disable: bool) -> dict:
     """Make the shards of ``spec`` that are missing (none without a spec); the generation's record."""
     if spec is None:
         return {"shards_made": 0, "seconds": 0.0, "pairs_per_s": 0.0}
-    task = bar.add_task("training data", total=spec.num_shards)
-    return make_dataset(data_dir, spec, workers, lambda d, n: bar.update(task, completed=spec.num_shards - n + d))
+    from ..progress import ProgressReport
+
+    missing = sum(not shard_path(data_dir, k).exists() for k in range(spec.num_shards))
+    with ProgressReport("training data", missing, unit="shards to make", disable=disable) as bar:
+        return make_dataset(data_dir, spec, workers, lambda d, n: bar.update(d))
 
 
 def _epoch_printer(console):

@@ -138,3 +138,28 @@ def test_mode_response_measures_slope_correlation_and_sign():
     assert abs(blind["correlation"]) < 0.1 and 0.45 < blind["sign_accuracy"] < 0.55
     flipped = mode_response(-truth, truth)[0]
     assert flipped["slope"] == pytest.approx(-1.0) and flipped["sign_accuracy"] == 0.0
+
+
+@pytest.mark.parametrize("name, kwargs", [
+    ("2f2f-vs-mask", {"iterations": 1}), ("first-step", {"iterations": 1}), ("td-modes", {}),
+    ("2f2f-vs-rms", {"iterations": 1, "algorithms": ("2f2f",)}),
+    ("ff-vs-rms", {"iterations": 1, "peer": False}),
+    ("td", {"iterations": 2, "algorithms": ("td", "2f2f")}),
+])
+def test_a_campaign_makes_the_steps_its_progress_bar_counts_and_its_table_fits_80_columns(name, kwargs):
+    """The bar's total (campaign_steps) is the number of progress() calls; the console table is one
+    line a row at 80 columns, no cell cut, the per-mode lists left to the JSON."""
+    import io
+
+    from rich.console import Console
+
+    from lowfc.evaluation.campaigns import CAMPAIGNS, campaign_steps, console_table
+
+    calls = []
+    header, rows = CAMPAIGNS[name](trials=2, progress=lambda: calls.append(1), **kwargs)
+    assert len(calls) == campaign_steps(name, trials=2, **kwargs) > 0
+    buf = io.StringIO()
+    Console(file=buf, width=80, force_terminal=False).print(console_table(name, {"campaign": name, **header}, rows))
+    lines = buf.getvalue().splitlines()
+    assert all(len(line) <= 80 for line in lines) and not any("…" in line or "[" in line for line in lines)
+    assert sum(line.startswith("│") for line in lines) == len(rows), "\n".join(lines)

@@ -93,3 +93,22 @@ def test_a_bad_user_pupil_is_refused(tmp_path):
     other.write_text("1")
     with pytest.raises(InstrumentFileError, match="expected .fits or .npy"):
         read_pupil_file(other)
+
+
+def test_a_new_coronagraph_kind_resets_the_old_kinds_fields_and_says_so(tmp_path):
+    from lowfc.files import load_instrument_config
+
+    bare = apply_overrides(get_preset("keck-nirc2-k"), ["coronagraph.kind=none"])  # was refused: the preset's mask
+    assert bare.coronagraph.fpm is None and bare.coronagraph.lyot_stop.kind == "none"
+    assert "coronagraph.kind lyot -> none: coronagraph.fpm, coronagraph.lyot_stop reset" in bare.description
+    vortex = apply_overrides(get_preset("keck-nirc2-k"), ["coronagraph.kind=vortex"])
+    assert vortex.coronagraph.fpm is None and vortex.coronagraph.lyot_stop.kind == "pupil"  # a vortex keeps its stop
+    stop = apply_overrides(get_preset("keck-nirc2-k"), ["coronagraph.kind=none", "coronagraph.lyot_stop.kind=circular"])
+    assert stop.coronagraph.lyot_stop.kind == "circular" and stop.coronagraph.lyot_stop.outer_diameter_fraction == 0.9
+    path = tmp_path / "bare.yaml"
+    path.write_text(yaml.safe_dump({"preset": "keck-nirc2-k", "coronagraph": {"kind": "none"}}))
+    assert load_instrument_file(path).coronagraph == bare.coronagraph
+    with pytest.raises(InstrumentFileError, match="coronagraph.fpm is only used with kind 'lyot'"):
+        apply_overrides(get_preset("keck-nirc2-k"), ["coronagraph.kind=none", "coronagraph.fpm=corona100"])
+    with pytest.raises(InstrumentFileError, match="coronagraph.fpm is only used with kind 'lyot'"):
+        load_instrument_config({"preset": "keck-nirc2-k", "coronagraph": {"kind": "none", "fpm": "corona100"}})
