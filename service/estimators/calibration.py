@@ -1,0 +1,205 @@
+"""A real camera frame made into what the estimators take: the same steps online (the daemon) and
+offline (``lowfc replay``).
+
+1. dark / background: a frame or a level (ADU) subtracted; a flat divided;
+2. bad pixels (a boolean map, True bad): each replaced by the mean of its good neighbours (3 x 3)
+   and masked for the estimators (after the centring's shift, every pixel a tenth or more of whose
+   value came from bad pixels);
+3. centring: the PSF's centre (the centroid of the light within ``centroid_radius_px`` of it,
+   iterated from the brightest smoothed pixel) against the point the estimators' frames are centred on, between
+   the four central pixels of an even crop. ``centre='reference'`` shifts every frame by one
+   offset, measured once (on a reference PSF or the first frame): the loop's tip and tilt stay in
+   the frames, where the estimators read them. ``centre='each'`` registers every frame (tip and
+   tilt then lost), ``'none'`` crops about the frame's centre as it is. The offset is reported.
+   A frame with no PSF (its peak under ``min_peak_snr`` times the noise) or one too close to the
+   edge for the crop is refused with the reason;
+4. crop to the estimator's ``frame_px``;
+5. normalisation, named and stored with every estimate: ``'total'`` (the crop's sum made the
+   model's: the fraction of the pupil's light the model puts in the crop), ``'reference-peak'``
+   (a reference PSF's peak made the model's unaberrated peak), ``'photons'`` (divided by the
+   photons per frame, as ``FrameCalibration``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .base import FrameError
+
+__all__ = ["CENTRING", "NORMALISATIONS", "CalibratedFrame", "CameraCalibration", "psf_centre"]
+
+NORMALISATIONS = ("total", "reference-peak", "photons")
+CENTRING = ("reference", "each", "none")
+_SHIFT_PAD_PX = 4  # the margin about a crop that its subpixel shift reads
+
+
+@dataclass(frozen=True)
+class CalibratedFrame:
+    power: np.ndarray  # (frame_px, frame_px) pixel power
+    mask: np.ndarray | None  # True where a pixel is bad (for the estimators), None when none is
+    offset_px: tuple[float, float]  # the PSF's centre from the estimators' centre before the shift (y, x)
+    scale: float  # power = scale * (calibrated ADU)
+    normalisation: str
+
+
+def _smoothed(a: np.ndarray) -> np.ndarray:
+    p = np.pad(a, 1, mode="edge")
+    return sum(p[1 + dy:1 + dy + a.shape[0], 1 + dx:1 + dx + a.shape[1]] for dy in (-1, 0, 1) for dx in (-1, 0, 1)) / 9
+
+
+def psf_centre(image: np.ndarray, radius_px: float = 4.0, iterations: int = 20) -> tuple[float, float]:
+    """(y, x) of the PSF's centre in pixel coordinates: the centroid of the light within ``radius_px``
+    of the centre, the window moved onto the centroid until it stays (a symmetric PSF's centre, not the
+    bias of a window about its brightest pixel); it starts on the brightest pixel of the 3 x 3 smoothed
+    image."""
+    a = np.clip(np.asarray(image, dtype=np.float64), 0.0, None)
+    cy, cx = (float(v) for v in np.unravel_index(int(np.argmax(_smoothed(a))), a.shape))
+    yy, xx = np.indices(a.shape)
+    for _ in range(iterations):
+        w = a * ((yy - cy) ** 2 + (xx - cx) ** 2 <= radius_px**2)
+        total = w.sum()
+        if total <= 0:
+            break
+        ny, nx = float((w * yy).sum() / total), float((w * xx).sum() / total)
+        moved = max(abs(ny - cy), abs(nx - cx))
+        cy, cx = ny, nx
+        if moved < 1e-4:
+            break
+    return cy, cx
+
+
+def _fourier_shift(a: np.ndarray, dy: float, dx: float) -> np.ndarray:
+    """``a`` moved by (dy, dx) pixels (a band-limited, subpixel shift)."""
+    ky = np.fft.fftfreq(a.shape[0])[:, None]
+    kx = np.fft.fftfreq(a.shape[1])[None, :]
+    return np.real(np.fft.ifft2(np.fft.fft2(a) * np.exp(-2j * np.pi * (ky * dy + kx * dx))))
+
+
+@dataclass
+class CameraCalibration:
+    """The steps of the module docstring for frames of one camera; ``apply`` runs them on a frame."""
+
+    frame_px: int
+    model_peak: float  # the estimators' unaberrated peak pixel power (Instrument.unocculted_peak)
+    model_total: float  # the pixel power the model puts in the crop, unaberrated
+    dark: np.ndarray | float | None = None
+    flat: np.ndarray | None = None
+    bad_pixels: np.ndarray | None = None
+    centre: str = "reference"
+    normalisation: str = "total"
+    reference: np.ndarray | None = None  # a reference PSF (the raw frame's shape): the offset and its peak
+    photons_per_frame: float | None = None
+    noise_adu: float | None = None  # one pixel's noise, for the no-PSF check (default: from the frame's edge)
+    min_peak_snr: float = 10.0
+    centroid_radius_px: float = 4.0
+
+    def __post_init__(self):
+        if self.centre not in CENTRING:
+            raise ValueError(f"centre must be one of {', '.join(CENTRING)}, got {self.centre!r}")
+        if self.normalisation not in NORMALISATIONS:
+            raise ValueError(f"normalisation must be one of {', '.join(NORMALISATIONS)}, got {self.normalisation!r}")
+        if self.normalisation == "reference-peak" and self.reference is None:
+            raise ValueError("normalisation 'reference-peak' needs a reference PSF")
+        if self.normalisation == "photons" and not (self.photons_per_frame or 0) > 0:
+            raise ValueError("normalisation 'photons' needs photons_per_frame > 0")
+        if self.frame_px < 8 or self.frame_px % 2:
+            raise ValueError(f"frame_px must be even and at least 8, got {self.frame_px}")
+        self._origin: tuple[float, float] | None = None
+        self._ref_peak: float | None = None
+        if self.reference is not None:
+            ref = self._clean(self.reference, "the reference PSF")
+            self._origin = self._origin_of(ref, "the reference PSF") if self.centre != "none" else self._central(ref.shape)
+            self._ref_peak = float(self._cut(ref, self._origin, "the reference PSF").max())
+
+    # -- steps ---------------------------------------------------------------------------------
+    def _clean(self, raw, what: str) -> np.ndarray:
+        a = np.asarray(raw, dtype=np.float64)
+        if a.ndim != 2 or min(a.shape) < self.frame_px:
+            raise FrameError("shape", f"{what} has shape {a.shape}: the crop needs at least "
+                                      f"{self.frame_px} x {self.frame_px} pixels")
+        for name, arr in (("dark", self.dark), ("flat", self.flat), ("bad-pixel map", self.bad_pixels)):
+            if arr is not None and np.ndim(arr) == 2 and np.shape(arr) != a.shape:
+                raise FrameError("shape", f"the {name} has shape {np.shape(arr)}, {what} {a.shape}")
+        if self.dark is not None:
+            a = a - self.dark
+        if self.flat is not None:
+            a = a / np.where(np.asarray(self.flat) > 0, self.flat, 1.0)
+        if self.bad_pixels is not None and np.any(self.bad_pixels):
+            bad = np.asarray(self.bad_pixels, dtype=bool)
+            good = np.pad(np.where(bad, 0.0, a), 1)
+            n = np.pad((~bad).astype(np.float64), 1)
+            s = sum(good[1 + dy:1 + dy + a.shape[0], 1 + dx:1 + dx + a.shape[1]]
+                    for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+            c = sum(n[1 + dy:1 + dy + a.shape[0], 1 + dx:1 + dx + a.shape[1]] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+            a = np.where(bad, s / np.maximum(c, 1.0), a)
+        return a
+
+    def _origin_of(self, a: np.ndarray, what: str) -> tuple[float, float]:
+        """The (fractional) raw-pixel origin of the crop that puts the PSF's centre between its four
+        central pixels; a FrameError when there is no PSF or the crop would leave the frame."""
+        noise = self.noise_adu if self.noise_adu is not None else float(np.std(np.concatenate(
+            [a[:2].ravel(), a[-2:].ravel(), a[:, :2].ravel(), a[:, -2:].ravel()])))
+        peak = float(_smoothed(a).max())
+        if not peak > self.min_peak_snr * max(noise, 1e-12):
+            raise FrameError("no-psf", f"{what}: no PSF (its brightest smoothed pixel {peak:.3g} is under "
+                                       f"{self.min_peak_snr:g} times the noise {noise:.3g})")
+        cy, cx = psf_centre(a, self.centroid_radius_px)
+        return cy - (self.frame_px / 2 - 0.5), cx - (self.frame_px / 2 - 0.5)
+
+    def _cut(self, a: np.ndarray, origin: tuple[float, float], what: str) -> np.ndarray:
+        """The crop at ``origin``: an integer window, then the subpixel rest of the shift. A frame already
+        of the crop's size is shifted round (by at most a quarter of it). The window is the crop and
+        ``_SHIFT_PAD_PX`` pixels about it, so that the subpixel shift wraps none of the crop's own light."""
+        n, pad = self.frame_px, _SHIFT_PAD_PX
+        iy, ix = int(np.floor(origin[0])), int(np.floor(origin[1]))
+        fy, fx = origin[0] - iy, origin[1] - ix
+        if iy - pad >= 0 and ix - pad >= 0 and iy + n + pad <= a.shape[0] and ix + n + pad <= a.shape[1]:
+            window = a[iy - pad:iy + n + pad, ix - pad:ix + n + pad]
+            return _fourier_shift(window, -fy, -fx)[pad:pad + n, pad:pad + n]
+        if a.shape == (n, n) and max(abs(origin[0]), abs(origin[1])) <= n // 4:
+            return _fourier_shift(a, -origin[0], -origin[1])
+        raise FrameError("psf-at-edge", f"{what}: the PSF centred at ({origin[0] + n / 2 - 0.5:.1f}, "
+                                        f"{origin[1] + n / 2 - 0.5:.1f}) px is too close to the edge of the "
+                                        f"{a.shape[0]} x {a.shape[1]} frame for a {n} px crop")
+
+    def _central(self, shape) -> tuple[float, float]:
+        """The origin of the crop about the frame's own centre (no registration)."""
+        return float((shape[0] - self.frame_px) // 2), float((shape[1] - self.frame_px) // 2)
+
+    def apply(self, raw, what: str = "frame") -> CalibratedFrame:
+        """The frame in pixel power, cropped and centred as the estimators need; a FrameError if it
+        cannot be (shape, no PSF, PSF at the edge). ``offset_px``: the PSF's centre this frame from the
+        point the crop is centred on, before the shift."""
+        a = self._clean(raw, what)
+        measured = self._origin_of(a, what)
+        if self.centre == "none":
+            origin = self._central(a.shape)
+        elif self.centre == "each" or self._origin is None:
+            origin = measured
+            if self.centre == "reference":
+                self._origin = origin  # the first frame's, kept for the others
+        else:
+            origin = self._origin
+        crop = self._cut(a, origin, what)
+        central = self._central(a.shape)
+        offset = (measured[0] - central[0], measured[1] - central[1])
+        mask = None
+        if self.bad_pixels is not None and np.any(self.bad_pixels):
+            # moved by the frame's own shift: a pixel is masked where a tenth of its value or more came
+            # from interpolated bad pixels
+            moved = self._cut(np.asarray(self.bad_pixels, dtype=np.float64), origin, what)
+            mask = np.abs(moved) >= 0.1
+            mask = mask if mask.any() else None
+        if self.normalisation == "total":
+            total = float(crop.sum())
+            if not total > 0:
+                raise FrameError("empty", f"{what}: no light in the crop (it sums to {total:.3g})")
+            scale = self.model_total / total
+        elif self.normalisation == "reference-peak":
+            scale = self.model_peak / self._ref_peak
+        else:
+            scale = 1.0 / float(self.photons_per_frame)
+        return CalibratedFrame(crop * scale, mask, (float(offset[0]), float(offset[1])), float(scale),
+                               self.normalisation)
