@@ -86,6 +86,9 @@ class Settings(BaseSettings):
     td_views: Literal["group", "half-turn", "single"] = Field(
         "group", description="Tokyo Drift's estimate: averaged over the instrument's frame symmetries (group), over "
                              "the pair and its half turn (half-turn, half the views), or of the pair alone (single)")
+    camera_calibration: Path | None = Field(
+        None, description="a camera calibration file (YAML/JSON: the raw frame shape, dark, flat, bad pixels, "
+                          "centring, normalisation; docs/operators.md): the camera sends raw frames of that shape")
     gain: float = Field(0.5, gt=0, le=1)
     leak: float = Field(1.0, gt=0, le=1)
     # -- the loop's plausibility limits and watchdogs (service/control/limits.py; 0 switches one off) --

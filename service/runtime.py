@@ -76,12 +76,21 @@ class CorrectionService:
         self.daemon = build_daemon(settings.instrument, self.instrument, zconf, algorithm=algorithm,
                                    gain=saved.get("gain", settings.gain), leak=saved.get("leak", settings.leak),
                                    **{k: saved[k] for k in ("first_step_gain",) if k in saved},
-                                   extra_estimators=extra, limits=settings.loop_limits(),
+                                   extra_estimators=extra, limits=settings.loop_limits(), **self._camera(settings),
                                    heartbeat_timeout_s=settings.heartbeat_timeout_s)
         self.pipeline = self.daemon.pipeline
         self._restore_offset(saved.get("dm"))
         self._saved_offset = self.pipeline.offset()[:2]
         self.daemon.add_tick(self._persist_offset)
+
+    def _camera(self, settings) -> dict:
+        """The raw camera's calibration (LOWFC_CAMERA_CALIBRATION), as build_pipeline takes it."""
+        if settings.camera_calibration is None:
+            return {}
+        from .files.camera_files import load_camera_calibration
+
+        camera, raw_shape = load_camera_calibration(settings.camera_calibration, self.instrument)
+        return {"camera": camera, "raw_shape": raw_shape}
 
     # -- persistence ---------------------------------------------------------------------
     def _load_state(self) -> dict:

@@ -44,6 +44,13 @@ class ModesStatus(_Doc):
     count: int = Field(description="corrected modes: the length of every coefficient vector")
 
 
+class CameraCalibrationStatus(_Doc):
+    centre: str = Field(description="reference, each or none (LOWFC_CAMERA_CALIBRATION)")
+    normalisation: str
+    offset_px: list[float] | None = Field(description="[dy, dx]: the PSF's centre in the latest raw frame from the "
+                                                      "centre of the crop (None: no frame yet)")
+
+
 class CameraStatus(_Doc):
     state: Literal["waiting", "ok", "stalled"] = Field(description="waiting: no frame yet; stalled: none for "
                                                                    "timeout_s (the loop opened)")
@@ -51,6 +58,8 @@ class CameraStatus(_Doc):
     epoch: int | str | None = Field(description="the camera_epoch of its frames")
     timeout_s: float | None = Field(description="the camera watchdog (LOWFC_CAMERA_TIMEOUT_S, at least three "
                                                 "exposures); None: off")
+    calibration: CameraCalibrationStatus | None = Field(
+        None, description="the raw camera's calibration (None: the camera sends the estimators' frames)")
 
 
 class LoopLimitsStatus(_Doc):

@@ -1,5 +1,6 @@
 """`lowfc record`: a loop over real Zenoh recorded to FITS and AOT, read back by astropy and aotpy."""
 
+import json
 import subprocess
 
 import aotpy
@@ -44,6 +45,16 @@ def test_a_closed_loop_is_recorded_and_read_back(tmp_path):
         assert tel["accepted"].sum() >= 15 and set(tel["algorithm"]) == {"2f2f"}
         est = h["ESTIMATE"].data
         assert est.shape == (len(record.telemetry), 20) and np.isfinite(est[tel["accepted"]]).all()
+    # replayed offline (lowfc replay): the daemon's estimator on the recorded frames, paired as the daemon
+    # pairs them, with the DM changes of the recorded commands, gives the daemon's own estimates
+    res = subprocess.run([exe(), "replay", str(path), *sum((["--set", o] for o in SMALL), []), "--algorithm", "2f2f",
+                          "--out", str(tmp_path / "replay")], capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "replay" / "replay.json").read_text())
+    assert doc["header"]["kind"] == "lowfc-record" and doc["header"]["calibration"]["normalisation"] == "photons"
+    compared = [r for r in doc["rows"] if r["paired"] and r["correlation"] is not None]
+    assert len(compared) >= 10 and np.median([r["correlation"] for r in compared]) > 0.999
+    assert np.median([abs(r["rms_ratio"] - 1) for r in compared]) < 1e-3
     from lowfc.files import instrument_from_spec
 
     aot = write_aot(record, tmp_path / "session.aot.fits", instrument_from_spec("keck-nirc2-k", SMALL).config)

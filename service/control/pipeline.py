@@ -33,9 +33,25 @@ from enum import Enum
 
 import numpy as np
 
-from ..estimators import Estimator, FrameCalibration, FrameError, ModalEstimate, validate_frame
+from ..estimators import (
+    Estimator,
+    FrameCalibration,
+    FrameError,
+    ModalEstimate,
+    validate_frame,
+)
+from ..estimators.calibration import CameraCalibration
 from .controller import IntegratorController
-from .limits import DmResponse, EstimateGate, FrameReference, FrameSequence, LoopLimits, Refusal, check_time_window
+from .limits import (
+    DmResponse,
+    EstimateGate,
+    FrameReference,
+    FrameSequence,
+    LoopLimits,
+    Refusal,
+    check_time_window,
+)
+from .pairing import FramePairing
 
 __all__ = ["LoopState", "Pipeline", "PipelineEvent", "StepResult"]
 
@@ -96,7 +112,8 @@ class Pipeline:
     def __init__(self, estimators: dict[str, Estimator], algorithm: str, controller: IntegratorController,
                  calibration: FrameCalibration, accepted_dtypes=("uint16", "int32", "float32", "float64"),
                  max_saturated_fraction: float = 0.25, limits: LoopLimits | None = None,
-                 instrument_config: tuple[str, str] | None = None):
+                 instrument_config: tuple[str, str] | None = None, camera: CameraCalibration | None = None,
+                 raw_shape: tuple[int, int] | None = None):
         if not estimators:
             raise ValueError("a pipeline needs at least one estimator")
         shapes = {e.frame_shape for e in estimators.values()}
@@ -110,6 +127,14 @@ class Pipeline:
         self.controller = controller
         controller.max_step_rad = limits.max_step_rad
         self.calibration = calibration
+        # a raw camera (a larger frame, a dark, bad pixels, an off-centre PSF): its frames of raw_shape made
+        # the estimators' by the camera calibration; None: the camera's frames are the estimators' already
+        if camera is not None and (raw_shape is None or camera.frame_px != self.frame_shape[0]):
+            raise ValueError(f"a camera calibration needs the raw frame shape and a crop of the estimators' "
+                             f"{self.frame_shape[0]} px (got {raw_shape}, {camera.frame_px} px)")
+        self.camera = camera
+        self.raw_shape = tuple(raw_shape) if camera is not None else self.frame_shape
+        self.camera_offset_px: tuple[float, float] | None = None  # the PSF's offset in the latest raw frame
         self.accepted_dtypes = tuple(accepted_dtypes)
         self.max_saturated_fraction = float(max_saturated_fraction)
         self.instrument_config = instrument_config
@@ -126,12 +151,7 @@ class Pipeline:
         self._next_command_id = 1
         self._last_command_id: int | None = None
         self._restored: tuple[object, int | None, np.ndarray] | None = None  # (epoch, command_id, offset) taken over
-        # The pairing: the latest accepted frame, and the latest before it taken under another command
-        # (power, command in effect, mask). A frame under the same command as the latest pairs with the
-        # one before: a camera faster than the DM repeats a DM state, and two frames of one state have
-        # no diversity.
-        self._previous: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
-        self._before: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        self.pairing = FramePairing()  # the earlier frame each frame is estimated with (control.pairing)
         # A camera that names the command in effect (dm_command_id) and restarts names none until it
         # has one again: its DM may have restarted too, so the command is unknown until then. (A
         # camera that never names one is assumed to see the last published command.)
@@ -186,7 +206,7 @@ class Pipeline:
         self.response.forget()
         self._refusals = 0
         if new is LoopState.PAUSED:
-            self._forget_pairing()  # no stale pairing across a pause
+            self.pairing.forget()  # no stale pairing across a pause
             self.gate.forget()
         return PipelineEvent("loop", f"loop {old.value} -> {new.value}", {"state": new.value})
 
@@ -204,7 +224,9 @@ class Pipeline:
         the frame ids (a camera locked out by an outlier frame is taken again), the plausibility
         references and the refusal count."""
         self.controller.reset()
-        self._forget_pairing()
+        self.pairing.forget()
+        if self.camera is not None:
+            self.camera.forget_registration()
         self._restored = None
         self.sequence.forget()
         self._forget_references()
@@ -343,7 +365,7 @@ class Pipeline:
         if age_s <= timeout:
             return ()
         self.camera_stalled = True
-        self._forget_pairing()
+        self.pairing.forget()
         self.gate.forget()
         self.response.forget()
         return (PipelineEvent("camera-stalled", f"no frame for {age_s:.1f} s (timeout {timeout:g} s, "
@@ -444,14 +466,22 @@ class Pipeline:
         if refusal is not None:
             return refusal
         try:
-            validate_frame(a, self.frame_shape, what)
+            validate_frame(a, self.raw_shape, what)
         except FrameError as e:
             return Refusal(e.reason, str(e))
         saturated = self.calibration.saturated(a)
         if saturated.mean() > self.max_saturated_fraction:
             return Refusal("saturated", f"{what}: {saturated.mean():.0%} of the pixels are saturated (limit "
                                         f"{self.max_saturated_fraction:.0%})", {"fraction": float(saturated.mean())})
-        power = self.calibration.to_power(a)
+        if self.camera is not None:
+            try:
+                cal = self.camera.apply(a, what, masked=saturated)
+            except FrameError as e:  # no PSF, a PSF at the edge, no light
+                return Refusal(e.reason, str(e))
+            self.camera_offset_px = cal.offset_px
+            power, saturated = cal.power, (np.zeros(self.frame_shape, bool) if cal.mask is None else cal.mask)
+        else:
+            power = self.calibration.to_power(a)
         stats = None if self.reference.ratio is None else FrameReference.statistics(power)
         refusal = self.reference.check(stats, what)
         if refusal is not None:
@@ -460,9 +490,8 @@ class Pipeline:
 
     def _estimate(self, power: np.ndarray, in_effect: np.ndarray | None, mask, frame_id: int, what: str):
         """The active estimator's estimate, checked; or (Refusal, events). The frame becomes the pairing's."""
-        known = in_effect is not None
-        prev = self._pairing(in_effect) if known else None  # an unknown command: no pairing for it, nor with it
-        previous, change, prev_mask = (None, None, None) if prev is None else (prev[0], in_effect - prev[1], prev[2])
+        # an unknown command: no pairing for it, nor with it
+        previous, change, prev_mask = self.pairing.pair(in_effect)
         both = mask if prev_mask is None else (prev_mask if mask is None else mask | prev_mask)
         estimator = self.estimators[self._algorithm]
         try:
@@ -470,7 +499,7 @@ class Pipeline:
         except FrameError as e:
             return Refusal(e.reason, str(e)), ()
         except Exception as e:  # an estimator bug must not take the daemon down
-            self._forget_pairing()
+            self.pairing.forget()
             message = f"{self._algorithm} failed on {what}: {e!r}; loop opened"
             fault = PipelineEvent("estimator-error", message, {"algorithm": self._algorithm})
             return Refusal("estimator-fault", message), (self._open(fault) if self.state is LoopState.CLOSED
@@ -479,22 +508,8 @@ class Pipeline:
         if refusal is not None:
             return refusal, ()
         self.gate.accept(est, in_effect)
-        self._remember(power, in_effect, mask) if known else self._forget_pairing()
+        self.pairing.remember(power, in_effect, mask)
         return est
-
-    def _forget_pairing(self) -> None:
-        self._previous = self._before = None
-
-    def _pairing(self, in_effect: np.ndarray):
-        """The frame to pair with: the latest, or, under the latest's command, the one before it."""
-        p = self._previous
-        return p if p is None or not np.array_equal(p[1], in_effect) else self._before
-
-    def _remember(self, power: np.ndarray, in_effect: np.ndarray, mask) -> None:
-        p = self._previous
-        if p is not None and not np.array_equal(p[1], in_effect):
-            self._before = p
-        self._previous = (power, in_effect, mask)
 
     def _accept(self, frame_id, stats, events, est=None, command_id=None, command_rad=None) -> StepResult:
         self._refusals = 0
@@ -506,7 +521,7 @@ class Pipeline:
     def _restart_events(self, restart: str | None, frame_id: int, camera_epoch) -> tuple[PipelineEvent, ...]:
         if restart is None:
             return ()
-        self._forget_pairing()
+        self.pairing.forget()
         self._restarted = True
         self.gate.forget()
         self.response.forget()
@@ -534,7 +549,10 @@ class Pipeline:
                 "rejected": dict(self.rejected), "last_frame_id": self.sequence.last_id,
                 "last_command_id": self._last_command_id, "daemon_epoch": self.epoch,
                 "camera": {"state": camera, "frame_age_s": age, "epoch": self.sequence.epoch,
-                           "timeout_s": self._timeout_s(self.limits.camera_timeout_s)},
+                           "timeout_s": self._timeout_s(self.limits.camera_timeout_s),
+                           "calibration": None if self.camera is None else {
+                               "centre": self.camera.centre, "normalisation": self.camera.normalisation,
+                               "offset_px": None if self.camera_offset_px is None else list(self.camera_offset_px)}},
                 "limits": asdict(self.limits), "last_opened": self.last_opened,
                 "last_estimate": None if self.last_estimate is None else {
                     "coefficients_rad": self.last_estimate.coefficients_rad.tolist(),

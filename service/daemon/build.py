@@ -25,9 +25,15 @@ def selectable_algorithms(pipeline: Pipeline, instrument: Instrument) -> list[st
 
 def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: float = 0.5, leak: float = 1.0,
                    first_step_gain: float = 0.2, extra_estimators: dict | None = None,
-                   limits: LoopLimits | None = None) -> Pipeline:
+                   limits: LoopLimits | None = None, camera=None, raw_shape=None) -> Pipeline:
     """The loop for an instrument: its training-free estimators plus ``extra_estimators`` (a loaded TD), with
-    the plausibility limits and watchdogs ``limits`` (default: the safe defaults)."""
+    the plausibility limits and watchdogs ``limits`` (default: the safe defaults); ``camera`` and
+    ``raw_shape``: a raw camera's calibration (``lowfc.files.camera_files``), None where the camera's
+    frames are the estimators' already."""
+    if instrument.config.dm.basis != "zernike":
+        raise ValueError(f"the daemon's commands and telemetry are Zernike modes (basis zernike-noll); this "
+                         f"instrument's DM runs {instrument.config.dm.basis}: other bases are for lowfc replay "
+                         "and the estimators for now")
     algs = available_algorithms(instrument)
     estimators = {a: make_estimator(a, instrument) for a in algs}
     estimators.update(extra_estimators or {})
@@ -40,7 +46,8 @@ def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: f
     ctl = IntegratorController(instrument.dm, gain=gain, leak=leak, first_step_gain=first_step_gain)
     return Pipeline(estimators, algorithm or algs[0], ctl, FrameCalibration.from_detector_config(instrument.config.detector),
                     accepted_dtypes=("uint16", "int32", "float32", "float64"), limits=limits,
-                    instrument_config=(instrument.config.name, instrument.config.config_id))
+                    instrument_config=(instrument.config.name, instrument.config.config_id), camera=camera,
+                    raw_shape=raw_shape)
 
 
 def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, heartbeat_timeout_s: float = 5.0,
@@ -50,7 +57,7 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, hea
 
     def describe():
         return {"instrument": instrument_name, "preset": cfg.name, "config_id": cfg.config_id,
-                "frame_shape": list(instrument.frame_shape),
+                "frame_shape": list(pipeline.raw_shape),  # what the camera must send
                 "dtypes": list(pipeline.accepted_dtypes),
                 "modes": {"basis": "zernike-noll", "first_noll": instrument.first_noll, "count": instrument.num_modes},
                 "algorithms": selectable_algorithms(pipeline, instrument)}

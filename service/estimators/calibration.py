@@ -17,7 +17,13 @@ offline (``lowfc replay``).
 5. normalisation, named and stored with every estimate: ``'total'`` (the crop's sum made the
    model's: the fraction of the pupil's light the model puts in the crop), ``'reference-peak'``
    (a reference PSF's peak made the model's unaberrated peak), ``'photons'`` (divided by the
-   photons per frame, as ``FrameCalibration``).
+   photons per frame, as ``FrameCalibration``), ``'peak'`` (each frame's own peak made the model's
+   unaberrated peak: the Keck focal-plane wavefront-sensing software's; the frame's Strehl is then
+   not in its scale, ``strehl_ratio`` reads it).
+
+``strehl_ratio(image, reference)``: the Strehl of a PSF against a reference PSF, each as its peak
+(band-limited, subpixel) over its light within a radius of it: independent of the frame's
+normalisation and of light beyond that radius (the definition of the Keck runs' metadata).
 """
 
 from __future__ import annotations
@@ -28,9 +34,9 @@ import numpy as np
 
 from .base import FrameError
 
-__all__ = ["CENTRING", "NORMALISATIONS", "CalibratedFrame", "CameraCalibration", "psf_centre"]
+__all__ = ["CENTRING", "NORMALISATIONS", "CalibratedFrame", "CameraCalibration", "psf_centre", "strehl_ratio"]
 
-NORMALISATIONS = ("total", "reference-peak", "photons")
+NORMALISATIONS = ("total", "reference-peak", "photons", "peak")
 CENTRING = ("reference", "each", "none")
 _SHIFT_PAD_PX = 4  # the margin about a crop that its subpixel shift reads
 
@@ -77,6 +83,37 @@ def _fourier_shift(a: np.ndarray, dy: float, dx: float) -> np.ndarray:
     return np.real(np.fft.ifft2(np.fft.fft2(a) * np.exp(-2j * np.pi * (ky * dy + kx * dx))))
 
 
+def subpixel_peak(image: np.ndarray, box_px: int = 16, upsample: int = 8) -> float:
+    """The peak of a PSF between its pixels: the maximum of a band-limited (zero-padded Fourier)
+    interpolation, ``upsample`` times finer, of a ``box_px`` box about its brightest pixel."""
+    a = np.asarray(image, dtype=np.float64)
+    h = min(box_px, *a.shape) // 2
+    iy, ix = np.unravel_index(int(np.argmax(a)), a.shape)
+    iy, ix = min(max(iy, h), a.shape[0] - h), min(max(ix, h), a.shape[1] - h)
+    box = a[iy - h:iy + h, ix - h:ix + h]
+    n = 2 * h
+    spectrum = np.zeros((n * upsample, n * upsample), complex)
+    o = (n * upsample - n) // 2
+    spectrum[o:o + n, o:o + n] = np.fft.fftshift(np.fft.fft2(box))
+    return float(np.real(np.fft.ifft2(np.fft.ifftshift(spectrum))).max() * upsample**2)
+
+
+def strehl_ratio(image: np.ndarray, reference: np.ndarray, radius_px: float = 20.0) -> float:
+    """(peak / light within ``radius_px`` of the brightest pixel) of ``image`` over the same of ``reference``,
+    both free of background; peaks from ``subpixel_peak``."""
+
+    def ratio(a):
+        a = np.asarray(a, dtype=np.float64)
+        cy, cx = np.unravel_index(int(np.argmax(a)), a.shape)
+        yy, xx = np.indices(a.shape)
+        light = float(a[(yy - cy) ** 2 + (xx - cx) ** 2 < radius_px**2].sum())
+        if not light > 0:
+            raise FrameError("empty", f"no light within {radius_px:g} px of the peak")
+        return subpixel_peak(a) / light
+
+    return float(ratio(image) / ratio(reference))
+
+
 @dataclass
 class CameraCalibration:
     """The steps of the module docstring for frames of one camera; ``apply`` runs them on a frame."""
@@ -106,12 +143,18 @@ class CameraCalibration:
             raise ValueError("normalisation 'photons' needs photons_per_frame > 0")
         if self.frame_px < 8 or self.frame_px % 2:
             raise ValueError(f"frame_px must be even and at least 8, got {self.frame_px}")
-        self._origin: tuple[float, float] | None = None
+        self._ref_origin: tuple[float, float] | None = None
         self._ref_peak: float | None = None
         if self.reference is not None:
             ref = self._clean(self.reference, "the reference PSF")
-            self._origin = self._origin_of(ref, "the reference PSF") if self.centre != "none" else self._central(ref.shape)
-            self._ref_peak = float(self._cut(ref, self._origin, "the reference PSF").max())
+            self._ref_origin = (self._origin_of(ref, "the reference PSF") if self.centre != "none"
+                                else self._central(ref.shape))
+            self._ref_peak = float(self._cut(ref, self._ref_origin, "the reference PSF").max())
+        self._origin = self._ref_origin
+
+    def forget_registration(self) -> None:
+        """``centre='reference'`` without a reference PSF: the next frame sets the offset again."""
+        self._origin = self._ref_origin
 
     # -- steps ---------------------------------------------------------------------------------
     def _clean(self, raw, what: str) -> np.ndarray:
@@ -141,10 +184,10 @@ class CameraCalibration:
         central pixels; a FrameError when there is no PSF or the crop would leave the frame."""
         noise = self.noise_adu if self.noise_adu is not None else float(np.std(np.concatenate(
             [a[:2].ravel(), a[-2:].ravel(), a[:, :2].ravel(), a[:, -2:].ravel()])))
-        peak = float(_smoothed(a).max())
+        peak = float(_smoothed(a).max() - np.median(a))
         if not peak > self.min_peak_snr * max(noise, 1e-12):
-            raise FrameError("no-psf", f"{what}: no PSF (its brightest smoothed pixel {peak:.3g} is under "
-                                       f"{self.min_peak_snr:g} times the noise {noise:.3g})")
+            raise FrameError("no-psf", f"{what}: no PSF (its brightest smoothed pixel, {peak:.3g} over the frame's "
+                                       f"median, is under {self.min_peak_snr:g} times the noise {noise:.3g})")
         cy, cx = psf_centre(a, self.centroid_radius_px)
         return cy - (self.frame_px / 2 - 0.5), cx - (self.frame_px / 2 - 0.5)
 
@@ -168,10 +211,11 @@ class CameraCalibration:
         """The origin of the crop about the frame's own centre (no registration)."""
         return float((shape[0] - self.frame_px) // 2), float((shape[1] - self.frame_px) // 2)
 
-    def apply(self, raw, what: str = "frame") -> CalibratedFrame:
+    def apply(self, raw, what: str = "frame", masked: np.ndarray | None = None) -> CalibratedFrame:
         """The frame in pixel power, cropped and centred as the estimators need; a FrameError if it
         cannot be (shape, no PSF, PSF at the edge). ``offset_px``: the PSF's centre this frame from the
-        point the crop is centred on, before the shift."""
+        point the crop is centred on, before the shift. ``masked``: more pixels of this frame (raw
+        shape, True) to mask as the bad ones are, without interpolating them (saturated pixels)."""
         a = self._clean(raw, what)
         measured = self._origin_of(a, what)
         if self.centre == "none":
@@ -186,10 +230,13 @@ class CameraCalibration:
         central = self._central(a.shape)
         offset = (measured[0] - central[0], measured[1] - central[1])
         mask = None
-        if self.bad_pixels is not None and np.any(self.bad_pixels):
+        bad = None if self.bad_pixels is None else np.asarray(self.bad_pixels, dtype=bool)
+        if masked is not None and np.any(masked):
+            bad = np.asarray(masked, dtype=bool) if bad is None else bad | np.asarray(masked, dtype=bool)
+        if bad is not None and bad.any():
             # moved by the frame's own shift: a pixel is masked where a tenth of its value or more came
-            # from interpolated bad pixels
-            moved = self._cut(np.asarray(self.bad_pixels, dtype=np.float64), origin, what)
+            # from bad pixels
+            moved = self._cut(bad.astype(np.float64), origin, what)
             mask = np.abs(moved) >= 0.1
             mask = mask if mask.any() else None
         if self.normalisation == "total":
@@ -199,6 +246,11 @@ class CameraCalibration:
             scale = self.model_total / total
         elif self.normalisation == "reference-peak":
             scale = self.model_peak / self._ref_peak
+        elif self.normalisation == "peak":
+            peak = float(crop.max())
+            if not peak > 0:
+                raise FrameError("empty", f"{what}: no light in the crop (its peak is {peak:.3g})")
+            scale = self.model_peak / peak
         else:
             scale = 1.0 / float(self.photons_per_frame)
         return CalibratedFrame(crop * scale, mask, (float(offset[0]), float(offset[1])), float(scale),

@@ -24,7 +24,6 @@ from . import registry
 from ..optics.grids import flip_index
 from ..optics.propagator import BatchedPropagator
 from ..optics.system import PHASE_MASKS
-from ..optics.zernike import noll_parity
 
 __all__ = ["LinearFieldModel", "build_linear_model", "MODEL_VARIANTS"]
 
@@ -90,7 +89,7 @@ def build_linear_model(instrument, variant: str = "exact") -> LinearFieldModel:
         resp = prop.fields(1j * lyot[None] * modes, coronagraph=False).numpy()
     shape = system.camera_shape
     R = resp.reshape(len(modes), -1).T.astype(np.complex128)
-    odd = np.array([noll_parity(instrument.first_noll + k) == "odd" for k in range(len(modes))])
+    odd = np.asarray(instrument.mode_parity) == "odd"
     # Impose the exact symmetry that float32 propagation leaves at the 1e-7 level.
     flip = flip_index(shape)
     xr = x.ravel().real.astype(np.float64)

@@ -428,6 +428,9 @@ class ModelBased(Estimator):
         """
         if seed_with not in SEED_WITH:
             raise ValueError(f"seed_with must be one of {SEED_WITH}, got {seed_with!r}")
+        if (config or instrument.config).dm.basis != "zernike":
+            raise ValueError(f"the model-based fit works in Zernike modes; this instrument's DM runs "
+                             f"{(config or instrument.config).dm.basis} (dm.basis): use ff or 2f2f")
         cfg = instrument.config if config is None else config
         params = dict(pupil_px=pupil_px, extra_noll=extra_noll, polychromatic=polychromatic, rtol=rtol)
         key = None if operator_store is None else operator_key(cfg, **params)

@@ -49,6 +49,10 @@ def markdown_table(doc: dict) -> str:
         from ..bench.soak import markdown_table as soak_table
 
         return soak_table(doc)
+    if doc.get("header", {}).get("command") == "replay":
+        from .replay import markdown_table as replay_table
+
+        return replay_table(doc)
     rows = doc["rows"]
     cols = [c for c in _LABELS if c in rows[0]]
     h = doc["header"]

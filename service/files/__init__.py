@@ -1,6 +1,14 @@
 """File I/O at the edge of the pure layers: instrument files, user pupils, overrides, camera frames."""
 
-from .frame_files import CameraFrame, FrameFileError, IterationRun, read_frames, read_iteration_run
+from .frame_files import (
+    CameraFrame,
+    FrameFileError,
+    IterationRun,
+    LoopFile,
+    read_frames,
+    read_iteration_run,
+    read_loop_record,
+)
 from .instrument_files import (
     apply_overrides,
     instrument_from_spec,
@@ -10,5 +18,6 @@ from .instrument_files import (
     resolve_instrument_config,
 )
 
-__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "read_frames", "read_iteration_run", "apply_overrides", "instrument_from_spec", "load_instrument_config", "load_instrument_file",
+__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "LoopFile", "read_frames", "read_iteration_run",
+           "read_loop_record", "apply_overrides", "instrument_from_spec", "load_instrument_config", "load_instrument_file",
            "read_pupil_file", "resolve_instrument_config"]

@@ -16,6 +16,9 @@ the frame (``processed.fits`` by default) and the loop's other products (FITS im
 focal-plane wavefront-sensing runs (mb2448/FPWFSC). Every FITS file of an iteration is read, by
 its name without suffix.
 
+``read_loop_record(path)``: a ``lowfc record`` file whole: its frames, its DM commands by id and
+the daemon's estimates by frame id (what ``lowfc replay`` replays).
+
 A file without image data, a frame that is not 2-D, non-finite pixels, frames of different shapes
 in one folder: a ``FrameFileError`` naming the file (and the frame of a cube).
 """
@@ -29,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "read_frames", "read_iteration_run"]
+__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "LoopFile", "read_frames", "read_iteration_run",
+           "read_loop_record"]
 
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
 _EXPOSURE_KEYS = ("EXPTIME", "EXPOSURE", "ITIME")
@@ -60,6 +64,48 @@ class IterationRun:
     products: list[dict[str, np.ndarray]] = field(default_factory=list)
     metadata: list[dict] = field(default_factory=list)
     config: dict = field(default_factory=dict)
+
+
+@dataclass
+class LoopFile:
+    """A ``lowfc record`` FITS file read back: its frames, the commands by command_id (absolute, rad rms
+    per mode), the daemon's estimates by frame_id (accepted frames only) and the primary header."""
+
+    path: Path
+    frames: list[CameraFrame]
+    commands: dict[int, np.ndarray]
+    estimates: dict[int, np.ndarray]
+    header: dict
+
+
+def read_loop_record(path) -> LoopFile:
+    """A ``lowfc record`` file (``lowfc.files.telemetry_files.write_fits``); a FrameFileError naming the
+    file where it is not one, holds no frame, or its tables disagree with its images."""
+    from astropy.io import fits
+
+    p = Path(path)
+    frames = read_frames(p)
+    try:
+        with fits.open(p, memmap=False) as h:
+            names = {hdu.name for hdu in h}
+            missing = sorted({"FRAMES", "FRAMETAB", "COMMANDS", "CMDTAB", "ESTIMATE", "TELEMTAB"} - names)
+            if missing:
+                raise FrameFileError(f"{p}: not a lowfc record (no {', '.join(missing)} extension)")
+            header = {k: h[0].header[k] for k in h[0].header if k}
+            cmds, cmdtab = h["COMMANDS"].data, h["CMDTAB"].data
+            est, tel = h["ESTIMATE"].data, h["TELEMTAB"].data
+            n_cmd, n_est = (0 if a is None else len(a) for a in (cmds, est))
+            if n_cmd != len(cmdtab) or n_est != len(tel):
+                raise FrameFileError(f"{p}: {n_cmd} commands for {len(cmdtab)} CMDTAB rows, {n_est} estimates "
+                                     f"for {len(tel)} TELEMTAB rows")
+            commands = {int(cid): np.asarray(cmds[k], dtype=np.float64) for k, cid in enumerate(cmdtab["command_id"])}
+            estimates = {int(fid): np.asarray(est[k], dtype=np.float64) for k, fid in enumerate(tel["frame_id"])
+                         if tel["accepted"][k] and np.isfinite(est[k]).all()}
+    except FrameFileError:
+        raise
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise FrameFileError(f"{p}: not a readable lowfc record ({e})") from None
+    return LoopFile(p, frames, commands, estimates, header)
 
 
 def _is_fits(p: Path) -> bool:

@@ -275,10 +275,13 @@ def trained_instrument(card: ModelCard):
 
 def check_matches(card: ModelCard, instrument) -> None:
     """Raise ModelDirectoryError naming the first field where the card and the instrument differ."""
-    want = {"preset": instrument.config.name, "modes.num_modes": instrument.num_modes,
+    from ..optics.modes import basis_name
+
+    want = {"preset": instrument.config.name, "modes.basis": basis_name(instrument.config.dm),
+            "modes.num_modes": instrument.num_modes,
             "modes.first_noll": instrument.first_noll, "frame_shape": list(instrument.frame_shape),
             "coronagraph": instrument.config.coronagraph.kind}
-    have = {"preset": card.preset, "modes.num_modes": card.modes.num_modes, "modes.first_noll": card.modes.first_noll,
+    have = {"preset": card.preset, "modes.basis": card.modes.basis, "modes.num_modes": card.modes.num_modes, "modes.first_noll": card.modes.first_noll,
             "frame_shape": list(card.frame_shape),
             "coronagraph": want["coronagraph"] if card.coronagraph is None else card.coronagraph}
     cfg, ci = instrument.config, card.instrument or {}

@@ -20,7 +20,8 @@ from .presets import InstrumentConfig
 from .propagator import BatchedPropagator
 from .pupils import make_lyot_stop, make_pupil
 from .system import OpticalSystem, band_wavelengths
-from .zernike import make_zernike_modes, modal_rms_rad
+from .modes import make_modes, mode_parity
+from .zernike import modal_rms_rad
 
 __all__ = ["Instrument", "build_optical_system"]
 
@@ -62,7 +63,8 @@ class Instrument:
                  chunk_fields: int | None = None):
         self.config = config
         self.system = build_optical_system(config, user_pupil)
-        self.modes = make_zernike_modes(config.dm.num_modes, self.system.pupil_grid, config.dm.first_noll)
+        self.modes = make_modes(config.dm, self.system.pupil_grid)
+        self.mode_parity = mode_parity(self.modes, tuple(self.system.pupil_grid.shape))  # 'odd'/'even' per mode
         self._modes_t = torch.as_tensor(self.modes, dtype=torch.float32)
         self.propagator = BatchedPropagator(self.system, chunk_fields=chunk_fields)
         self.dm = ModalDM(config.dm.num_modes, config.dm.stroke_limit_rad, config.dm.total_stroke_rad)

@@ -154,10 +154,25 @@ class DetectorConfig(_Strict):
 
 
 class DMConfig(_Strict):
-    """Modal deformable mirror: Zernike modes from ``first_noll`` with stroke limits."""
+    """Modal deformable mirror: Zernike modes from ``first_noll`` (or disk harmonics) with stroke limits."""
 
-    num_modes: int = Field(20, ge=10, le=35, description="corrected Zernike modes, 10 to 35")
-    first_noll: int = Field(2, ge=2, le=4, description="Noll index of the first mode (2: tip)")
+    basis: Literal["zernike", "disk-harmonics"] = Field(
+        "zernike", description="modal basis: zernike (Noll order from first_noll) or disk-harmonics (hcipy's, "
+                               "Dirichlet, over a disk of basis_diameter)")
+    num_modes: int = Field(20, ge=10, le=35, description="corrected modes, 10 to 35")
+    first_noll: int = Field(2, ge=2, le=4, description="Noll index of the first mode (2: tip); Zernike modes only")
+    basis_diameter: float = Field(1.0, ge=1.0, le=2.0, description="disk harmonics: the diameter of their disk, "
+                                                                   "units of D (1: the pupil's)")
+
+    @model_validator(mode="after")
+    def _check_basis(self):
+        if self.basis == "zernike" and self.basis_diameter != 1.0:
+            raise ValueError(f"dm.basis_diameter applies to disk harmonics; Zernike modes are the pupil's "
+                             f"(got {self.basis_diameter})")
+        if self.basis != "zernike" and self.first_noll != 2:
+            raise ValueError(f"dm.first_noll applies to Zernike modes; {self.basis} start at their first "
+                             f"(got {self.first_noll})")
+        return self
     stroke_limit_rad: float = Field(3.0, gt=0.0, description="largest coefficient of any mode, rad rms")
     total_stroke_rad: float = Field(6.0, gt=0.0, description="largest rms of the whole command, rad")
 
@@ -283,6 +298,20 @@ PRESETS: dict[str, InstrumentConfig] = {
         detector=DetectorConfig(num_px=64, binning=2, **{**_NIRC2_CAMERA, "photons_per_frame": 2e7}),
         dm=DMConfig(num_modes=20),
         **_NIRC2,
+    ),
+    "keck-osiris-k": InstrumentConfig(
+        name="keck-osiris-k",
+        description="Keck I / OSIRIS imager at 2.1693 um, no coronagraph, as modelled by the Keck focal-plane "
+                    "wavefront-sensing runs (mb2448/FPWFSC): a 10.9 m open circular aperture on a 64 px grid, "
+                    "10 mas/px, 64 px frames, 35 disk harmonics over the 11.3 m of that grid",
+        telescope_diameter_m=10.9,
+        pupil_px=64,
+        pupil=PupilConfig(kind="circular"),
+        coronagraph=CoronagraphConfig(kind="none"),
+        band=BandConfig(name="mono", center_um=2.1693, bandwidth_fraction=0.0),
+        # the runs' frames are processed (background-subtracted, registered); noise figures are assumptions
+        detector=DetectorConfig(num_px=64, pixel_scale_mas=10.0, photons_per_frame=1e7, read_noise_e=10.0),
+        dm=DMConfig(basis="disk-harmonics", num_modes=35, basis_diameter=11.3 / 10.9),
     ),
     "subaru-vampires": InstrumentConfig(
         name="subaru-vampires",

@@ -80,7 +80,7 @@ def test_frames_that_cannot_be_calibrated_are_refused_with_the_reason(inst):
     with pytest.raises(FrameError, match="the crop needs at least"):
         cal.apply(np.ones((16, 16)))
     with pytest.raises(ValueError, match="normalisation must be one of"):
-        CameraCalibration(64, 1.0, 1.0, normalisation="peak")
+        CameraCalibration(64, 1.0, 1.0, normalisation="maximum")
     with pytest.raises(ValueError, match="needs a reference PSF"):
         CameraCalibration(64, 1.0, 1.0, normalisation="reference-peak")
 
@@ -93,3 +93,18 @@ def test_reference_peak_and_photon_normalisations(inst):
     assert ref.apply(raw).power.max() == pytest.approx(inst.unocculted_peak)
     ph = CameraCalibration(n, inst.unocculted_peak, 1.0, centre="none", normalisation="photons", photons_per_frame=2e6)
     np.testing.assert_allclose(ph.apply(raw).power, flat, atol=1e-12)
+
+
+def test_the_strehl_of_a_frame_is_the_instruments(inst):
+    """Peak (between the pixels) over the light near it, against the unaberrated PSF: the on-axis Strehl
+    of an aberration without tip and tilt, whatever the frame's scale."""
+    from lowfc.estimators.calibration import strehl_ratio
+
+    c = inst.random_aberration(0.3, np.random.default_rng(2))
+    c[:2] = 0.0  # no tip/tilt: the peak stays on the axis
+    inst.set_aberration(c)
+    flat = inst.images(np.zeros(inst.num_modes))[0]
+    frame = inst.image()
+    assert strehl_ratio(frame, flat) == pytest.approx(inst.strehl(), rel=0.02)
+    assert strehl_ratio(123.0 * frame, flat) == pytest.approx(strehl_ratio(frame, flat), rel=1e-6)
+    assert strehl_ratio(flat, flat) == pytest.approx(1.0)

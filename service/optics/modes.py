@@ -1,0 +1,67 @@
+"""The DM's modal bases: Zernike modes (Noll order) and disk harmonics.
+
+Both are orthonormalised on the sampled unit disk of the pupil grid (rms phase over the pupil,
+rad, equals the norm of the coefficients), in their order, without piston (which no focal-plane
+sensor sees: Zernike modes start at tip, disk harmonics have their mean over the pupil removed). Disk harmonics (hcipy's, Dirichlet, in
+the order of their eigenvalues, the first the piston-like J0 mode) may be defined over a disk
+larger than the pupil (``diameter``, in units of D): the Keck focal-plane wavefront-sensing runs
+(mb2448/FPWFSC) use 35 of them over the 11.3 m of their pupil grid for a 10.9 m aperture.
+
+``mode_parity`` says which modes are odd and which even under the point reflection r -> -r (what
+F&F's odd/even split needs), from the modes themselves, for any basis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .zernike import make_zernike_modes
+
+__all__ = ["BASES", "basis_name", "make_modes", "mode_parity"]
+
+BASES = ("zernike", "disk-harmonics")
+
+
+def basis_name(dm) -> str:
+    """The basis's name on the wire, in files and in documents: 'zernike-noll' or 'disk-harmonics'."""
+    return "zernike-noll" if dm.basis == "zernike" else dm.basis
+
+
+def _disk_harmonics(grid, num_modes: int, diameter: float) -> np.ndarray:
+    from hcipy import make_disk_harmonic_basis
+
+    return np.array(make_disk_harmonic_basis(grid, num_modes, diameter).transformation_matrix.T, dtype=np.float64)
+
+
+def make_modes(dm, pupil_grid, evaluate_on=None) -> np.ndarray:
+    """The modes of a ``DMConfig`` (basis, num_modes, first_noll, basis_diameter) on ``pupil_grid``
+    (units of D), shape (num_modes, pixels); ``evaluate_on``: the same modes (this grid's
+    normalisation) on another grid."""
+    if dm.basis == "zernike":
+        return make_zernike_modes(dm.num_modes, pupil_grid, dm.first_noll, evaluate_on=evaluate_on)
+    if dm.basis != "disk-harmonics":
+        raise ValueError(f"unknown modal basis {dm.basis!r}; choose from {', '.join(BASES)}")
+    modes = _disk_harmonics(pupil_grid, dm.num_modes, dm.basis_diameter)
+    inside = np.hypot(np.asarray(pupil_grid.x), np.asarray(pupil_grid.y)) <= 0.5
+    piston = modes[:, inside].mean(axis=1, keepdims=True)  # unseen by any focal-plane sensor: taken out
+    sampled = modes[:, inside] - piston
+    chol = np.linalg.cholesky(sampled @ sampled.T / inside.sum())
+    if evaluate_on is None:
+        return np.linalg.solve(chol, modes - piston)
+    return np.linalg.solve(chol, _disk_harmonics(evaluate_on, dm.num_modes, dm.basis_diameter) - piston)
+
+
+def mode_parity(modes: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """'odd' or 'even' per mode under r -> -r on an even, centred grid of ``shape``; a mode that is
+    neither (a user basis that mixes them) is a ValueError."""
+    m = np.asarray(modes, dtype=np.float64).reshape(len(modes), *shape)
+    turned = m[:, ::-1, ::-1]
+    out = []
+    for k, (a, b) in enumerate(zip(m, turned)):
+        norm = float(np.sum(a * a))
+        c = float(np.sum(a * b)) / norm if norm > 0 else 1.0
+        if abs(abs(c) - 1.0) > 1e-6:
+            raise ValueError(f"mode {k} is neither odd nor even under a half turn (overlap {c:+.3f}): F&F's "
+                             "odd/even split needs modes of one parity each")
+        out.append("even" if c > 0 else "odd")
+    return np.array(out)

@@ -1,0 +1,69 @@
+"""The DM's modal bases: Zernike and disk harmonics, orthonormal on the pupil, each mode odd or even."""
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from lowfc.files import instrument_from_spec
+from lowfc.optics.modes import make_modes, mode_parity
+from lowfc.optics.presets import DMConfig
+from lowfc.optics.zernike import noll_parity
+
+
+def _disk(grid):
+    return np.hypot(np.asarray(grid.x), np.asarray(grid.y)) <= 0.5
+
+
+@pytest.mark.parametrize("dm", [DMConfig(num_modes=35), DMConfig(basis="disk-harmonics", num_modes=35),
+                                DMConfig(basis="disk-harmonics", num_modes=20, basis_diameter=11.3 / 10.9)])
+def test_every_basis_is_orthonormal_on_the_pupil_and_of_one_parity_per_mode(dm):
+    import hcipy
+
+    grid = hcipy.make_pupil_grid(64, 1.0)
+    modes = make_modes(dm, grid)
+    inside = modes[:, _disk(grid)]
+    np.testing.assert_allclose(inside @ inside.T / inside.shape[1], np.eye(dm.num_modes), atol=1e-10)
+    parity = mode_parity(modes, (64, 64))
+    if dm.basis == "zernike":
+        assert list(parity) == [noll_parity(j) for j in range(2, 37)]
+    else:  # a disk harmonic of azimuthal order n is odd where n is
+        from hcipy.mode_basis.disk_harmonic import get_disk_harmonic_orders_sorted
+
+        orders = get_disk_harmonic_orders_sorted(dm.num_modes, "dirichlet")
+        assert list(parity) == ["odd" if abs(n) % 2 else "even" for _, n in orders]  # (radial, azimuthal)
+    # the same modes on a wider grid (the Keck maps'): equal where the grids meet
+    wide = hcipy.make_pupil_grid(64, 1.0)
+    np.testing.assert_allclose(make_modes(dm, grid, evaluate_on=wide)[:, _disk(grid)], inside, atol=1e-9)
+
+
+def test_a_mixed_mode_is_refused_and_the_fields_that_do_not_apply_too():
+    with pytest.raises(ValueError, match="neither odd nor even"):
+        mode_parity(np.arange(16.0).reshape(1, 16), (4, 4))
+    with pytest.raises(ValidationError, match="basis_diameter applies to disk harmonics"):
+        DMConfig(basis_diameter=1.2)
+    with pytest.raises(ValidationError, match="first_noll applies to Zernike modes"):
+        DMConfig(basis="disk-harmonics", first_noll=4)
+    with pytest.raises(ValidationError, match="literal_error|Input should be"):
+        DMConfig(basis="fourier")
+
+
+def test_only_ff_and_2f2f_run_in_disk_harmonics_and_the_daemon_says_so():
+    from lowfc.daemon.build import build_pipeline
+    from lowfc.estimators import make_estimator
+
+    inst = instrument_from_spec("keck-osiris-k")
+    assert inst.config.dm.basis == "disk-harmonics" and inst.num_modes == 35
+    assert (inst.mode_parity == "odd").sum() == 17
+    est = make_estimator("ff", inst)
+    c = np.zeros(35)
+    c[1], c[3] = 0.05, 0.03  # an odd and an even disk harmonic
+    d = np.zeros(35)
+    d[3], d[5] = 0.05, -0.05  # the DM change since the previous frame: its even diversity
+    got = est.estimate(inst.images(c)[0], inst.images(c - d)[0], d).coefficients_rad
+    # F&F's own linearisation, as in Zernike modes (0.042 and 0.033 there)
+    assert got[1] == pytest.approx(0.05, rel=0.15) and got[3] == pytest.approx(0.03, rel=0.3)
+    assert np.abs(np.delete(got, [1, 3])).max() < 0.01
+    with pytest.raises(ValueError, match="the model-based fit works in Zernike modes"):
+        make_estimator("model", inst)
+    with pytest.raises(ValueError, match="the daemon's commands and telemetry are Zernike modes"):
+        build_pipeline(inst)

@@ -1,0 +1,129 @@
+"""A raw camera on the daemon: larger frames in ADU over a background, a hot pixel, the PSF off the grid,
+made the estimators' frames by LOWFC_CAMERA_CALIBRATION, over real Zenoh; the loop converges."""
+
+import json
+import re
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from fastapi.testclient import TestClient
+
+from lowfc.api import create_app
+from lowfc.config import Settings
+from lowfc.daemon.codec import encode_frame
+from lowfc.daemon.zenoh_config import make_config
+from lowfc.estimators.calibration import _fourier_shift
+from lowfc.files import instrument_from_spec
+from lowfc.files.camera_files import CameraFileError, load_camera_calibration
+from tests.net import free_endpoint, wait_for
+
+AUTH = {"Authorization": "Bearer tok"}
+RAW, SHIFT, DARK, HOT = 96, (3.3, -5.6), 120.0, (50, 40)
+
+
+class RawCamera:
+    """The instrument's scene as a raw camera writes it: 96 x 96 float32 ADU, the PSF moved by SHIFT px, a
+    dark level, photon noise and a hot pixel."""
+
+    def __init__(self, inst, seed=0):
+        self.inst = inst
+        self.rng = np.random.default_rng(seed)
+        self.adu_per_power = inst.config.detector.photons_per_frame / inst.config.detector.gain_e_per_adu
+
+    def raw(self, power):
+        n = power.shape[0]
+        big = np.zeros((RAW, RAW))
+        y0 = (RAW - n) // 2
+        big[y0:y0 + n, y0:y0 + n] = power
+        adu = np.clip(_fourier_shift(big, *SHIFT), 0, None) * self.adu_per_power
+        frame = self.rng.poisson(adu) + DARK
+        frame[HOT] = 6e4
+        return frame.astype(np.float32)
+
+    def frame(self):
+        return self.raw(self.inst.image())
+
+
+def _calibration_file(tmp_path, inst):
+    bad = np.zeros((RAW, RAW))
+    bad[HOT] = 1
+    np.save(tmp_path / "bad.npy", bad)
+    np.save(tmp_path / "psf.npy", RawCamera(inst, seed=9).raw(inst.images(np.zeros(inst.num_modes))[0]))
+    path = tmp_path / "camera.yaml"
+    path.write_text(f"frame_shape: [{RAW}, {RAW}]\ndark: {DARK}\nbad_pixels: bad.npy\ncentre: reference\n"
+                    "reference: psf.npy\nnormalisation: photons\n")
+    return path
+
+
+def test_the_daemon_converges_on_raw_frames_through_its_camera_calibration(tmp_path):
+    endpoint = free_endpoint()
+    inst = instrument_from_spec("subaru-vampires", seed=1)
+    path = _calibration_file(tmp_path, inst)
+    settings = Settings(instrument="raw", preset="subaru-vampires", zenoh_listen=[endpoint], algorithm="ff",
+                        state_file=tmp_path / "s.json", models_dir=tmp_path / "models", api_token="tok",
+                        camera_calibration=path)
+    inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(4)))
+    start = inst.residual_rms_rad
+    cam = RawCamera(inst)
+    latest, lock = {}, threading.Lock()
+    with TestClient(create_app(settings)) as c:
+        st = c.get("/status").json()
+        assert st["frame_shape"] == [RAW, RAW] and st["camera"]["calibration"]["centre"] == "reference"
+        session = zenoh.open(make_config(listen=[], connect=[endpoint]))
+        try:
+            def on_command(sample):
+                from lowfc.daemon.codec import decode_command
+
+                msg = decode_command(sample.payload.to_bytes(), sample.attachment.to_bytes())
+                with lock:
+                    latest["msg"] = msg
+
+            sub = session.declare_subscriber("lowfc/raw/dm/command", on_command)
+            pub = session.declare_publisher("lowfc/raw/camera/frame", congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.5)
+            assert c.put("/loop", json={"state": "closed"}, headers=AUTH).json()["state"] == "closed"
+            residuals, applied = [], None
+            for frame_id in range(1, 61):  # the DM follows each command before the next frame
+                with lock:
+                    msg = latest.get("msg")
+                if msg is not None and (applied is None or msg.command_id != applied[0]):
+                    inst.apply_dm(msg.coefficients_rad)
+                    applied = (msg.command_id, msg.daemon_epoch)
+                payload, att = encode_frame(cam.frame(), frame_id, time.time_ns(), 0.001,
+                                            None if applied is None else applied[0], "raw", 1,
+                                            None if applied is None else applied[1])
+                pub.put(payload, attachment=att)
+                seen = frame_id
+                assert wait_for(lambda: c.get("/status").json()["frames_in"] >= seen, timeout=10)
+                wait_for(lambda: (latest.get("msg") is not None and applied is not None
+                                  and latest["msg"].command_id != applied[0]), timeout=0.5)
+                residuals.append(inst.residual_rms_rad)
+            st = c.get("/status").json()
+            sub.undeclare()
+            pub.undeclare()
+        finally:
+            session.close()
+    assert st["state"] == "closed" and st["rejected"] == {}, (st["rejected"], st["last_opened"])
+    dy, dx = st["camera"]["calibration"]["offset_px"]  # the PSF as the camera puts it: SHIFT from the centre
+    assert abs(dy - SHIFT[0]) < 0.3 and abs(dx - SHIFT[1]) < 0.3
+    assert start > 0.25 and min(residuals[-10:]) < 0.05, (start, residuals)
+
+
+def test_a_bad_calibration_file_names_the_file_and_the_field(tmp_path):
+    inst = instrument_from_spec("subaru-vampires")
+    path = _calibration_file(tmp_path, inst)
+    for text, message in (("frame_shape: [32, 32]\n", "frame_shape must be [rows, columns], each at least"),
+                          (f"frame_shape: [{RAW}, {RAW}]\ncentre: middle\n", "centre must be one of"),
+                          (f"frame_shape: [{RAW}, {RAW}]\ndarkness: 3\n", "unknown field(s) darkness"),
+                          (f"frame_shape: [{RAW}, {RAW}]\nflat: none.fits\n", "flat:"),
+                          (f"frame_shape: [{RAW}, {RAW}]\nbad_pixels: psf.npy\nreference: bad.npy\n", "no PSF")):
+        path.write_text(text)
+        with pytest.raises(CameraFileError, match=re.escape(message)) as err:
+            load_camera_calibration(path, inst)
+        assert str(path) in str(err.value)
+    path.write_text(json.dumps({"frame_shape": [RAW, RAW]}))
+    cal, shape = load_camera_calibration(path, inst)
+    assert shape == (RAW, RAW) and cal.normalisation == "photons" and cal.dark == 0.0  # the detector's background
