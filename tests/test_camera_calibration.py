@@ -115,7 +115,11 @@ def test_the_daemon_converges_on_raw_frames_through_its_camera_calibration(tmp_p
 def test_a_bad_calibration_file_names_the_file_and_the_field(tmp_path):
     inst = instrument_from_spec("subaru-vampires")
     path = _calibration_file(tmp_path, inst)
-    for text, message in (("frame_shape: [32, 32]\n", "frame_shape must be [rows, columns], each at least"),
+    for text, message in (("frame_shape: [32, 32]\n", "frame_shape must be [rows, columns], the estimators' 64"),
+                          ("frame_shape: [65, 70]\n", "at least 66 px each"),
+                          (f"frame_shape: [{RAW}, {RAW}]\nflat: 3\n", "flat must be the path of a FITS/.npy"),
+                          (f"frame_shape: [{RAW}, {RAW}]\ndark: true\n", "dark must be a level"),
+                          (f"frame_shape: [{RAW}, {RAW}]\nnoise_adu: -1\n", "noise_adu must be a positive"),
                           (f"frame_shape: [{RAW}, {RAW}]\ncentre: middle\n", "centre must be one of"),
                           (f"frame_shape: [{RAW}, {RAW}]\ndarkness: 3\n", "unknown field(s) darkness"),
                           (f"frame_shape: [{RAW}, {RAW}]\nflat: none.fits\n", "flat:"),
@@ -127,3 +131,30 @@ def test_a_bad_calibration_file_names_the_file_and_the_field(tmp_path):
     path.write_text(json.dumps({"frame_shape": [RAW, RAW]}))
     cal, shape = load_camera_calibration(path, inst)
     assert shape == (RAW, RAW) and cal.normalisation == "photons" and cal.dark == 0.0  # the detector's background
+
+
+def test_a_raw_frame_saturated_in_the_crop_or_without_its_psf_never_moves_the_dm(tmp_path):
+    """The checks of a raw camera's frames are of the crop: a core saturated over a third of the crop is
+    refused though it is a small part of the raw frame; a frame whose PSF sits at the edge is refused and
+    does not set the registration the next frames are cut with."""
+    from lowfc.control.pipeline import LoopState
+    from lowfc.daemon.build import build_pipeline
+
+    inst = instrument_from_spec("subaru-vampires", seed=2)
+    path = tmp_path / "camera.yaml"
+    path.write_text(f"frame_shape: [{RAW}, {RAW}]\ndark: {DARK}\ncentre: reference\n")
+    camera, shape = load_camera_calibration(path, inst)
+    pipe = build_pipeline(inst, algorithm="ff", camera=camera, raw_shape=shape)
+    pipe.set_state(LoopState.CLOSED)
+    cam = RawCamera(inst)
+    edge = np.full((RAW, RAW), DARK, np.float32)
+    edge[2:8, 2:8] += 2e4  # a PSF in the corner
+    res = pipe.step(edge, 1)
+    assert not res.accepted and res.reject_reason == "psf-at-edge" and res.command_rad is None
+    assert pipe.step(cam.frame(), 2).accepted  # the registration is this frame's, not the refused one's
+    assert pipe.status(0)["camera"]["calibration"]["offset_px"] == pytest.approx(list(SHIFT), abs=0.3)
+    burnt = cam.frame()
+    burnt[28:68, 24:64] = 65535.0  # 1600 saturated pixels: 17 % of the raw frame, 39 % of the crop
+    res = pipe.step(burnt, 3)
+    assert not res.accepted and res.reject_reason == "saturated" and "of the crop's pixels" in res.reject_message
+    assert res.command_rad is None

@@ -16,8 +16,8 @@ def replay(
         "--preset", "-p", help="preset or instrument file of the frames (default: the record's PRESET)")] = None,
     set_: SetOpt = None,
     algorithm: Annotated[Optional[str], typer.Option(
-        help="comma-separated estimators of the registry that need no trained model (default: 2f2f where the "
-             "coronagraph allows it, else ff)")] = None,
+        help="comma-separated estimators of the registry that need no trained model (default: the first of ff, "
+             "2f2f and model that the instrument takes)")] = None,
     centre: Annotated[Optional[str], typer.Option(
         help="centring: reference (one offset, from --reference or the first frame), each (every frame "
              "registered; tip/tilt lost) or none (default: none for a lowfc record or an iter_NNN/ run, else "
@@ -29,7 +29,12 @@ def replay(
     dark: Annotated[Optional[str], typer.Option(help="dark/background: a level in ADU or a FITS/.npy frame")] = None,
     flat: Annotated[Optional[str], typer.Option(help="a flat field, FITS/.npy")] = None,
     bad_pixels: Annotated[Optional[str], typer.Option(help="a bad-pixel map, FITS/.npy, non-zero where bad")] = None,
-    reference: Annotated[Optional[str], typer.Option(help="a reference PSF, FITS/.npy (centring, reference-peak)")] = None,
+    reference: Annotated[Optional[str], typer.Option(
+        help="a reference PSF, FITS/.npy (centring, reference-peak)")] = None,
+    camera_calibration: Annotated[Optional[str], typer.Option(
+        help="the daemon's camera calibration file (LOWFC_CAMERA_CALIBRATION): a record of a raw camera is "
+             "calibrated as the daemon did; replaces --centre, --normalisation, --dark, --flat, --bad-pixels, "
+             "--reference")] = None,
     map_extent: Annotated[float, typer.Option(
         help="a run of iter_NNN/ folders: the width of its pupil maps, units of D (the Keck runs': 11.3 m over "
              "10.9 m)")] = 11.3 / 10.9,
@@ -42,7 +47,7 @@ def replay(
     from ..estimators.calibration import CENTRING, NORMALISATIONS
     from ..estimators.registry import names, spec
     from ..evaluation.replay import (calibration_for, replay_sequence, sequence_from_frames,
-                                     sequence_from_iteration_run, sequence_from_record)
+                                     sequence_from_iteration_run, sequence_from_record, write_replay)
     from ..files import FrameFileError, instrument_from_spec
     from ..progress import ProgressReport
 
@@ -62,18 +67,32 @@ def replay(
             seq = sequence_from_iteration_run(source, inst, map_extent)
         runnable = tuple(n for n in names() if not spec(n).needs_td_model and spec(n).applies_to(
             inst.config.coronagraph.kind) and (n != "model" or inst.config.dm.basis == "zernike"))
-        algs = _choose(algorithm, runnable) or (("2f2f",) if "2f2f" in runnable else ("ff",))
-        cal = calibration_for(inst, centre=centre, normalisation=normalisation,
-                              kind=seq.kind, dark=_array_or_level(dark, "--dark"), flat=_array_or_level(flat, "--flat"),
-                              bad_pixels=_bool_map(bad_pixels), reference=_array_or_level(reference, "--reference"))
+        default = [a for a in ("ff", "2f2f", "model") if a in runnable][:1]
+        algs = _choose(algorithm, runnable) or tuple(default)
+        if not algs:
+            _fail(f"no estimator without a trained model runs on {inst.config.name} in its {inst.config.dm.basis} "
+                  "modes")
+        if camera_calibration is not None:
+            if any(v is not None for v in (centre, normalisation, dark, flat, bad_pixels, reference)):
+                _fail("--camera-calibration holds the calibration: give it without --centre, --normalisation, "
+                      "--dark, --flat, --bad-pixels or --reference")
+            from ..files.camera_files import load_camera_calibration
+
+            cal, raw_shape = load_camera_calibration(camera_calibration, inst)
+            if seq.steps[0].image.shape != raw_shape:
+                _fail(f"{source}: frames of shape {list(seq.steps[0].image.shape)}, the camera calibration's "
+                      f"frame_shape {list(raw_shape)}")
+        else:
+            cal = calibration_for(inst, centre=centre, normalisation=normalisation,
+                                  kind=seq.kind, dark=_array_or_level(dark, "--dark"),
+                                  flat=_array_or_level(flat, "--flat"), bad_pixels=_bool_map(bad_pixels),
+                                  reference=_array_or_level(reference, "--reference"))
         with threadpool_limits(limits=1, user_api="blas"), \
                 ProgressReport("replay", len(seq.steps) * len(algs), unit="frames") as bar:
             doc = replay_sequence(seq, inst, algs, cal, progress=bar)
-    except (ValueError, FrameFileError, FileNotFoundError) as e:
+        json_path, png_path = write_replay(doc, out)
+    except (ValueError, FrameFileError, OSError) as e:  # CameraFileError is a ValueError
         _fail(str(e))
-    from ..evaluation.replay import write_replay
-
-    json_path, png_path = write_replay(doc, out)
     for name, s in doc["header"]["summary"].items():
         typer.echo(f"{name}: {s['frames']} frames ({s['refused']} refused), median correlation "
                    f"{_fmt(s['median_correlation'])} (odd {_fmt(s['median_correlation_odd'])}, even "

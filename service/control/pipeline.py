@@ -219,17 +219,20 @@ class Pipeline:
         self.gate.forget()
         self.response.forget()
 
+    def _forget_registration(self) -> None:
+        if self.camera is not None:  # a registration taken from the first frame is taken again
+            self.camera.forget_registration()
+
     def reset(self, mono_ns: int | None = None) -> StepResult:
         """Zero the low-order offset (returned for publication) and forget the history: the pairing,
         the frame ids (a camera locked out by an outlier frame is taken again), the plausibility
         references and the refusal count."""
         self.controller.reset()
         self.pairing.forget()
-        if self.camera is not None:
-            self.camera.forget_registration()
         self._restored = None
         self.sequence.forget()
         self._forget_references()
+        self._forget_registration()
         self._refusals = 0
         cid = self._register(self.controller.command_rad, mono_ns)
         return StepResult(None, True, command_id=cid, command_rad=self.controller.command_rad.copy(),
@@ -287,6 +290,7 @@ class Pipeline:
         if n is not None and self._refusals >= n:
             self._refusals = 0
             self._forget_references()  # learnt again from the next frames
+            self._forget_registration()
             if self.state is LoopState.CLOSED:
                 events += self._open(PipelineEvent(
                     "refusals", f"{n} consecutive frames refused (the last: {reason}): loop opened, offset held; "
@@ -480,6 +484,10 @@ class Pipeline:
                 return Refusal(e.reason, str(e))
             self.camera_offset_px = cal.offset_px
             power, saturated = cal.power, (np.zeros(self.frame_shape, bool) if cal.mask is None else cal.mask)
+            if saturated.mean() > self.max_saturated_fraction:  # the crop's, bad pixels included
+                return Refusal("saturated", f"{what}: {saturated.mean():.0%} of the crop's pixels are saturated or "
+                                            f"bad (limit {self.max_saturated_fraction:.0%})",
+                               {"fraction": float(saturated.mean())})
         else:
             power = self.calibration.to_power(a)
         stats = None if self.reference.ratio is None else FrameReference.statistics(power)

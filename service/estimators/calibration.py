@@ -162,6 +162,9 @@ class CameraCalibration:
         if a.ndim != 2 or min(a.shape) < self.frame_px:
             raise FrameError("shape", f"{what} has shape {a.shape}: the crop needs at least "
                                       f"{self.frame_px} x {self.frame_px} pixels")
+        bad = int(a.size - np.count_nonzero(np.isfinite(a)))
+        if bad:
+            raise FrameError("non-finite", f"{what} contains {bad} NaN or infinite pixel(s)")
         for name, arr in (("dark", self.dark), ("flat", self.flat), ("bad-pixel map", self.bad_pixels)):
             if arr is not None and np.ndim(arr) == 2 and np.shape(arr) != a.shape:
                 raise FrameError("shape", f"the {name} has shape {np.shape(arr)}, {what} {a.shape}")
@@ -192,14 +195,16 @@ class CameraCalibration:
         return cy - (self.frame_px / 2 - 0.5), cx - (self.frame_px / 2 - 0.5)
 
     def _cut(self, a: np.ndarray, origin: tuple[float, float], what: str) -> np.ndarray:
-        """The crop at ``origin``: an integer window, then the subpixel rest of the shift. A frame already
-        of the crop's size is shifted round (by at most a quarter of it). The window is the crop and
-        ``_SHIFT_PAD_PX`` pixels about it, so that the subpixel shift wraps none of the crop's own light."""
+        """The crop at ``origin``: an integer window, then the subpixel rest of the shift. The window is the
+        crop and ``_SHIFT_PAD_PX`` pixels about it (zeros beyond the frame, which is background-free), so
+        that the subpixel shift wraps none of the crop's own light. A frame already of the crop's size is
+        shifted round (by at most a quarter of it)."""
         n, pad = self.frame_px, _SHIFT_PAD_PX
         iy, ix = int(np.floor(origin[0])), int(np.floor(origin[1]))
         fy, fx = origin[0] - iy, origin[1] - ix
-        if iy - pad >= 0 and ix - pad >= 0 and iy + n + pad <= a.shape[0] and ix + n + pad <= a.shape[1]:
-            window = a[iy - pad:iy + n + pad, ix - pad:ix + n + pad]
+        if (iy >= 0 and ix >= 0 and iy + n + (fy > 0) <= a.shape[0] and ix + n + (fx > 0) <= a.shape[1]
+                and a.shape != (n, n)):
+            window = np.pad(a, pad)[iy:iy + n + 2 * pad, ix:ix + n + 2 * pad]
             return _fourier_shift(window, -fy, -fx)[pad:pad + n, pad:pad + n]
         if a.shape == (n, n) and max(abs(origin[0]), abs(origin[1])) <= n // 4:
             return _fourier_shift(a, -origin[0], -origin[1])
@@ -222,11 +227,11 @@ class CameraCalibration:
             origin = self._central(a.shape)
         elif self.centre == "each" or self._origin is None:
             origin = measured
-            if self.centre == "reference":
-                self._origin = origin  # the first frame's, kept for the others
         else:
             origin = self._origin
         crop = self._cut(a, origin, what)
+        if self.centre == "reference" and self._origin is None:
+            self._origin = origin  # the first frame that calibrates sets the offset, kept for the others
         central = self._central(a.shape)
         offset = (measured[0] - central[0], measured[1] - central[1])
         mask = None

@@ -41,7 +41,8 @@ from ..optics.modes import basis_name, make_modes
 from ..optics.zernike import modal_rms_rad
 
 __all__ = ["KECK_FPWFSC_MAP_EXTENT_D", "ReplayStep", "ReplaySequence", "agreement", "calibration_for",
-           "markdown_table", "replay_sequence", "sequence_from_frames", "sequence_from_iteration_run", "sequence_from_record",
+           "markdown_table", "replay_sequence", "sequence_from_frames", "sequence_from_iteration_run",
+           "sequence_from_record",
            "write_replay"]
 
 # The pupil maps of the Keck FPWFSC runs span 11.3 m (their pupil grid) for the 10.9 m aperture.
@@ -102,7 +103,9 @@ def sequence_from_iteration_run(path, inst, map_extent_d: float = KECK_FPWFSC_MA
     orientation); ``config.json`` the loop's gain and leak (LOOP_SETTINGS ``gain``, ``leak factor``).
     The integrator I_k = leak I_(k-1) + gain e_k holds e_k, the estimate of the frame of iteration
     k - 1 (its even sign from the pair of that frame and the next); the DM applies -I: the command
-    in effect during the frame of iteration j is -I_(j-1). Maps are projected on the instrument's
+    in effect during the frame of iteration j is -I_(j-1). That is the DM change as the loop's
+    software assumed it in its own estimates (the Keck runs sent -3 I to their DM, in its units):
+    the agreement is with those estimates. Maps are projected on the instrument's
     modes (least squares over the pupil). ``metadata.json``'s ``strehl_ratio`` of iteration k is
     the frame of k - 1's. Frames are estimated with the next frame (``pair_with='next'``)."""
     import hcipy
@@ -130,17 +133,24 @@ def sequence_from_iteration_run(path, inst, map_extent_d: float = KECK_FPWFSC_MA
     n = maps[0].shape[0]
     grid = hcipy.make_pupil_grid(n, map_extent_d)
     pupil = np.asarray(hcipy.evaluate_supersampled(hcipy.make_circular_aperture(1.0), grid, 8)) > 0.5
+    for k, m in zip(run.iterations, maps):
+        if not np.isfinite(m.ravel()[pupil]).all():
+            raise FrameFileError(f"{run.path}/iter_{k:03d}/{estimate_file}: NaN or infinite phase in the pupil")
     modes = make_modes(inst.config.dm, inst.system.pupil_grid, evaluate_on=grid)
     modes = np.concatenate([np.ones((1, modes.shape[1])), modes])  # piston, not among the modes: fitted apart
     fit = np.linalg.pinv(modes[:, pupil].T)
-    integ = np.array([(fit @ m.ravel()[pupil])[1:] for m in maps])
-    before = np.concatenate([np.zeros_like(integ[:1]), integ[:-1]])
-    estimates = (integ - leak * before) / gain  # estimates[k]: of the frame of iteration k - 1
+    integ = {k: (fit @ m.ravel()[pupil])[1:] for k, m in zip(run.iterations, maps)}
+    integ[-1] = np.zeros(inst.num_modes)  # the integrator before the first iteration
+    meta = dict(zip(run.iterations, run.metadata))
     steps = []
-    for j, (k, frame) in enumerate(zip(run.iterations, run.frames)):
-        nxt = j + 1 < len(run.iterations)
-        strehl = run.metadata[j + 1].get("strehl_ratio") if nxt else None
-        steps.append(ReplayStep(k, frame.image, frame.source, -before[j], estimates[j + 1] if nxt else None,
+    for k, frame in zip(run.iterations, run.frames):
+        # the command during this frame needs the integrator of iteration k - 1, its estimate (held by
+        # iteration k + 1) the integrators of k and k + 1: unknown (None) across a gap or at a first
+        # iteration that is not 0
+        command = -integ[k - 1] if k - 1 in integ else None
+        estimate = (integ[k + 1] - leak * integ[k]) / gain if k + 1 in integ else None
+        strehl = meta[k + 1].get("strehl_ratio") if k + 1 in meta else None
+        steps.append(ReplayStep(k, frame.image, frame.source, command, estimate,
                                 None if strehl is None else float(strehl)))
     ref = run.products[0].get(reference_file)
     return ReplaySequence(str(run.path), "iteration-run", steps,
@@ -224,7 +234,11 @@ def replay_sequence(seq: ReplaySequence, inst, algorithms, calibration: CameraCa
         pairing = FramePairing()
         for i in order:
             s, cal = seq.steps[i], calibrated[i]
-            row = {"iteration": s.iteration, "algorithm": name, "frame": s.source,
+            row = {"iteration": s.iteration, "algorithm": name, "frame": s.source, "refused": None, "message": None,
+                   "rms_rad": None, "sign_resolved": None, "quality": None, "paired": False, "offset_px": None,
+                   "strehl": None, "estimate_rad": None, "correlation": None, "correlation_odd": None,
+                   "correlation_even": None, "rms_ratio": None,
+                   "reference_rad": None if s.reference_rad is None else np.asarray(s.reference_rad).tolist(),
                    "reference_rms_rad": _rms(s.reference_rad), "reference_strehl": s.reference_strehl}
             rows[a * len(seq.steps) + i] = row
             done += 1
@@ -244,13 +258,12 @@ def replay_sequence(seq: ReplaySequence, inst, algorithms, calibration: CameraCa
                 continue
             pairing.remember(cal.power, s.command_rad, cal.mask)
             c = np.asarray(e.coefficients_rad, float)
-            row.update(refused=None, rms_rad=_rms(c), sign_resolved=bool(e.sign_resolved), quality=float(e.quality),
+            row.update(rms_rad=_rms(c), sign_resolved=bool(e.sign_resolved), quality=float(e.quality),
                        paired=previous is not None, offset_px=list(cal.offset_px),
-                       strehl=None if reference_psf is None else strehl_ratio(cal.power, reference_psf),
-                       estimate_rad=c.tolist(),
-                       reference_rad=None if s.reference_rad is None else np.asarray(s.reference_rad).tolist())
-            row.update(agreement(c, s.reference_rad, parity) if s.reference_rad is not None else
-                       {"correlation": None, "correlation_odd": None, "correlation_even": None, "rms_ratio": None})
+                       strehl=None if reference_psf is None else _strehl(cal.power, reference_psf),
+                       estimate_rad=c.tolist())
+            if s.reference_rad is not None:
+                row.update(agreement(c, s.reference_rad, parity))
     header = {"command": "replay", "source": seq.source, "kind": seq.kind, "reference": seq.reference_name,
               "instrument": inst.config.name, "config_id": inst.config.config_id,
               "modes": {"basis": basis_name(inst.config.dm), "first_noll": inst.first_noll, "count": inst.num_modes,
@@ -267,6 +280,13 @@ def replay_sequence(seq: ReplaySequence, inst, algorithms, calibration: CameraCa
               + ("source's reference PSF" if seq.reference_psf is not None else "model's unaberrated frame"),
               "summary": {name: _summary([r for r in rows if r["algorithm"] == name]) for name in algorithms}}
     return {"header": header, "rows": rows}
+
+
+def _strehl(power: np.ndarray, reference: np.ndarray) -> float | None:
+    try:
+        return strehl_ratio(power, reference)
+    except FrameError:  # no light near the peak
+        return None
 
 
 def _reference_psf(seq: ReplaySequence, inst, calibration: CameraCalibration) -> np.ndarray:

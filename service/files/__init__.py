@@ -19,5 +19,5 @@ from .instrument_files import (
 )
 
 __all__ = ["CameraFrame", "FrameFileError", "IterationRun", "LoopFile", "read_frames", "read_iteration_run",
-           "read_loop_record", "apply_overrides", "instrument_from_spec", "load_instrument_config", "load_instrument_file",
-           "read_pupil_file", "resolve_instrument_config"]
+           "read_loop_record", "apply_overrides", "instrument_from_spec", "load_instrument_config",
+           "load_instrument_file", "read_pupil_file", "resolve_instrument_config"]

@@ -112,12 +112,12 @@ def _is_fits(p: Path) -> bool:
     return p.name.lower().endswith(FITS_SUFFIXES)
 
 
-def _checked(image, where: str) -> np.ndarray:
+def _checked(image, where: str, finite: bool = True) -> np.ndarray:
     a = np.asarray(image, dtype=np.float64)
     if a.ndim != 2 or min(a.shape) < 2:
         raise FrameFileError(f"{where}: a frame is a 2-D image, got shape {a.shape}")
     bad = int(np.count_nonzero(~np.isfinite(a)))
-    if bad:
+    if bad and finite:
         raise FrameFileError(f"{where}: {bad} non-finite pixel(s) (NaN or inf); give them as a bad-pixel map instead")
     return a
 
@@ -149,13 +149,17 @@ def _read_record(hdul, where: str) -> list[CameraFrame]:
     out = []
     for k in range(len(cube)):
         cmd = int(tab["dm_command_id"][k])
-        out.append(CameraFrame(_checked(cube[k], f"{where}[{k}]"), f"{where}[{k}]", float(tab["exposure_s"][k]),
+        # a record keeps what the camera sent, the frames the daemon refused too (NaN pixels, say):
+        # kept as they are, for a replay to refuse them as the daemon did
+        out.append(CameraFrame(_checked(cube[k], f"{where}[{k}]", finite=False), f"{where}[{k}]",
+                               float(tab["exposure_s"][k]),
                                str(date) if date else None, int(tab["frame_id"][k]), None if cmd < 0 else cmd))
     return out
 
 
 def _read_fits(p: Path) -> list[CameraFrame]:
     from astropy.io import fits
+    from astropy.io.fits.verify import VerifyError
 
     try:
         with fits.open(p, memmap=False) as hdul:
@@ -167,7 +171,7 @@ def _read_fits(p: Path) -> list[CameraFrame]:
                     return _frames_of(hdu.data, str(p), **_header_meta(hdu.header))
     except FrameFileError:
         raise
-    except (OSError, ValueError, TypeError) as e:  # not FITS, truncated, a bad header
+    except (OSError, ValueError, TypeError, EOFError, VerifyError) as e:  # not FITS, truncated (.gz too), a bad header
         raise FrameFileError(f"{p}: not a readable FITS file ({e})") from None
     raise FrameFileError(f"{p}: no image data in any HDU")
 
@@ -250,10 +254,11 @@ def _single(frames: list[CameraFrame], where: Path) -> list[CameraFrame]:
 
 def _fits_array(p: Path) -> np.ndarray:
     from astropy.io import fits
+    from astropy.io.fits.verify import VerifyError
 
     try:
         data = fits.getdata(p)
-    except (OSError, ValueError, IndexError) as e:
+    except (OSError, ValueError, IndexError, TypeError, EOFError, VerifyError) as e:
         raise FrameFileError(f"{p}: not a readable FITS image ({e})") from None
     return np.asarray(data, dtype=np.float64)
 

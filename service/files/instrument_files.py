@@ -44,9 +44,10 @@ def load_instrument_config(data: dict, where: str = "instrument") -> InstrumentC
             start = get_preset(base).model_dump()
         except ValueError as e:
             raise InstrumentFileError(f"{where}: {e}") from None
-        given = {f"coronagraph.{k}" for k in (data.get("coronagraph") or {})}
+        given = ({f"coronagraph.{k}" for k in (data.get("coronagraph") or {})}
+                 | {f"dm.{k}" for k in (data.get("dm") or {})})
         merged = _deep_merge(start, data)
-        reset = reset_for_coronagraph_kind(start, merged, given)
+        reset = _resets(start, merged, given)
         if reset and "description" not in data and merged.get("description"):
             merged["description"] += f" ({reset})"
         data = merged
@@ -102,6 +103,28 @@ def reset_for_coronagraph_kind(before: dict, after: dict, given: set[str]) -> st
     return f"coronagraph.kind {old} -> {new}: {', '.join('coronagraph.' + k for k in reset)} reset"
 
 
+def reset_for_dm_basis(before: dict, after: dict, given: set[str]) -> str:
+    """As ``reset_for_coronagraph_kind`` for ``dm.basis``: its fields of the old basis (the disk
+    harmonics' ``basis_diameter``, the Zernike ``first_noll``) back to their defaults unless given."""
+    from ..optics.presets import DMConfig
+
+    old, new = before["dm"]["basis"], after["dm"]["basis"]
+    if old == new:
+        return ""
+    defaults = DMConfig().model_dump()
+    reset = [k for k in ("basis_diameter", "first_noll") if f"dm.{k}" not in given
+             and after["dm"].get(k) != defaults[k]]
+    for k in reset:
+        after["dm"][k] = defaults[k]
+    return f"dm.basis {old} -> {new}: {', '.join('dm.' + k for k in reset)} reset" if reset else ""
+
+
+def _resets(before: dict, after: dict, given: set[str]) -> str:
+    """What changing the coronagraph's kind or the DM's basis reset, as a phrase ('' for nothing)."""
+    return "; ".join(r for r in (reset_for_coronagraph_kind(before, after, given),
+                                 reset_for_dm_basis(before, after, given)) if r)
+
+
 def _deep_merge(base: dict, update: dict) -> dict:
     out = dict(base)
     for k, v in update.items():
@@ -129,7 +152,7 @@ def apply_overrides(config: InstrumentConfig, overrides: list[str] | None) -> In
     keys = [item.split("=", 1)[0].strip() for item in overrides]
     given = {k for k in keys} | {f"coronagraph.{k}" for k in data["coronagraph"]
                                  if any(key.startswith(f"coronagraph.{k}.") for key in keys)}
-    reset = reset_for_coronagraph_kind(config.model_dump(), data, given)
+    reset = _resets(config.model_dump(), data, given)
     if "description" not in keys and config.description:  # the description says what was changed
         data["description"] = (f"{config.description} (with {', '.join(i.strip() for i in overrides)}"
                                + (f"; {reset})" if reset else ")"))

@@ -2,9 +2,9 @@
 
 Both are orthonormalised on the sampled unit disk of the pupil grid (rms phase over the pupil,
 rad, equals the norm of the coefficients), in their order, without piston (which no focal-plane
-sensor sees: Zernike modes start at tip, disk harmonics have their mean over the pupil removed). Disk harmonics (hcipy's, Dirichlet, in
-the order of their eigenvalues, the first the piston-like J0 mode) may be defined over a disk
-larger than the pupil (``diameter``, in units of D): the Keck focal-plane wavefront-sensing runs
+sensor sees: Zernike modes start at tip, disk harmonics have their mean over the pupil removed).
+Disk harmonics (hcipy's, Dirichlet, in the order of their eigenvalues, the first the piston-like
+J0 mode) may be defined over a disk larger than the pupil (``diameter``, in units of D): the Keck focal-plane wavefront-sensing runs
 (mb2448/FPWFSC) use 35 of them over the 11.3 m of their pupil grid for a 10.9 m aperture.
 
 ``mode_parity`` says which modes are odd and which even under the point reflection r -> -r (what
@@ -28,9 +28,18 @@ def basis_name(dm) -> str:
 
 
 def _disk_harmonics(grid, num_modes: int, diameter: float) -> np.ndarray:
-    from hcipy import make_disk_harmonic_basis
+    """hcipy's disk harmonics (its orders and angles, Dirichlet) as functions, without hcipy's per-grid
+    normalisation (a sum over that grid's pixels), so that two grids sample the same functions."""
+    from hcipy.mode_basis.disk_harmonic import get_disk_harmonic_orders_sorted
+    from scipy.special import jn_zeros, jv
 
-    return np.array(make_disk_harmonic_basis(grid, num_modes, diameter).transformation_matrix.T, dtype=np.float64)
+    x, y = np.asarray(grid.x, dtype=np.float64), np.asarray(grid.y, dtype=np.float64)
+    r, theta = 2 * np.hypot(x, y) / diameter, np.arctan2(y, x)
+    out = []
+    for n, m in get_disk_harmonic_orders_sorted(num_modes, "dirichlet"):
+        z = jv(abs(m), jn_zeros(abs(m), n)[-1] * r) * (np.sin(abs(m) * theta) if m < 0 else np.cos(m * theta))
+        out.append(np.where(r <= 1.0, z, 0.0))
+    return np.array(out)
 
 
 def make_modes(dm, pupil_grid, evaluate_on=None) -> np.ndarray:

@@ -47,7 +47,7 @@ def resample_pupil_array(array: np.ndarray, num_px: int) -> np.ndarray:
 
 def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spiders: int = 0,
                spider_width: float = 0.0, keck_gap_padding: float = 1.0,
-               user_array: np.ndarray | None = None) -> np.ndarray:
+               user_array: np.ndarray | None = None, diameter: float = 1.0) -> np.ndarray:
     """Pupil transmission of the given kind.
 
     Parameters
@@ -62,9 +62,11 @@ def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spi
         (sub-pixel, so they appear as grey levels); hcipy's default of 10 widens them tenfold.
     user_array : ndarray
         Square transmission map for 'user'.
+    diameter : float
+        'circular': its diameter / D (a cold stop's; 1: the pupil).
     """
     if kind == "circular":
-        return _evaluate(make_circular_aperture(1.0), pupil_grid)
+        return _evaluate(make_circular_aperture(diameter), pupil_grid)
     if kind == "obstructed":
         return _evaluate(make_obstructed_circular_aperture(1.0, obstruction_ratio, num_spiders, spider_width), pupil_grid)
     if kind == "keck":

@@ -108,3 +108,18 @@ def test_the_strehl_of_a_frame_is_the_instruments(inst):
     assert strehl_ratio(frame, flat) == pytest.approx(inst.strehl(), rel=0.02)
     assert strehl_ratio(123.0 * frame, flat) == pytest.approx(strehl_ratio(frame, flat), rel=1e-6)
     assert strehl_ratio(flat, flat) == pytest.approx(1.0)
+
+
+def test_a_frame_a_little_larger_than_the_crop_is_cut_and_a_failed_first_frame_sets_nothing(inst):
+    flat = inst.images(np.zeros(inst.num_modes))[0]
+    n = flat.shape[0]
+    raw = raw_frame(flat, shift=(0.4, -0.3), size=n + 2, dark=0.0)  # one pixel of room on each side
+    for centre in ("none", "each", "reference"):
+        cal = CameraCalibration(n, inst.unocculted_peak, float(flat.sum()), centre=centre)
+        out = cal.apply(raw)
+        assert out.power.shape == (n, n) and np.isfinite(out.power).all()
+    cal = CameraCalibration(n, inst.unocculted_peak, float(flat.sum()), centre="reference")
+    with pytest.raises(FrameError, match="too close to the edge"):
+        cal.apply(raw_frame(flat, shift=(30.0, 0.0), size=n + 32, dark=0.0))
+    out = cal.apply(raw_frame(flat, shift=(0.0, 0.0), size=n + 32, dark=0.0))  # registered on this one
+    assert np.abs(out.power - flat).max() < 1e-3 * flat.max() and out.offset_px == pytest.approx((0, 0), abs=0.01)

@@ -82,12 +82,29 @@ def test_frames_without_commands_and_a_refused_frame_are_rows(vampires, tmp_path
     assert rows[1]["refused"] == "no-psf" and "no PSF" in rows[1]["message"]
     assert rows[0]["refused"] is None and not rows[0]["paired"] and not rows[2]["paired"]
     assert rows[0]["correlation"] is None and rows[0]["strehl"] > 0.5
+    assert set(rows[1]) == set(rows[0]) and rows[1]["rms_rad"] is None  # a refused row has every column
     json_path, png_path = write_replay(doc, tmp_path / "out")
     assert json.loads(json_path.read_text())["rows"][1]["refused"] == "no-psf" and png_path.stat().st_size > 1000
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["replay.json", "replay.png"]  # nothing else
     with pytest.raises(ValueError, match="has 3 modes, the instrument 10"):
         replay_sequence(ReplaySequence("x", "frames", [ReplayStep(0, steps[0].image, "f0", np.zeros(3))]), vampires,
                         ["ff"], calibration_for(vampires))
+
+
+def test_a_record_keeps_its_refused_frames_and_the_replay_refuses_them(tmp_path, vampires):
+    from lowfc.daemon.codec import FrameMessage
+    from lowfc.files.telemetry_files import LoopRecord, write_fits
+
+    rec = LoopRecord("x", {"frame_shape": [64, 64], "modes": {"count": 10}, "preset": "subaru-vampires"})
+    good = vampires.frame(np.zeros(10)).astype(np.float32)
+    bad = good.copy()
+    bad[3, 3] = np.nan  # a frame the daemon refused (non-finite), recorded as it came
+    for k, f in enumerate((good, bad, good)):
+        rec.frames.append(FrameMessage(k + 1, f, 0, 0.001))
+    seq = sequence_from_record(write_fits(rec, tmp_path / "r.fits"))
+    assert seq.preset == "subaru-vampires" and len(seq.steps) == 3
+    rows = replay_sequence(seq, vampires, ["ff"], calibration_for(vampires, kind="lowfc-record"))["rows"]
+    assert [r["refused"] for r in rows] == [None, "non-finite", None]
 
 
 def test_a_record_naming_a_command_it_lacks_is_refused_with_the_file(tmp_path):
@@ -205,6 +222,21 @@ def test_an_iteration_run_is_de_integrated_with_its_loop_law(tmp_path):
     assert sequence_from_iteration_run(tmp_path, zern).steps[1].reference_rad.shape == (35,)
 
 
+def test_a_gap_in_an_iteration_run_leaves_what_it_needs_unknown(tmp_path):
+    import shutil
+
+    inst = instrument_from_spec("keck-osiris-k")
+    est, integ = _write_run(tmp_path, inst, iterations=5)
+    shutil.rmtree(tmp_path / "iter_002")
+    steps = {s.iteration: s for s in sequence_from_iteration_run(tmp_path, inst).steps}
+    assert sorted(steps) == [0, 1, 3, 4]
+    assert steps[1].reference_rad is None and steps[3].command_rad is None  # both need iteration 2
+    np.testing.assert_allclose(steps[3].reference_rad, est[4], atol=1e-9)
+    np.testing.assert_allclose(steps[4].command_rad, -integ[3], atol=1e-9)
+    shutil.rmtree(tmp_path / "iter_000")  # a run copied from a later iteration: its first DM state unknown
+    assert sequence_from_iteration_run(tmp_path, inst).steps[0].command_rad is None
+
+
 def test_a_broken_iteration_run_names_the_file_and_the_field(tmp_path):
     inst = instrument_from_spec("keck-osiris-k")
     _write_run(tmp_path, inst, iterations=2)
@@ -212,6 +244,13 @@ def test_a_broken_iteration_run_names_the_file_and_the_field(tmp_path):
     with pytest.raises(FrameFileError, match=r"config.json: no LOOP_SETTINGS gain and leak factor"):
         sequence_from_iteration_run(tmp_path, inst)
     (tmp_path / "config.json").write_text(json.dumps({"LOOP_SETTINGS": {"gain": 0.3, "leak factor": 0.99}}))
+    from astropy.io import fits
+
+    nan = fits.getdata(tmp_path / "iter_001" / "phase_estimate.fits").copy()
+    nan[32, 32] = np.nan
+    fits.writeto(tmp_path / "iter_001" / "phase_estimate.fits", nan, overwrite=True)
+    with pytest.raises(FrameFileError, match=r"iter_001/phase_estimate: NaN or infinite phase in the pupil"):
+        sequence_from_iteration_run(tmp_path, inst)
     (tmp_path / "iter_001" / "phase_estimate.fits").unlink()
     with pytest.raises(FrameFileError, match=r"iter_001: no square phase_estimate map"):
         sequence_from_iteration_run(tmp_path, inst)

@@ -112,3 +112,11 @@ def test_a_new_coronagraph_kind_resets_the_old_kinds_fields_and_says_so(tmp_path
         apply_overrides(get_preset("keck-nirc2-k"), ["coronagraph.kind=none", "coronagraph.fpm=corona100"])
     with pytest.raises(InstrumentFileError, match="coronagraph.fpm is only used with kind 'lyot'"):
         load_instrument_config({"preset": "keck-nirc2-k", "coronagraph": {"kind": "none", "fpm": "corona100"}})
+
+
+def test_a_new_dm_basis_resets_the_old_basis_fields_and_says_so():
+    inst = instrument_from_spec("keck-osiris-k", ["dm.basis=zernike"])
+    assert inst.config.dm.basis == "zernike" and inst.config.dm.basis_diameter == 1.0
+    assert "dm.basis disk-harmonics -> zernike: dm.basis_diameter reset" in inst.config.description
+    with pytest.raises(InstrumentFileError, match="dm.basis_diameter applies to disk harmonics"):
+        instrument_from_spec("keck-osiris-k", ["dm.basis=zernike", "dm.basis_diameter=1.2"])  # given: kept, refused

@@ -119,3 +119,19 @@ def test_pure_tip_lowers_the_strehl_ratio_as_its_phase_rms_says(nirc2):
     s = nirc2.strehl(np.zeros(20))
     assert s < 1.0  # was 1.0175 as the peak pixel over a peak centred between pixels
     assert nirc2.strehl(-tip) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_a_cold_stop_cuts_the_imaged_pupil_and_keeps_the_telescopes_sampling():
+    """Keck's segmented pupil behind a 0.9 D circular cold stop: the stop's circle, not a smaller telescope."""
+    from lowfc.files import instrument_from_spec
+
+    open_ = instrument_from_spec("keck-nirc2-k", ["coronagraph.kind=none"])
+    stopped = instrument_from_spec("keck-nirc2-k", ["coronagraph.kind=none", "pupil.cold_stop_diameter_fraction=0.9"])
+    g = stopped.system.pupil_grid
+    r = np.hypot(np.asarray(g.x), np.asarray(g.y))
+    pupil = np.asarray(stopped.system.pupil)
+    assert pupil[r > 0.46].max() == 0 and np.array_equal(pupil[r < 0.44], np.asarray(open_.system.pupil)[r < 0.44])
+    assert stopped.config.px_per_lod == open_.config.px_per_lod  # lambda/D of the telescope
+    # a wider core: the unaberrated peak, a fraction of the light through the stopped pupil, falls as its area
+    ratio = pupil.sum() / np.asarray(open_.system.pupil).sum()
+    assert stopped.unocculted_peak / open_.unocculted_peak == pytest.approx(ratio, rel=0.01)
