@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from ..optics.instrument import Instrument
 from ..optics.presets import PRESETS, InstrumentConfig, get_preset
 
-__all__ = ["load_instrument_file", "load_instrument_config", "apply_overrides", "read_pupil_file",
+__all__ = ["load_instrument_file", "load_instrument_config", "apply_overrides", "read_basis_file", "read_pupil_file",
            "resolve_instrument_config", "instrument_from_spec", "InstrumentFileError"]
 
 
@@ -60,7 +60,7 @@ def load_instrument_config(data: dict, where: str = "instrument") -> InstrumentC
 def load_instrument_file(path: str | Path) -> InstrumentConfig:
     """Read an instrument configuration from a .yaml/.yml or .json file.
 
-    A relative ``pupil.path`` is taken relative to the file's folder.
+    A relative ``pupil.path`` or ``dm.basis_path`` is taken relative to the file's folder.
     """
     p = Path(path)
     if not p.is_file():
@@ -74,6 +74,9 @@ def load_instrument_file(path: str | Path) -> InstrumentConfig:
     if config.pupil.path and not Path(config.pupil.path).is_absolute():
         config = InstrumentConfig.model_validate(
             _deep_merge(config.model_dump(), {"pupil": {"path": str((p.parent / config.pupil.path).resolve())}}))
+    if config.dm.basis_path and not Path(config.dm.basis_path).is_absolute():
+        config = InstrumentConfig.model_validate(
+            _deep_merge(config.model_dump(), {"dm": {"basis_path": str((p.parent / config.dm.basis_path).resolve())}}))
     return config
 
 
@@ -112,7 +115,7 @@ def reset_for_dm_basis(before: dict, after: dict, given: set[str]) -> str:
     if old == new:
         return ""
     defaults = DMConfig().model_dump()
-    reset = [k for k in ("basis_diameter", "first_noll") if f"dm.{k}" not in given
+    reset = [k for k in ("basis_diameter", "first_noll", "basis_path") if f"dm.{k}" not in given
              and after["dm"].get(k) != defaults[k]]
     for k in reset:
         after["dm"][k] = defaults[k]
@@ -180,6 +183,32 @@ def read_pupil_file(path: str | Path) -> np.ndarray:
     return a
 
 
+def read_basis_file(path: str | Path) -> np.ndarray:
+    """A user basis: a cube (modes, n, n) of pupil maps from a FITS (primary HDU) or .npy file."""
+    p = Path(path)
+    if not p.is_file():
+        raise InstrumentFileError(f"basis file {p} does not exist")
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".npy":
+            a = np.load(p, allow_pickle=False)
+        elif suffix in (".fits", ".fit", ".fts"):
+            from astropy.io import fits
+
+            with fits.open(p) as hdul:
+                a = hdul[0].data
+        else:
+            raise InstrumentFileError(f"basis file {p}: expected .fits or .npy, got {suffix or 'no suffix'}")
+    except (OSError, ValueError, EOFError) as e:
+        raise InstrumentFileError(f"basis file {p}: not readable ({e})") from None
+    a = np.asarray(a if a is not None else np.zeros((0,)), dtype=np.float64)
+    if a.ndim != 3 or a.shape[1] != a.shape[2]:
+        raise InstrumentFileError(f"basis file {p}: expected a cube (modes, n, n) of pupil maps, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise InstrumentFileError(f"basis file {p}: NaN or infinite values")
+    return a
+
+
 def resolve_instrument_config(spec: str, overrides: list[str] | None = None) -> InstrumentConfig:
     """A preset name or a path to a YAML/JSON file, with overrides applied."""
     if spec in PRESETS:
@@ -199,7 +228,14 @@ def instrument_from_spec(spec: str, overrides: list[str] | None = None, *, seed:
 
 def instrument_from_config(config: InstrumentConfig, overrides: list[str] | None = None, *,
                            seed: int | None = None) -> Instrument:
-    """Build an ``Instrument`` from a configuration (e.g. a daemon's), reading a user pupil if it has one."""
+    """Build an ``Instrument`` from a configuration (e.g. a daemon's), reading a user pupil and a user
+    basis if it has them."""
     config = apply_overrides(config, overrides)
     user = read_pupil_file(config.pupil.path) if config.pupil.kind == "user" else None
-    return Instrument(config, seed=seed, user_pupil=user)
+    modes = read_basis_file(config.dm.basis_path) if config.dm.basis == "user" else None
+    try:
+        return Instrument(config, seed=seed, user_pupil=user, user_modes=modes)
+    except ValueError as e:
+        if modes is None:
+            raise
+        raise InstrumentFileError(f"basis file {config.dm.basis_path}: {e}") from None

@@ -57,15 +57,17 @@ class Instrument:
         Seed of the detector noise.
     user_pupil : ndarray, optional
         Transmission map for a pupil of kind 'user'.
+    user_modes : ndarray, optional
+        The cube (modes, pupil_px, pupil_px) of a DM basis 'user'.
     chunk_fields : int
         Passed to the batched propagator.
     """
 
     def __init__(self, config: InstrumentConfig, *, seed: int | None = None, user_pupil: np.ndarray | None = None,
-                 chunk_fields: int | None = None):
+                 chunk_fields: int | None = None, user_modes: np.ndarray | None = None):
         self.config = config
         self.system = build_optical_system(config, user_pupil)
-        self.modes = make_modes(config.dm, self.system.pupil_grid)
+        self.modes = make_modes(config.dm, self.system.pupil_grid, user_modes=user_modes)
         self.mode_parity = mode_parity(self.modes, tuple(self.system.pupil_grid.shape))  # 'odd'/'even' per mode
         self._modes_t = torch.as_tensor(self.modes, dtype=torch.float32)
         self.propagator = BatchedPropagator(self.system, chunk_fields=chunk_fields)

@@ -1,4 +1,4 @@
-"""The DM's modal bases: Zernike modes (Noll order) and disk harmonics.
+"""The DM's modal bases: Zernike modes (Noll order), disk harmonics, and a user's.
 
 Both are orthonormalised on the sampled unit disk of the pupil grid (rms phase over the pupil,
 rad, equals the norm of the coefficients), in their order, without piston (which no focal-plane
@@ -6,6 +6,10 @@ sensor sees: Zernike modes start at tip, disk harmonics have their mean over the
 Disk harmonics (hcipy's, Dirichlet, in the order of their eigenvalues, the first the piston-like
 J0 mode) may be defined over a disk larger than the pupil (``diameter``, in units of D): the Keck focal-plane wavefront-sensing runs
 (mb2448/FPWFSC) use 35 of them over the 11.3 m of their pupil grid for a 10.9 m aperture.
+
+A user basis is a cube of pupil maps on the instrument's pupil grid (``lowfc.files`` reads it), each
+mode with its piston removed and orthonormalised in the cube's order like the others; it exists on
+that grid only (no ``evaluate_on``).
 
 ``mode_parity`` says which modes are odd and which even under the point reflection r -> -r (what
 F&F's odd/even split needs), from the modes themselves, for any basis.
@@ -19,7 +23,7 @@ from .zernike import make_zernike_modes
 
 __all__ = ["BASES", "basis_name", "make_modes", "mode_parity"]
 
-BASES = ("zernike", "disk-harmonics")
+BASES = ("zernike", "disk-harmonics", "user")
 
 
 def basis_name(dm) -> str:
@@ -42,16 +46,35 @@ def _disk_harmonics(grid, num_modes: int, diameter: float) -> np.ndarray:
     return np.array(out)
 
 
-def make_modes(dm, pupil_grid, evaluate_on=None) -> np.ndarray:
+def make_modes(dm, pupil_grid, evaluate_on=None, user_modes: np.ndarray | None = None) -> np.ndarray:
     """The modes of a ``DMConfig`` (basis, num_modes, first_noll, basis_diameter) on ``pupil_grid``
     (units of D), shape (num_modes, pixels); ``evaluate_on``: the same modes (this grid's
-    normalisation) on another grid."""
+    normalisation) on another grid; ``user_modes``: a user basis's cube (modes, n, n) on the grid."""
     if dm.basis == "zernike":
         return make_zernike_modes(dm.num_modes, pupil_grid, dm.first_noll, evaluate_on=evaluate_on)
+    inside = np.hypot(np.asarray(pupil_grid.x), np.asarray(pupil_grid.y)) <= 0.5
+    if dm.basis == "user":
+        if user_modes is None:
+            raise ValueError(f"a user basis ({dm.basis_path}): pass its cube as user_modes "
+                             "(lowfc.files.read_basis_file reads it)")
+        if evaluate_on is not None:
+            raise ValueError("a user basis is sampled on the pupil grid only: it cannot be evaluated on another")
+        cube = np.asarray(user_modes, dtype=np.float64)
+        shape = tuple(pupil_grid.shape)
+        if cube.ndim != 3 or cube.shape[1:] != shape or len(cube) < dm.num_modes:
+            raise ValueError(f"a user basis must be a cube of at least dm.num_modes = {dm.num_modes} maps of the "
+                             f"pupil grid's {shape[0]} x {shape[1]} px, got shape {cube.shape}")
+        modes = cube[:dm.num_modes].reshape(dm.num_modes, -1)
+        modes = modes - modes[:, inside].mean(axis=1, keepdims=True)
+        sampled = modes[:, inside]
+        gram = sampled @ sampled.T / inside.sum()
+        try:
+            return np.linalg.solve(np.linalg.cholesky(gram), modes)
+        except np.linalg.LinAlgError:
+            raise ValueError("a user basis's maps are not independent over the pupil (piston removed)") from None
     if dm.basis != "disk-harmonics":
         raise ValueError(f"unknown modal basis {dm.basis!r}; choose from {', '.join(BASES)}")
     modes = _disk_harmonics(pupil_grid, dm.num_modes, dm.basis_diameter)
-    inside = np.hypot(np.asarray(pupil_grid.x), np.asarray(pupil_grid.y)) <= 0.5
     piston = modes[:, inside].mean(axis=1, keepdims=True)  # unseen by any focal-plane sensor: taken out
     sampled = modes[:, inside] - piston
     chol = np.linalg.cholesky(sampled @ sampled.T / inside.sum())

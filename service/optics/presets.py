@@ -160,9 +160,11 @@ class DetectorConfig(_Strict):
 class DMConfig(_Strict):
     """Modal deformable mirror: Zernike modes from ``first_noll`` (or disk harmonics) with stroke limits."""
 
-    basis: Literal["zernike", "disk-harmonics"] = Field(
-        "zernike", description="modal basis: zernike (Noll order from first_noll) or disk-harmonics (hcipy's, "
-                               "Dirichlet, over a disk of basis_diameter)")
+    basis: Literal["zernike", "disk-harmonics", "user"] = Field(
+        "zernike", description="modal basis: zernike (Noll order from first_noll), disk-harmonics (hcipy's, "
+                               "Dirichlet, over a disk of basis_diameter) or user (basis_path: a cube of pupil maps)")
+    basis_path: str | None = Field(None, description="basis user: a FITS or .npy cube (modes, pupil_px, pupil_px) "
+                                                     "of pupil maps, the first num_modes of them used")
     num_modes: int = Field(20, ge=10, le=35, description="corrected modes, 10 to 35")
     first_noll: int = Field(2, ge=2, le=4, description="Noll index of the first mode (2: tip); Zernike modes only")
     basis_diameter: float = Field(1.0, ge=1.0, le=2.0, description="disk harmonics: the diameter of their disk, "
@@ -173,6 +175,11 @@ class DMConfig(_Strict):
         if self.basis == "zernike" and self.basis_diameter != 1.0:
             raise ValueError(f"dm.basis_diameter applies to disk harmonics; Zernike modes are the pupil's "
                              f"(got {self.basis_diameter})")
+        if (self.basis == "user") != (self.basis_path is not None):
+            raise ValueError("dm.basis_path is the cube of a user basis: give dm.basis user and dm.basis_path "
+                             f"together (got basis {self.basis}, basis_path {self.basis_path!r})")
+        if self.basis == "user" and self.basis_diameter != 1.0:
+            raise ValueError("dm.basis_diameter applies to disk harmonics, not to a user basis")
         if self.basis != "zernike" and self.first_noll != 2:
             raise ValueError(f"dm.first_noll applies to Zernike modes; {self.basis} start at their first "
                              f"(got {self.first_noll})")

@@ -77,3 +77,33 @@ def test_only_ff_and_2f2f_run_in_disk_harmonics_and_the_daemon_says_so():
         make_estimator("model", inst)
     with pytest.raises(ValueError, match="the daemon's commands and telemetry are Zernike modes"):
         build_pipeline(inst)
+
+
+def test_a_user_basis_from_a_file_is_the_basis_it_holds(tmp_path):
+    """A cube of Zernike maps given as a user basis renders and estimates as the Zernike instrument does."""
+    from lowfc.estimators import make_estimator
+    from lowfc.files.instrument_files import InstrumentFileError
+
+    zern = instrument_from_spec("subaru-vampires", ["pupil_px=64"])
+    n = zern.system.pupil_grid.shape[0]
+    np.save(tmp_path / "basis.npy", (3.0 * zern.modes).reshape(-1, n, n))  # any scale: orthonormalised on read
+    user = instrument_from_spec("subaru-vampires", ["pupil_px=64", "dm.basis=user",
+                                                    f"dm.basis_path={tmp_path / 'basis.npy'}"])
+    inside = _disk(user.system.pupil_grid)
+    piston_free = zern.modes[:, inside] - zern.modes[:, inside].mean(axis=1, keepdims=True)  # as the file's are made
+    np.testing.assert_allclose(user.modes[:, inside], piston_free, atol=0.01)
+    assert list(user.mode_parity) == list(zern.mode_parity)
+    c = np.zeros(10)
+    c[0], c[3] = 0.05, 0.04
+    frame = zern.images(c)[0]
+    np.testing.assert_allclose(make_estimator("ff", user).estimate(frame).coefficients_rad,
+                               make_estimator("ff", zern).estimate(frame).coefficients_rad, atol=1e-3)  # piston apart
+    mixed = (zern.modes[0] + zern.modes[3]).reshape(1, n, n)  # tip + defocus: neither odd nor even
+    np.save(tmp_path / "mixed.npy", np.concatenate([mixed, zern.modes[1:].reshape(-1, n, n)]))
+    with pytest.raises(InstrumentFileError, match="mixed.npy: mode 0 is neither odd nor even"):
+        instrument_from_spec("subaru-vampires", ["pupil_px=64", "dm.basis=user", f"dm.basis_path={tmp_path / 'mixed.npy'}"])
+    np.save(tmp_path / "small.npy", zern.modes[:4].reshape(-1, n, n))
+    with pytest.raises(InstrumentFileError, match="at least dm.num_modes = 10 maps"):
+        instrument_from_spec("subaru-vampires", ["pupil_px=64", "dm.basis=user", f"dm.basis_path={tmp_path / 'small.npy'}"])
+    with pytest.raises(ValidationError, match="give dm.basis user and dm.basis_path together"):
+        DMConfig(basis="user")
