@@ -15,43 +15,20 @@ from lowfc.api import create_app
 from lowfc.config import Settings
 from lowfc.daemon.codec import encode_frame
 from lowfc.daemon.zenoh_config import make_config
-from lowfc.estimators.calibration import _fourier_shift
+from lowfc.bench.pipeline import RawCamera
 from lowfc.files import instrument_from_spec
 from lowfc.files.camera_files import CameraFileError, load_camera_calibration
 from tests.net import free_endpoint, wait_for
 
 AUTH = {"Authorization": "Bearer tok"}
-RAW, SHIFT, DARK, HOT = 96, (3.3, -5.6), 120.0, (50, 40)
-
-
-class RawCamera:
-    """The instrument's scene as a raw camera writes it: 96 x 96 float32 ADU, the PSF moved by SHIFT px, a
-    dark level, photon noise and a hot pixel."""
-
-    def __init__(self, inst, seed=0):
-        self.inst = inst
-        self.rng = np.random.default_rng(seed)
-        self.adu_per_power = inst.config.detector.photons_per_frame / inst.config.detector.gain_e_per_adu
-
-    def raw(self, power):
-        n = power.shape[0]
-        big = np.zeros((RAW, RAW))
-        y0 = (RAW - n) // 2
-        big[y0:y0 + n, y0:y0 + n] = power
-        adu = np.clip(_fourier_shift(big, *SHIFT), 0, None) * self.adu_per_power
-        frame = self.rng.poisson(adu) + DARK
-        frame[HOT] = 6e4
-        return frame.astype(np.float32)
-
-    def frame(self):
-        return self.raw(self.inst.image())
+RAW, SHIFT, DARK = 96, (3.3, -5.6), 120.0
 
 
 def _calibration_file(tmp_path, inst):
-    bad = np.zeros((RAW, RAW))
-    bad[HOT] = 1
-    np.save(tmp_path / "bad.npy", bad)
-    np.save(tmp_path / "psf.npy", RawCamera(inst, seed=9).raw(inst.images(np.zeros(inst.num_modes))[0]))
+    cam = RawCamera(inst, SHIFT, dark_adu=DARK, seed=9)  # 96 x 96 raw frames of the 64 x 64 instrument
+    assert cam.size == RAW
+    np.save(tmp_path / "bad.npy", cam.bad_pixels().astype(np.float64))
+    np.save(tmp_path / "psf.npy", cam.raw(inst.images(np.zeros(inst.num_modes))[0]))
     path = tmp_path / "camera.yaml"
     path.write_text(f"frame_shape: [{RAW}, {RAW}]\ndark: {DARK}\nbad_pixels: bad.npy\ncentre: reference\n"
                     "reference: psf.npy\nnormalisation: photons\n")
@@ -67,7 +44,7 @@ def test_the_daemon_converges_on_raw_frames_through_its_camera_calibration(tmp_p
                         camera_calibration=path)
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(4)))
     start = inst.residual_rms_rad
-    cam = RawCamera(inst)
+    cam = RawCamera(inst, SHIFT, dark_adu=DARK)
     latest, lock = {}, threading.Lock()
     with TestClient(create_app(settings)) as c:
         st = c.get("/status").json()
@@ -146,7 +123,7 @@ def test_a_raw_frame_saturated_in_the_crop_or_without_its_psf_never_moves_the_dm
     camera, shape = load_camera_calibration(path, inst)
     pipe = build_pipeline(inst, algorithm="ff", camera=camera, raw_shape=shape)
     pipe.set_state(LoopState.CLOSED)
-    cam = RawCamera(inst)
+    cam = RawCamera(inst, SHIFT, dark_adu=DARK)
     edge = np.full((RAW, RAW), DARK, np.float32)
     edge[2:8, 2:8] += 2e4  # a PSF in the corner
     res = pipe.step(edge, 1)

@@ -135,7 +135,8 @@ def bench_pipeline(
     frames: FramesOpt = "64",
     repeats: Annotated[int, typer.Option(help="frames timed per case")] = 600,
 ):
-    """Pipeline.step per frame with the loop's plausibility limits and watchdogs on and off, in one run."""
+    """Pipeline.step per frame with the loop's plausibility limits and watchdogs on and off, and on a raw
+    camera through its calibration, in one run."""
     from ..bench import pipeline
 
     algs = _choose(algorithms, pipeline.default_algorithms())

@@ -55,16 +55,23 @@ def _smoothed(a: np.ndarray) -> np.ndarray:
     return sum(p[1 + dy:1 + dy + a.shape[0], 1 + dx:1 + dx + a.shape[1]] for dy in (-1, 0, 1) for dx in (-1, 0, 1)) / 9
 
 
-def psf_centre(image: np.ndarray, radius_px: float = 4.0, iterations: int = 20) -> tuple[float, float]:
+def psf_centre(image: np.ndarray, radius_px: float = 4.0, iterations: int = 20,
+               smoothed: np.ndarray | None = None) -> tuple[float, float]:
     """(y, x) of the PSF's centre in pixel coordinates: the centroid of the light within ``radius_px``
     of the centre, the window moved onto the centroid until it stays (a symmetric PSF's centre, not the
     bias of a window about its brightest pixel); it starts on the brightest pixel of the 3 x 3 smoothed
-    image."""
-    a = np.clip(np.asarray(image, dtype=np.float64), 0.0, None)
-    cy, cx = (float(v) for v in np.unravel_index(int(np.argmax(_smoothed(a))), a.shape))
-    yy, xx = np.indices(a.shape)
+    image (``smoothed``, where the caller has it)."""
+    a = np.asarray(image, dtype=np.float64)
+    s = _smoothed(a) if smoothed is None else smoothed
+    cy, cx = (float(v) for v in np.unravel_index(int(np.argmax(s)), a.shape))
+    h = int(np.ceil(radius_px)) + 2  # the window moves within a box about the start: computed there only
+    y0, x0 = max(int(cy) - 2 * h, 0), max(int(cx) - 2 * h, 0)
+    box = np.clip(a[y0:int(cy) + 2 * h + 1, x0:int(cx) + 2 * h + 1], 0.0, None)
+    yy, xx = np.indices(box.shape, dtype=np.float64)
+    yy += y0
+    xx += x0
     for _ in range(iterations):
-        w = a * ((yy - cy) ** 2 + (xx - cx) ** 2 <= radius_px**2)
+        w = box * ((yy - cy) ** 2 + (xx - cx) ** 2 <= radius_px**2)
         total = w.sum()
         if total <= 0:
             break
@@ -76,11 +83,24 @@ def psf_centre(image: np.ndarray, radius_px: float = 4.0, iterations: int = 20) 
     return cy, cx
 
 
+def _ramp(shape: tuple[int, int], dy: float, dx: float) -> np.ndarray:
+    ky = np.fft.fftfreq(shape[0])[:, None]
+    kx = np.fft.fftfreq(shape[1])[None, :]
+    return np.exp(-2j * np.pi * (ky * dy + kx * dx))
+
+
+_RAMPS: dict = {}  # the last few shifts' phase ramps: a loop centred on a reference shifts every frame alike
+
+
 def _fourier_shift(a: np.ndarray, dy: float, dx: float) -> np.ndarray:
     """``a`` moved by (dy, dx) pixels (a band-limited, subpixel shift)."""
-    ky = np.fft.fftfreq(a.shape[0])[:, None]
-    kx = np.fft.fftfreq(a.shape[1])[None, :]
-    return np.real(np.fft.ifft2(np.fft.fft2(a) * np.exp(-2j * np.pi * (ky * dy + kx * dx))))
+    key = (a.shape, float(dy), float(dx))
+    ramp = _RAMPS.get(key)
+    if ramp is None:
+        if len(_RAMPS) >= 8:
+            _RAMPS.clear()
+        ramp = _RAMPS[key] = _ramp(a.shape, dy, dx)
+    return np.real(np.fft.ifft2(np.fft.fft2(a) * ramp))
 
 
 def subpixel_peak(image: np.ndarray, box_px: int = 16, upsample: int = 8) -> float:
@@ -151,6 +171,7 @@ class CameraCalibration:
                                 else self._central(ref.shape))
             self._ref_peak = float(self._cut(ref, self._ref_origin, "the reference PSF").max())
         self._origin = self._ref_origin
+        self._mask_at: tuple[tuple[float, float], np.ndarray | None] | None = None  # (origin, bad-pixel mask)
 
     def forget_registration(self) -> None:
         """``centre='reference'`` without a reference PSF: the next frame sets the offset again."""
@@ -175,11 +196,12 @@ class CameraCalibration:
         if self.bad_pixels is not None and np.any(self.bad_pixels):
             bad = np.asarray(self.bad_pixels, dtype=bool)
             good = np.pad(np.where(bad, 0.0, a), 1)
-            n = np.pad((~bad).astype(np.float64), 1)
-            s = sum(good[1 + dy:1 + dy + a.shape[0], 1 + dx:1 + dx + a.shape[1]]
-                    for dy in (-1, 0, 1) for dx in (-1, 0, 1))
-            c = sum(n[1 + dy:1 + dy + a.shape[0], 1 + dx:1 + dx + a.shape[1]] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
-            a = np.where(bad, s / np.maximum(c, 1.0), a)
+            ok = np.pad(~bad, 1)
+            ys, xs = np.nonzero(bad)  # each bad pixel: the mean of its good 3 x 3 neighbours
+            total = sum(good[ys + 1 + dy, xs + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+            count = sum(ok[ys + 1 + dy, xs + 1 + dx].astype(np.float64) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+            a = a.copy()
+            a[ys, xs] = total / np.maximum(count, 1.0)
         return a
 
     def _origin_of(self, a: np.ndarray, what: str) -> tuple[float, float]:
@@ -187,11 +209,12 @@ class CameraCalibration:
         central pixels; a FrameError when there is no PSF or the crop would leave the frame."""
         noise = self.noise_adu if self.noise_adu is not None else float(np.std(np.concatenate(
             [a[:2].ravel(), a[-2:].ravel(), a[:, :2].ravel(), a[:, -2:].ravel()])))
-        peak = float(_smoothed(a).max() - np.median(a))
+        smoothed = _smoothed(a)
+        peak = float(smoothed.max() - np.median(a))
         if not peak > self.min_peak_snr * max(noise, 1e-12):
             raise FrameError("no-psf", f"{what}: no PSF (its brightest smoothed pixel, {peak:.3g} over the frame's "
                                        f"median, is under {self.min_peak_snr:g} times the noise {noise:.3g})")
-        cy, cx = psf_centre(a, self.centroid_radius_px)
+        cy, cx = psf_centre(a, self.centroid_radius_px, smoothed=smoothed)
         return cy - (self.frame_px / 2 - 0.5), cx - (self.frame_px / 2 - 0.5)
 
     def _cut(self, a: np.ndarray, origin: tuple[float, float], what: str) -> np.ndarray:
@@ -240,10 +263,16 @@ class CameraCalibration:
             bad = np.asarray(masked, dtype=bool) if bad is None else bad | np.asarray(masked, dtype=bool)
         if bad is not None and bad.any():
             # moved by the frame's own shift: a pixel is masked where a tenth of its value or more came
-            # from bad pixels
-            moved = self._cut(bad.astype(np.float64), origin, what)
-            mask = np.abs(moved) >= 0.1
-            mask = mask if mask.any() else None
+            # from bad pixels (the bad-pixel map's alone, at one origin, is kept: the same each frame)
+            static = masked is None or not np.any(masked)
+            if static and self._mask_at is not None and self._mask_at[0] == origin:
+                mask = None if self._mask_at[1] is None else self._mask_at[1].copy()
+            else:
+                moved = self._cut(bad.astype(np.float64), origin, what)
+                mask = np.abs(moved) >= 0.1
+                mask = mask if mask.any() else None
+                if static:
+                    self._mask_at = (origin, mask)
         if self.normalisation == "total":
             total = float(crop.sum())
             if not total > 0:
