@@ -285,13 +285,17 @@ def check_matches(card: ModelCard, instrument) -> None:
             "frame_shape": list(card.frame_shape),
             "coronagraph": want["coronagraph"] if card.coronagraph is None else card.coronagraph}
     cfg, ci = instrument.config, card.instrument or {}
+    # the optics and the renderer's discretisation behind the frames (pupil samples, supersampling, binning)
     optics = {"band.name": cfg.band.name, "coronagraph.charge": cfg.coronagraph.charge,
               "detector.pixel_scale_mas": cfg.detector.pixel_scale_mas, "detector.binning": cfg.detector.binning,
-              "telescope_diameter_m": cfg.telescope_diameter_m}
+              "telescope_diameter_m": cfg.telescope_diameter_m, "pupil_px": cfg.pupil_px,
+              "pupil.supersampling": cfg.pupil.supersampling}
     for k, v in optics.items():  # the optics behind the frames, where the card records them
         node = ci
         for part in k.split("."):
             node = node.get(part) if isinstance(node, dict) else None
+        if node is None and k == "pupil.supersampling" and ci:
+            node = 4  # a card from before the field: every model was rendered at 4
         if node is not None:
             want[k], have[k] = v, node
     for k in want:

@@ -33,9 +33,11 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
     if p.kind == "user" and user_pupil is None:
         raise ValueError(f"instrument {config.name!r} has a user pupil ({p.path}); pass its array as user_pupil")
     pupil = make_pupil(p.kind, pg, obstruction_ratio=p.obstruction_ratio, num_spiders=p.num_spiders,
-                       spider_width=p.spider_width, keck_gap_padding=p.keck_gap_padding, user_array=user_pupil)
+                       spider_width=p.spider_width, keck_gap_padding=p.keck_gap_padding, user_array=user_pupil,
+                       supersampling=p.supersampling)
     if p.cold_stop_diameter_fraction < 1.0:
-        pupil = pupil * make_pupil("circular", pg, diameter=p.cold_stop_diameter_fraction)
+        pupil = pupil * make_pupil("circular", pg, diameter=p.cold_stop_diameter_fraction,
+                                   supersampling=p.supersampling)
     c = config.coronagraph
     stop = make_lyot_stop(c.lyot_stop.kind, pg, pupil, outer_diameter_fraction=c.lyot_stop.outer_diameter_fraction,
                           inner_diameter_fraction=c.lyot_stop.inner_diameter_fraction,

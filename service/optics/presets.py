@@ -66,6 +66,8 @@ class PupilConfig(_Strict):
     spider_width: float = Field(0.0, ge=0.0, lt=0.2, description="spider width / D")
     keck_gap_padding: float = Field(1.0, ge=1.0, le=20.0, description="widening of the 3 mm Keck segment gaps")
     path: str | None = Field(None, description="FITS or .npy transmission map for kind 'user'")
+    supersampling: int = Field(4, ge=1, le=32, description="sub-pixels per pixel side over which the pupil's "
+                                                         "(and the cold stop's) transmission is averaged")
     cold_stop_diameter_fraction: float = Field(
         1.0, gt=0.3, le=1.0, description="a circular stop conjugate to the pupil, before any focal-plane mask (a "
                                          "cold stop), diameter / D: the imaged pupil is the telescope's within it; "

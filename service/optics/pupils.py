@@ -25,8 +25,8 @@ SUBARU_DIAMETER_M = 7.95  # hcipy make_subaru_aperture
 _SUPERSAMPLING = 4
 
 
-def _evaluate(generator, pupil_grid) -> np.ndarray:
-    return np.asarray(evaluate_supersampled(generator, pupil_grid, _SUPERSAMPLING), dtype=np.float64)
+def _evaluate(generator, pupil_grid, supersampling: int = _SUPERSAMPLING) -> np.ndarray:
+    return np.asarray(evaluate_supersampled(generator, pupil_grid, supersampling), dtype=np.float64)
 
 
 def resample_pupil_array(array: np.ndarray, num_px: int) -> np.ndarray:
@@ -47,7 +47,8 @@ def resample_pupil_array(array: np.ndarray, num_px: int) -> np.ndarray:
 
 def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spiders: int = 0,
                spider_width: float = 0.0, keck_gap_padding: float = 1.0,
-               user_array: np.ndarray | None = None, diameter: float = 1.0) -> np.ndarray:
+               user_array: np.ndarray | None = None, diameter: float = 1.0,
+               supersampling: int = _SUPERSAMPLING) -> np.ndarray:
     """Pupil transmission of the given kind.
 
     Parameters
@@ -64,15 +65,18 @@ def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spi
         Square transmission map for 'user'.
     diameter : float
         'circular': its diameter / D (a cold stop's; 1: the pupil).
+    supersampling : int
+        Sub-pixels per pixel side over which an analytic aperture's transmission is averaged.
     """
     if kind == "circular":
-        return _evaluate(make_circular_aperture(diameter), pupil_grid)
+        return _evaluate(make_circular_aperture(diameter), pupil_grid, supersampling)
     if kind == "obstructed":
-        return _evaluate(make_obstructed_circular_aperture(1.0, obstruction_ratio, num_spiders, spider_width), pupil_grid)
+        return _evaluate(make_obstructed_circular_aperture(1.0, obstruction_ratio, num_spiders, spider_width), pupil_grid,
+                         supersampling)
     if kind == "keck":
-        return _evaluate(make_keck_aperture(normalized=True, gap_padding=keck_gap_padding), pupil_grid)
+        return _evaluate(make_keck_aperture(normalized=True, gap_padding=keck_gap_padding), pupil_grid, supersampling)
     if kind == "subaru":
-        return _evaluate(make_subaru_aperture(normalized=True), pupil_grid)
+        return _evaluate(make_subaru_aperture(normalized=True), pupil_grid, supersampling)
     if kind == "user":
         if user_array is None:
             raise ValueError("pupil kind 'user' needs the pupil array (read it with lowfc.files.read_pupil_file)")

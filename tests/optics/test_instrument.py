@@ -135,3 +135,20 @@ def test_a_cold_stop_cuts_the_imaged_pupil_and_keeps_the_telescopes_sampling():
     # a wider core: the unaberrated peak, a fraction of the light through the stopped pupil, falls as its area
     ratio = pupil.sum() / np.asarray(open_.system.pupil).sum()
     assert stopped.unocculted_peak / open_.unocculted_peak == pytest.approx(ratio, rel=0.01)
+
+
+def test_the_pupils_supersampling_converges_and_the_default_is_not_yet_converged():
+    """Frames of the NIRC2 L' vortex (its Keck pupil's gaps and edges averaged over s x s sub-pixels)
+    against twice the supersampling: the difference falls as s grows. The default, 4, is 1.8 % rms of
+    the frame from 8 (the shipped Tokyo Drift model was trained on it; the 0.1 % bar needs about 32)."""
+    from lowfc.files import instrument_from_spec
+
+    frames = {}
+    for s in (4, 8, 16):
+        inst = instrument_from_spec("keck-nirc2-lp-vortex", [f"pupil.supersampling={s}"], seed=0)
+        frames[s] = inst.images(inst.random_aberration(0.3, np.random.default_rng(1)))[0].astype(np.float64)
+
+    def rel(a, b):
+        return float(np.sqrt(np.mean((frames[a] - frames[b]) ** 2)) / np.sqrt(np.mean(frames[b] ** 2)))
+
+    assert 0.01 < rel(4, 8) < 0.03 and rel(8, 16) < 0.005 and rel(4, 8) > 4 * rel(8, 16)
