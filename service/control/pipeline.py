@@ -28,7 +28,7 @@ and ends either accepted or refused with exactly one reason.
 from __future__ import annotations
 
 from collections import Counter, OrderedDict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from enum import Enum
 
 import numpy as np
@@ -113,7 +113,7 @@ class Pipeline:
                  calibration: FrameCalibration, accepted_dtypes=("uint16", "int32", "float32", "float64"),
                  max_saturated_fraction: float = 0.25, limits: LoopLimits | None = None,
                  instrument_config: tuple[str, str] | None = None, camera: CameraCalibration | None = None,
-                 raw_shape: tuple[int, int] | None = None):
+                 raw_shape: tuple[int, int] | None = None, dm_response: np.ndarray | None = None):
         if not estimators:
             raise ValueError("a pipeline needs at least one estimator")
         shapes = {e.frame_shape for e in estimators.values()}
@@ -133,6 +133,12 @@ class Pipeline:
             raise ValueError(f"a camera calibration needs the raw frame shape and a crop of the estimators' "
                              f"{self.frame_shape[0]} px (got {raw_shape}, {camera.frame_px} px)")
         self.camera = camera
+        # G (lowfc.optics.geometry): the estimators' coefficients a DM command makes; None: the identity
+        self.dm_response = None if dm_response is None else np.asarray(dm_response, dtype=np.float64)
+        if self.dm_response is not None and self.dm_response.shape != (self.num_modes,) * 2:
+            raise ValueError(f"the DM response matrix has shape {self.dm_response.shape}, the estimators "
+                             f"{self.num_modes} modes")
+        self._dm_response_inv = None if dm_response is None else np.linalg.inv(self.dm_response)
         self.raw_shape = tuple(raw_shape) if camera is not None else self.frame_shape
         self.camera_offset_px: tuple[float, float] | None = None  # the PSF's offset in the latest raw frame
         self.accepted_dtypes = tuple(accepted_dtypes)
@@ -503,7 +509,7 @@ class Pipeline:
         both = mask if prev_mask is None else (prev_mask if mask is None else mask | prev_mask)
         estimator = self.estimators[self._algorithm]
         try:
-            est = estimator.estimate(power, previous, change, mask=both)
+            est = estimator.estimate(power, previous, self._to_basis(change), mask=both)
         except FrameError as e:
             return Refusal(e.reason, str(e)), ()
         except Exception as e:  # an estimator bug must not take the daemon down
@@ -512,12 +518,25 @@ class Pipeline:
             fault = PipelineEvent("estimator-error", message, {"algorithm": self._algorithm})
             return Refusal("estimator-fault", message), (self._open(fault) if self.state is LoopState.CLOSED
                                                          else (fault,))
+        est = self._to_command(est)
         refusal = self.gate.check(est, in_effect, getattr(estimator, "quality_is_fit", False), what)
         if refusal is not None:
             return refusal, ()
         self.gate.accept(est, in_effect)
         self.pairing.remember(power, in_effect, mask)
         return est
+
+    def _to_basis(self, change: np.ndarray | None) -> np.ndarray | None:
+        """A DM change (command coordinates) as the estimators' coefficients: G du."""
+        return change if change is None or self.dm_response is None else self.dm_response @ change
+
+    def _to_command(self, est: ModalEstimate) -> ModalEstimate:
+        """An estimate in the command coordinates the controller integrates: G^-1 e (and its probe)."""
+        if self._dm_response_inv is None:
+            return est
+        probe = None if est.probe_rad is None else self._dm_response_inv @ est.probe_rad
+        return replace(est, coefficients_rad=self._dm_response_inv @ est.coefficients_rad, probe_rad=probe,
+                       info={**est.info, "basis_residual_rms_rad": est.residual_rms_rad})
 
     def _accept(self, frame_id, stats, events, est=None, command_id=None, command_rad=None) -> StepResult:
         self._refusals = 0

@@ -47,7 +47,7 @@ def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: f
     return Pipeline(estimators, algorithm or algs[0], ctl, FrameCalibration.from_detector_config(instrument.config.detector),
                     accepted_dtypes=("uint16", "int32", "float32", "float64"), limits=limits,
                     instrument_config=(instrument.config.name, instrument.config.config_id), camera=camera,
-                    raw_shape=raw_shape)
+                    raw_shape=raw_shape, dm_response=instrument.dm_response)
 
 
 def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, heartbeat_timeout_s: float = 5.0,

@@ -53,6 +53,10 @@ def markdown_table(doc: dict) -> str:
         from .replay import markdown_table as replay_table
 
         return replay_table(doc)
+    if doc.get("header", {}).get("kind") == "geometry-fit":
+        from .geometry_fit import markdown_table as geometry_table
+
+        return geometry_table(doc)
     rows = doc["rows"]
     cols = [c for c in _LABELS if c in rows[0]]
     h = doc["header"]

@@ -5,6 +5,7 @@ from .frame_files import (
     FrameFileError,
     IterationRun,
     LoopFile,
+    read_command_table,
     read_frames,
     read_iteration_run,
     read_loop_record,
@@ -18,6 +19,6 @@ from .instrument_files import (
     resolve_instrument_config,
 )
 
-__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "LoopFile", "read_frames", "read_iteration_run",
+__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "LoopFile", "read_command_table", "read_frames", "read_iteration_run",
            "read_loop_record", "apply_overrides", "instrument_from_spec", "load_instrument_config",
            "load_instrument_file", "read_pupil_file", "resolve_instrument_config"]

@@ -19,6 +19,9 @@ its name without suffix.
 ``read_loop_record(path)``: a ``lowfc record`` file whole: its frames, its DM commands by id and
 the daemon's estimates by frame id (what ``lowfc replay`` replays).
 
+``read_command_table(path, num_modes)``: DM commands, one row per frame (.npy, FITS or a text table), such
+as the pokes of ``lowfc calibrate geometry``.
+
 A file without image data, a frame that is not 2-D, non-finite pixels, frames of different shapes
 in one folder: a ``FrameFileError`` naming the file (and the frame of a cube).
 """
@@ -32,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "LoopFile", "read_frames", "read_iteration_run",
-           "read_loop_record"]
+__all__ = ["CameraFrame", "FrameFileError", "IterationRun", "LoopFile", "read_command_table", "read_frames",
+           "read_iteration_run", "read_loop_record"]
 
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
 _EXPOSURE_KEYS = ("EXPTIME", "EXPOSURE", "ITIME")
@@ -244,6 +247,35 @@ def read_iteration_run(path, frame_file: str = "processed.fits") -> IterationRun
         run.products.append(products)
         run.metadata.append(_read_json(d / "metadata.json") if (d / "metadata.json").is_file() else {})
     return run
+
+
+def read_command_table(path, num_modes: int) -> np.ndarray:
+    """DM commands, one row per frame (frames, num_modes, rad), from a .npy, FITS or text (whitespace or comma
+    separated) file."""
+    p = Path(path)
+    if not p.is_file():
+        raise FrameFileError(f"{p}: no such file")
+    if _is_fits(p):
+        a = _fits_array(p)
+    elif p.suffix.lower() == ".npy":
+        try:
+            a = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise FrameFileError(f"{p}: not a readable .npy array ({e})") from None
+    else:
+        try:
+            a = np.loadtxt(p, delimiter="," if "," in p.read_text()[:4096] else None, ndmin=2)
+        except (OSError, ValueError) as e:
+            raise FrameFileError(f"{p}: not a readable table of numbers ({e})") from None
+    if not np.issubdtype(np.asarray(a).dtype, np.number):
+        raise FrameFileError(f"{p}: expected numbers, got dtype {np.asarray(a).dtype}")
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != num_modes:
+        raise FrameFileError(f"{p}: commands must be a table of (frames, {num_modes}) coefficients, got shape "
+                             f"{a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise FrameFileError(f"{p}: {int(np.sum(~np.isfinite(a)))} NaN or infinite command coefficient(s)")
+    return a
 
 
 def _single(frames: list[CameraFrame], where: Path) -> list[CameraFrame]:

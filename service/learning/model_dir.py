@@ -298,6 +298,13 @@ def check_matches(card: ModelCard, instrument) -> None:
             node = 4  # a card from before the field: every model was rendered at 4
         if node is not None:
             want[k], have[k] = v, node
+    # the camera's view of the pupil (the DM's rotation and scale are the loop's, not the frames'): a card from
+    # before the geometry has the identity
+    from ..optics.presets import GeometryConfig
+
+    card_geometry = GeometryConfig.model_validate(ci.get("geometry") or {})
+    for k in ("camera_transpose", "camera_flip_x", "camera_flip_y", "camera_rotation_deg"):
+        want[f"geometry.{k}"], have[f"geometry.{k}"] = getattr(cfg.geometry, k), getattr(card_geometry, k)
     for k in want:
         if have[k] != want[k]:
             raise ModelDirectoryError(f"model {card.name!r} was trained for {k} = {have[k]!r}; "

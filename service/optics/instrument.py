@@ -4,8 +4,10 @@ This is the object the simulator client, the evaluation campaigns and the traini
 generator all use. It is pure computation: no clock, no network, no file I/O (a user pupil
 arrives as an array, see ``lowfc.files.read_pupil_file``).
 
-Sign convention: the residual phase is ``aberration + dm_command`` (both Zernike
-coefficients in rad rms at lambda_0), so the perfect correction is ``-aberration``.
+Sign convention: the residual phase is ``aberration + dm_command`` (both modal
+coefficients in rad rms at lambda_0), so the perfect correction is ``-aberration``. With a geometry
+(``lowfc.optics.geometry``) the optics are modelled in the camera frame and the residual is
+``aberration + G dm_command``.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from .presets import InstrumentConfig
 from .propagator import BatchedPropagator
 from .pupils import make_lyot_stop, make_pupil
 from .system import OpticalSystem, band_wavelengths
+from .geometry import camera_matrix, dm_matrix, dm_response_matrix, is_identity, transform_array, \
+    transform_generated, transformed_grid
 from .modes import make_modes, mode_parity
 from .zernike import modal_rms_rad
 
@@ -32,9 +36,21 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
     p = config.pupil
     if p.kind == "user" and user_pupil is None:
         raise ValueError(f"instrument {config.name!r} has a user pupil ({p.path}); pass its array as user_pupil")
-    pupil = make_pupil(p.kind, pg, obstruction_ratio=p.obstruction_ratio, num_spiders=p.num_spiders,
-                       spider_width=p.spider_width, keck_gap_padding=p.keck_gap_padding, user_array=user_pupil,
-                       supersampling=p.supersampling)
+    t = camera_matrix(config.geometry)  # the pupil as the camera sees it (lowfc.optics.geometry)
+
+    def evaluate(num_px: int, supersampling: int) -> np.ndarray:
+        if p.kind == "user":
+            return make_pupil("user", make_symmetric_pupil_grid(num_px), user_array=user_pupil)
+        return make_pupil(p.kind, make_symmetric_pupil_grid(num_px), obstruction_ratio=p.obstruction_ratio,
+                          num_spiders=p.num_spiders, spider_width=p.spider_width,
+                          keck_gap_padding=p.keck_gap_padding, supersampling=supersampling)
+
+    if is_identity(t):
+        pupil = evaluate(config.pupil_px, p.supersampling)
+    elif p.kind == "user":
+        pupil = np.clip(transform_array(evaluate(config.pupil_px, 1).reshape(pg.shape), t), 0.0, 1.0).ravel()
+    else:
+        pupil = transform_generated(evaluate, config.pupil_px, p.supersampling, t)
     if p.cold_stop_diameter_fraction < 1.0:
         pupil = pupil * make_pupil("circular", pg, diameter=p.cold_stop_diameter_fraction,
                                    supersampling=p.supersampling)
@@ -47,6 +63,25 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
     return OpticalSystem(pupil_grid=pg, pupil=pupil, camera_grid=camera, wavelengths=wavelengths, weights=weights,
                          coronagraph=c.kind, fpm_radius_lod=config.fpm_radius_lod, charge=c.charge,
                          vvc_leakage=c.vvc_leakage, lyot_stop=stop, vortex_q=c.vortex_q)
+
+
+def _dm_response(config: InstrumentConfig, pupil_grid, modes: np.ndarray) -> np.ndarray | None:
+    """G of ``lowfc.optics.geometry`` for a configuration: the DM's modes turned by A = T R(dm_rotation)
+    (sampled on the turned grid, or a user cube resampled) projected on the basis, times the actuation scale;
+    None for the identity geometry."""
+    g = config.geometry
+    a = dm_matrix(g)
+    if is_identity(a) and g.dm_actuation_scale == 1.0:
+        return None
+    if is_identity(a):
+        return np.eye(len(modes)) * g.dm_actuation_scale
+    if config.dm.basis == "user":  # sampled on the grid only: its modes resampled
+        n = pupil_grid.shape[0]
+        turned = transform_array(modes.reshape(len(modes), n, n), a, order=3).reshape(len(modes), -1)
+    else:
+        turned = make_modes(config.dm, pupil_grid, evaluate_on=transformed_grid(pupil_grid, a))
+    inside = np.hypot(np.asarray(pupil_grid.x), np.asarray(pupil_grid.y)) <= 0.5
+    return dm_response_matrix(modes, turned, inside, g.dm_actuation_scale)
 
 
 class Instrument:
@@ -71,6 +106,8 @@ class Instrument:
         self.system = build_optical_system(config, user_pupil)
         self.modes = make_modes(config.dm, self.system.pupil_grid, user_modes=user_modes)
         self.mode_parity = mode_parity(self.modes, tuple(self.system.pupil_grid.shape))  # 'odd'/'even' per mode
+        # G: the basis's coefficients (camera frame) a DM command makes; None for the identity geometry
+        self.dm_response = _dm_response(config, self.system.pupil_grid, self.modes)
         self._modes_t = torch.as_tensor(self.modes, dtype=torch.float32)
         self.propagator = BatchedPropagator(self.system, chunk_fields=chunk_fields)
         self.dm = ModalDM(config.dm.num_modes, config.dm.stroke_limit_rad, config.dm.total_stroke_rad)
@@ -116,10 +153,15 @@ class Instrument:
         self.dm_command_rad, self.last_stroke_report = self.dm.clip(command_rad)
         return self.last_stroke_report
 
+    def dm_phase_rad(self, command_rad) -> np.ndarray:
+        """The basis's coefficients that a DM command makes: the command itself, or G u with a geometry."""
+        c = np.asarray(command_rad, dtype=np.float64)
+        return c if self.dm_response is None else self.dm_response @ c
+
     @property
     def residual_rad(self) -> np.ndarray:
         """Residual modal coefficients (aberration + DM), rad rms."""
-        return self.aberration_rad + self.dm_command_rad
+        return self.aberration_rad + self.dm_phase_rad(self.dm_command_rad)
 
     @property
     def residual_rms_rad(self) -> float:
@@ -142,7 +184,7 @@ class Instrument:
     def image(self, dm_command_rad=None, coronagraph: bool = True) -> np.ndarray:
         """Noise-free image for a DM command (default: the current one); does not move the DM."""
         cmd = self.dm_command_rad if dm_command_rad is None else self.dm.clip(dm_command_rad)[0]
-        return self.images(self.aberration_rad + cmd, coronagraph=coronagraph)[0]
+        return self.images(self.aberration_rad + self.dm_phase_rad(cmd), coronagraph=coronagraph)[0]
 
     def frame(self, dm_command_rad=None) -> np.ndarray:
         """Apply a DM command (if given) and read one noisy camera frame in the camera dtype."""
@@ -157,7 +199,7 @@ class Instrument:
         over the pupil through the Lyot stop (A), weighted over the band. Never above 1; exp(-sigma^2)
         at small phase (Marechal); a tip or tilt lowers it (the peak leaves the axis)."""
         cmd = self.dm_command_rad if dm_command_rad is None else self.dm.clip(dm_command_rad)[0]
-        phase = self.phases(self.aberration_rad + cmd)[0].numpy().astype(np.float64)
+        phase = self.phases(self.aberration_rad + self.dm_phase_rad(cmd))[0].numpy().astype(np.float64)
         a = np.asarray(self.system.pupil, dtype=np.float64)
         if self.system.lyot_stop is not None:
             a = a * np.asarray(self.system.lyot_stop, dtype=np.float64)

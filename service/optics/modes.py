@@ -17,6 +17,8 @@ F&F's odd/even split needs), from the modes themselves, for any basis.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from .zernike import make_zernike_modes
@@ -34,16 +36,25 @@ def basis_name(dm) -> str:
 def _disk_harmonics(grid, num_modes: int, diameter: float) -> np.ndarray:
     """hcipy's disk harmonics (its orders and angles, Dirichlet) as functions, without hcipy's per-grid
     normalisation (a sum over that grid's pixels), so that two grids sample the same functions."""
-    from hcipy.mode_basis.disk_harmonic import get_disk_harmonic_orders_sorted
-    from scipy.special import jn_zeros, jv
+    from scipy.special import jv
 
     x, y = np.asarray(grid.x, dtype=np.float64), np.asarray(grid.y, dtype=np.float64)
     r, theta = 2 * np.hypot(x, y) / diameter, np.arctan2(y, x)
     out = []
-    for n, m in get_disk_harmonic_orders_sorted(num_modes, "dirichlet"):
-        z = jv(abs(m), jn_zeros(abs(m), n)[-1] * r) * (np.sin(abs(m) * theta) if m < 0 else np.cos(m * theta))
+    for m, zero in _disk_harmonic_orders(num_modes):
+        z = jv(abs(m), zero * r) * (np.sin(abs(m) * theta) if m < 0 else np.cos(m * theta))
         out.append(np.where(r <= 1.0, z, 0.0))
     return np.array(out)
+
+
+@lru_cache(maxsize=8)
+def _disk_harmonic_orders(num_modes: int) -> tuple[tuple[int, float], ...]:
+    """(azimuthal order m, the Bessel zero of its radial order) of hcipy's first disk harmonics."""
+    from hcipy.mode_basis.disk_harmonic import get_disk_harmonic_orders_sorted
+    from scipy.special import jn_zeros
+
+    return tuple((int(m), float(jn_zeros(abs(m), n)[-1]))
+                 for n, m in get_disk_harmonic_orders_sorted(num_modes, "dirichlet"))
 
 
 def make_modes(dm, pupil_grid, evaluate_on=None, user_modes: np.ndarray | None = None) -> np.ndarray:

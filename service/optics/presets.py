@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = [
     "PupilConfig", "LyotStopConfig", "CoronagraphConfig", "BandConfig", "DetectorConfig", "DMConfig",
-    "InstrumentConfig", "PRESETS", "get_preset", "list_presets", "RAD_TO_MAS",
+    "GeometryConfig", "InstrumentConfig", "PRESETS", "get_preset", "list_presets", "RAD_TO_MAS",
     "NIRC2_FOCAL_PLANE_MASKS_MAS", "NIRC2_FILTERS_UM", "VAMPIRES_FILTERS_UM",
 ]
 
@@ -190,6 +190,31 @@ class DMConfig(_Strict):
     total_stroke_rad: float = Field(6.0, gt=0.0, description="largest rms of the whole command, rad")
 
 
+class GeometryConfig(_Strict):
+    """How the camera sees the pupil and how the DM sits on it (``lowfc.optics.geometry``): the camera's
+    transpose, flips and rotation of the image, then the DM's rotation and actuation scale. Fit them with
+    ``lowfc calibrate geometry``."""
+
+    camera_transpose: bool = Field(False, description="the camera's x and y exchanged (applied first)")
+    camera_flip_x: bool = Field(False, description="the camera's image mirrored in x (after the transpose)")
+    camera_flip_y: bool = Field(False, description="the camera's image mirrored in y (after flip_x)")
+    camera_rotation_deg: float = Field(0.0, ge=-360.0, le=360.0, description="the camera's image turned "
+                                       "counter-clockwise (+x towards +y) by this angle, after the flips, deg")
+    dm_rotation_deg: float = Field(0.0, ge=-180.0, le=180.0, description="the DM's modes turned "
+                                   "counter-clockwise on the pupil by this angle, deg")
+    dm_actuation_scale: float = Field(1.0, gt=0.05, le=20.0, description="phase the DM makes per unit "
+                                      "command over the nominal (1: a command of 1 rad makes 1 rad rms)")
+
+    @property
+    def is_identity(self) -> bool:
+        return self == GeometryConfig()
+
+    @property
+    def camera_is_identity(self) -> bool:
+        return (not (self.camera_transpose or self.camera_flip_x or self.camera_flip_y)
+                and self.camera_rotation_deg % 360.0 == 0.0)
+
+
 class InstrumentConfig(_Strict):
     """One instrument: telescope pupil, coronagraph, band, camera and DM."""
 
@@ -202,6 +227,7 @@ class InstrumentConfig(_Strict):
     band: BandConfig
     detector: DetectorConfig
     dm: DMConfig = DMConfig()
+    geometry: GeometryConfig = GeometryConfig()
     fpm_catalogue_mas: dict[str, float] = Field(default_factory=dict, description="mask name -> spot diameter, mas")
     fpm_catalogue_source: str = ""
     filter_catalogue_um: dict[str, tuple[float, float]] = Field(default_factory=dict,
@@ -267,7 +293,9 @@ class InstrumentConfig(_Strict):
         """A short hash (16 hex digits) of every field but the name and description: the identity that a
         simulator's frames carry (``instrument_config``) and the daemon checks, so that frames of another
         instrument, or of the same preset with other settings, are refused."""
-        doc = _canonical(self.model_dump(mode="json", exclude={"name", "description"}))
+        # the identity geometry is left out: the ids of configurations written before it existed stay theirs
+        exclude = {"name", "description"} | ({"geometry"} if self.geometry.is_identity else set())
+        doc = _canonical(self.model_dump(mode="json", exclude=exclude))
         return hashlib.sha256(repr(doc).encode()).hexdigest()[:16]
 
 

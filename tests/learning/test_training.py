@@ -22,6 +22,7 @@ from lowfc.learning.network import NetworkConfig, TokyoDriftNet
 from lowfc.learning.train import TrainSettings, PairData, evaluate_loss, train, training_step, training_threads
 from lowfc.learning.workflow import load_recipe
 from lowfc.optics.instrument import Instrument
+from lowfc.optics.presets import GeometryConfig
 
 from .conftest import tiny_config, tiny_net_config, tiny_norm
 
@@ -117,7 +118,13 @@ def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrum
     other_band = {**doc["instrument"], "band": {**doc["instrument"]["band"], "name": "K"}}
     with pytest.raises(ModelDirectoryError, match="band.name"):
         check_matches(ModelCard.from_dict({**doc, "instrument": other_band}), tiny_instrument)
+    turned = {**doc["instrument"], "geometry": {"camera_rotation_deg": 90.0}}
+    with pytest.raises(ModelDirectoryError, match="geometry.camera_rotation_deg"):  # frames of a turned camera
+        check_matches(ModelCard.from_dict({**doc, "instrument": turned}), tiny_instrument)
     check_matches(card, tiny_instrument)  # and the right one passes
+    # the DM's rotation and scale are the loop's (its G), not the frames': a model runs with them
+    dm_only = tiny_config().model_copy(update={"geometry": GeometryConfig(dm_rotation_deg=6.0, dm_actuation_scale=1.3)})
+    check_matches(card, Instrument(dm_only))
 
 
 def _copy(src, dst):
