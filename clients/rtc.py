@@ -11,6 +11,12 @@ The client speaks the wire format of docs/operators.md (``lowfc.daemon.codec``):
 little-endian bytes with a JSON attachment, commands as float64 coefficients (absolute
 offsets: applying the latest one is always right, a lost one heals itself).
 
+The basis: a command's coefficients are modes of the daemon's DM basis (its ``basis``:
+"zernike-noll", "disk-harmonics" or "user"). The client is told its DM's (``basis``, default
+"zernike-noll") and refuses a command in another: it is not applied, not handed to callbacks,
+counted in ``bad_commands`` with the reason in ``last_refusal``, and logged (the first of each
+reason) on the ``lowfc.clients.rtc`` logger.
+
 Identity: the client names its own ``camera_epoch`` (a boot id, new at every ``open``: its
 frame_id count restarts with it), and ``latest_command`` follows the daemon's
 ``daemon_epoch``: a restarted daemon counts its command_id from 1 again, and its commands
@@ -19,6 +25,7 @@ replace those of the run before (a late command of an older epoch is ignored).
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -27,11 +34,13 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import zenoh
 
-from lowfc.daemon.codec import CommandMessage, WireError, decode_command, encode_frame
+from lowfc.daemon.codec import COMMAND_BASES, CommandMessage, WireError, check_command_basis, decode_command, encode_frame
 from lowfc.daemon.zenoh_config import DEFAULT_ENDPOINT, close_session, declare_loop_publisher, key, make_config
 from lowfc.schemas import Status
 
 __all__ = ["RtcClient"]
+
+_log = logging.getLogger(__name__)
 
 
 def _newer(msg: CommandMessage, latest: CommandMessage | None) -> bool:
@@ -57,10 +66,17 @@ class RtcClient:
         Zenoh endpoints of the daemon (or of a router).
     config_file : str, optional
         A json5 Zenoh configuration instead of the defaults.
+    basis : str
+        The modal basis of this DM's low-order channel ("zernike-noll", "disk-harmonics" or "user"):
+        commands in another are refused.
     """
 
-    def __init__(self, instrument: str = "sim", connect: list[str] | None = None, config_file: str | None = None):
+    def __init__(self, instrument: str = "sim", connect: list[str] | None = None, config_file: str | None = None,
+                 basis: str = "zernike-noll"):
+        if basis not in COMMAND_BASES:
+            raise ValueError(f"basis must be one of {', '.join(COMMAND_BASES)}, got {basis!r}")
         self.instrument = instrument
+        self.basis = basis
         # the endpoints given, else the session file's (its router and login), else the local daemon's
         self._config = make_config(listen=[], connect=connect or ([] if config_file else [DEFAULT_ENDPOINT]),
                                    config_file=config_file)
@@ -69,7 +85,9 @@ class RtcClient:
         self._queue: queue.Queue = queue.Queue(maxsize=1024)
         self._lock = threading.Lock()
         self.latest_command: CommandMessage | None = None
-        self.bad_commands = 0
+        self.bad_commands = 0  # undecodable, or in another basis than ``basis``
+        self.last_refusal: str | None = None  # why the last bad command was refused
+        self._reasons_logged: set[str] = set()
         self.daemon_epochs = 0  # daemon runs followed (1 after the first command)
         self.camera_epoch: int | None = None
         self._next_frame_id = 1
@@ -99,8 +117,13 @@ class RtcClient:
         att = sample.attachment
         try:
             msg = decode_command(sample.payload.to_bytes(), None if att is None else att.to_bytes())
-        except WireError:
+            check_command_basis(msg, self.basis)
+        except WireError as e:
             self.bad_commands += 1
+            self.last_refusal = str(e)
+            if e.reason not in self._reasons_logged:  # once per reason: a stream of them must not flood the log
+                self._reasons_logged.add(e.reason)
+                _log.warning("lowfc/%s/dm/command refused: %s", self.instrument, e)
             return
         with self._lock:
             if _newer(msg, self.latest_command):

@@ -120,6 +120,8 @@ class CorrectionService:
             c = np.asarray(c, dtype=np.float64)
             if c.shape != (self.pipeline.num_modes,) or not np.all(np.isfinite(c)):
                 raise ValueError(f"{c.shape} coefficients")
+            if dm.get("basis", "zernike-noll") != self.daemon.basis:  # a state file before bases: Zernike
+                raise ValueError(f"{dm.get('basis')!r} modes, this instrument's are {self.daemon.basis}")
             if dm.get("first_noll", self.instrument.first_noll) != self.instrument.first_noll:
                 raise ValueError(f"modes from Noll {dm.get('first_noll')}, this instrument's from "
                                  f"{self.instrument.first_noll}")
@@ -147,7 +149,7 @@ class CorrectionService:
                    "leak": self.pipeline.controller.leak,
                    "first_step_gain": self.pipeline.controller.first_step_gain, "model": getattr(td, "model_name", None),
                    "dm": {"epoch": epoch, "command_id": command_id, "command_rad": command.tolist(),
-                          "units": "rad", "basis": "zernike-noll", "first_noll": self.instrument.first_noll}}
+                          "units": "rad", "basis": self.daemon.basis, "first_noll": self.instrument.first_noll}}
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
         with os.fdopen(fd, "w") as f:
             json.dump(doc, f)

@@ -39,8 +39,10 @@ class LoopHealth(Health):
 
 
 class ModesStatus(_Doc):
-    basis: str = Field(description="zernike-noll")
-    first_noll: int = Field(description="Noll index of the first corrected mode")
+    basis: str = Field(description="the DM's modal basis, that of every coefficient vector: zernike-noll, "
+                                   "disk-harmonics or user")
+    first_noll: int = Field(description="Noll index of the first corrected mode (Zernike modes; 2, meaning nothing, "
+                                        "in the other bases)")
     count: int = Field(description="corrected modes: the length of every coefficient vector")
 
 

@@ -5,6 +5,8 @@ Instrument, and publishes frames on ``lowfc/<inst>/camera/frame`` at a set rate,
 of the command in effect during the exposure (``dm_command_id``, with that command's
 ``dm_command_epoch``), its own ``camera_epoch`` (a boot id: frame_id counts from 1 in each), a
 slowly drifting aberration (random walk, rad rms per sqrt(s)) and the preset's detector noise.
+A command it cannot apply (undecodable, in another modal basis than its instrument's DM, with
+another number of modes) is refused: counted in ``bad_commands``, the reason in ``last_refusal``.
 """
 
 from __future__ import annotations
@@ -16,9 +18,10 @@ import time
 import numpy as np
 import zenoh
 
-from .daemon.codec import WireError, decode_command, encode_frame
+from .daemon.codec import WireError, check_command_basis, decode_command, encode_frame
 from .daemon.zenoh_config import close_session, declare_loop_publisher, key
 from .optics.instrument import Instrument
+from .optics.modes import basis_name
 
 __all__ = ["Simulator", "daemon_configuration"]
 
@@ -67,6 +70,7 @@ class Simulator:
         self.bursts = 0
         self.instrument = instrument
         self._config_id = instrument.config.config_id  # on every frame: the daemon refuses another instrument's
+        self.basis = basis_name(instrument.config.dm)  # a command in another basis is refused
         self.name = instrument_name
         self.rate_hz = float(rate_hz)
         self.drift = float(drift_rad_per_sqrt_s)
@@ -78,7 +82,8 @@ class Simulator:
         self.command_epoch = None  # the daemon_epoch of the command in effect
         self.camera_epoch: int | None = None
         self.commands_received = 0
-        self.bad_commands = 0
+        self.bad_commands = 0  # refused: undecodable, another basis, another number of modes
+        self.last_refusal: str | None = None  # why the last one was
         self.frame_id = 0
         self._stop = threading.Event()
         self._session = None
@@ -111,10 +116,13 @@ class Simulator:
         att = sample.attachment
         try:
             msg = decode_command(sample.payload.to_bytes(), None if att is None else att.to_bytes())
+            check_command_basis(msg, self.basis)
             if msg.coefficients_rad.shape != (self.instrument.num_modes,):
-                raise WireError("size", f"command has {msg.coefficients_rad.size} modes")
-        except WireError:
+                raise WireError("size", f"DM command {msg.command_id} has {msg.coefficients_rad.size} modes; this "
+                                        f"instrument's DM has {self.instrument.num_modes}: refused")
+        except WireError as e:
             self.bad_commands += 1
+            self.last_refusal = str(e)
             return
         with self._lock:
             self._pending = (msg.command_id, msg.daemon_epoch, msg.coefficients_rad)

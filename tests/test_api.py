@@ -146,6 +146,7 @@ def test_the_state_file_keeps_the_dm_offset_and_a_bad_one_is_ignored(settings):
         svc.save_state()
     saved = json.loads(settings.state_file.read_text())["dm"]
     assert saved["epoch"] == "run-a" and saved["command_id"] == 7 and np.allclose(saved["command_rad"], 0.01)
+    assert saved["basis"] == "zernike-noll" and saved["first_noll"] == 2
     with TestClient(create_app(settings)) as c:  # a restart takes it over (not published)
         assert np.allclose(c.app.state.service.pipeline.command_rad, 0.01)
         assert c.get("/status").json()["commands_out"] == 0
@@ -154,3 +155,9 @@ def test_the_state_file_keeps_the_dm_offset_and_a_bad_one_is_ignored(settings):
     settings.state_file.write_text(json.dumps(doc))
     with TestClient(create_app(settings)) as c:  # an unusable offset: zero, and an event says why
         assert not np.any(c.app.state.service.pipeline.command_rad)
+    doc["dm"]["command_rad"], doc["dm"]["basis"] = [0.01] * 20, "disk-harmonics"  # another DM's modes
+    settings.state_file.write_text(json.dumps(doc))
+    with TestClient(create_app(settings)) as c:
+        svc = c.app.state.service
+        assert not np.any(svc.pipeline.command_rad)
+        assert any("'disk-harmonics' modes, this instrument's are zernike-noll" in e.message for e in svc._start_events)

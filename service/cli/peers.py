@@ -58,9 +58,13 @@ def sim(
                                                burst_rms_rad=burst_rms), Simulator.start, connect, zenoh_config)
     try:
         typer.echo(f"lowfc sim: {inst.config.name} at {rate} Hz on lowfc/{instrument}/camera/frame")
+        refused = 0
         while not done.wait(1.0):
             typer.echo(f"frame {simulator.frame_id}  command {simulator.command_id}  "
                        f"residual {simulator.residual_rms_rad:.4f} rad rms")
+            if simulator.bad_commands > refused:
+                refused = simulator.bad_commands
+                typer.echo(f"lowfc sim: {refused} DM commands refused, the last: {simulator.last_refusal}", err=True)
     finally:
         simulator.stop()
 

@@ -7,6 +7,7 @@ from ..control.limits import LoopLimits
 from ..control.pipeline import Pipeline
 from ..estimators import FrameCalibration, make_estimator, registry
 from ..optics.instrument import Instrument
+from ..optics.modes import basis_name
 from .daemon import Daemon
 
 __all__ = ["available_algorithms", "build_pipeline", "build_daemon", "selectable_algorithms"]
@@ -30,10 +31,6 @@ def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: f
     the plausibility limits and watchdogs ``limits`` (default: the safe defaults); ``camera`` and
     ``raw_shape``: a raw camera's calibration (``lowfc.files.camera_files``), None where the camera's
     frames are the estimators' already."""
-    if instrument.config.dm.basis != "zernike":
-        raise ValueError(f"the daemon's commands and telemetry are Zernike modes (basis zernike-noll); this "
-                         f"instrument's DM runs {instrument.config.dm.basis}: other bases are for lowfc replay "
-                         "and the estimators for now")
     algs = available_algorithms(instrument)
     estimators = {a: make_estimator(a, instrument) for a in algs}
     estimators.update(extra_estimators or {})
@@ -59,7 +56,7 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, hea
         return {"instrument": instrument_name, "preset": cfg.name, "config_id": cfg.config_id,
                 "frame_shape": list(pipeline.raw_shape),  # what the camera must send
                 "dtypes": list(pipeline.accepted_dtypes),
-                "modes": {"basis": "zernike-noll", "first_noll": instrument.first_noll, "count": instrument.num_modes},
+                "modes": {"basis": basis_name(cfg.dm), "first_noll": instrument.first_noll, "count": instrument.num_modes},
                 "algorithms": selectable_algorithms(pipeline, instrument)}
 
     def configuration():
@@ -67,5 +64,5 @@ def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, hea
                 "config": cfg.model_dump(mode="json")}
 
     return Daemon(instrument_name, pipeline, zenoh_config, describe=describe, configuration=configuration,
-                  first_noll=instrument.first_noll,
+                  first_noll=instrument.first_noll, basis=basis_name(cfg.dm),
                   frame_peak=instrument.unocculted_peak, heartbeat_timeout_s=heartbeat_timeout_s)

@@ -10,9 +10,11 @@ restart, frame_id may count from 1 again), ``camera`` and ``instrument_config`` 
 
 A DM command is float64 little-endian modal coefficients with the attachment ``command_id``
 (increasing within a daemon epoch), ``daemon_epoch`` (the daemon's boot id), ``frame_id`` (the
-frame it answers), ``basis`` ("zernike-noll"), ``first_noll``, ``units`` ("rad"), ``kind``
-("absolute": the whole low-order offset, so a lost message heals itself), ``algorithm``,
-``gain``, ``t_pub_ns``.
+frame it answers), ``basis`` (the DM's modal basis: "zernike-noll", "disk-harmonics" or "user",
+``COMMAND_BASES``), ``first_noll`` (the Noll index of the first mode: meaningful for "zernike-noll"
+only, 2 for the others), ``units`` ("rad"), ``kind`` ("absolute": the whole low-order offset, so a
+lost message heals itself), ``algorithm``, ``gain``, ``t_pub_ns``. Decoding accepts any of the
+bases; a receiver checks that a command's basis is its DM's (``check_command_basis``).
 
 Decoding never trusts its input: every defect, whatever the bytes, raises ``WireError`` (and
 nothing else) with a short ``reason`` code (counted by the daemon) and a message that says what
@@ -27,10 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["WireError", "FrameMessage", "CommandMessage", "FRAME_DTYPES", "MAX_ATTACHMENT_BYTES", "encode_frame",
-           "decode_frame", "encode_command", "decode_command"]
+__all__ = ["WireError", "FrameMessage", "CommandMessage", "COMMAND_BASES", "FRAME_DTYPES", "MAX_ATTACHMENT_BYTES",
+           "check_command_basis", "encode_frame", "decode_frame", "encode_command", "decode_command"]
 
 FRAME_DTYPES = {"uint16": "<u2", "int32": "<i4", "float32": "<f4", "float64": "<f8"}
+#: The modal bases of a DM command on the wire (``lowfc.optics.modes.basis_name`` of a DM configuration).
+COMMAND_BASES = ("zernike-noll", "disk-harmonics", "user")
 MAX_ATTACHMENT_BYTES = 65536
 _MAX_SIDE = 4096
 _INT64_MAX = 2**63 - 1
@@ -183,7 +187,7 @@ class CommandMessage:
     gain: float
     t_pub_ns: int
     daemon_epoch: int | str | None = None
-    basis: str = "zernike-noll"
+    basis: str = "zernike-noll"  # one of COMMAND_BASES: the sending daemon's DM basis
     units: str = "rad"
     kind: str = "absolute"
 
@@ -206,9 +210,22 @@ def decode_command(payload: bytes, attachment: bytes | None) -> CommandMessage:
     c = np.frombuffer(payload, dtype="<f8").astype(np.float64)
     if not np.all(np.isfinite(c)):
         raise WireError("non-finite", "a DM command has NaN or infinite coefficients")
-    for key, want in (("basis", "zernike-noll"), ("units", "rad"), ("kind", "absolute")):
+    basis = meta.get("basis")
+    if not isinstance(basis, str) or basis not in COMMAND_BASES:
+        raise WireError("attachment-malformed", f"DM command 'basis' must be one of {', '.join(map(repr, COMMAND_BASES))}, "
+                                                f"got {_short(basis)}")
+    for key, want in (("units", "rad"), ("kind", "absolute")):
         if meta.get(key) != want:
             raise WireError("attachment-malformed", f"DM command {key!r} must be {want!r}, got {_short(meta.get(key))}")
     return CommandMessage(_int(meta, "command_id", what), _int(meta, "frame_id", what, required=False), c,
                           _int(meta, "first_noll", what), _text(meta, "algorithm", what) or "",
-                          _float(meta, "gain", what), _int(meta, "t_pub_ns", what), _epoch(meta, "daemon_epoch", what))
+                          _float(meta, "gain", what), _int(meta, "t_pub_ns", what), _epoch(meta, "daemon_epoch", what),
+                          basis=basis)
+
+
+def check_command_basis(msg: CommandMessage, basis: str) -> None:
+    """WireError (reason 'basis') unless ``msg`` is in ``basis``, the receiver's DM basis: coefficients of
+    another basis applied to this DM would be another wavefront."""
+    if msg.basis != basis:
+        raise WireError("basis", f"DM command {msg.command_id} is in the {msg.basis} basis; this DM's modes are "
+                                 f"{basis}: refused (is the daemon serving another instrument?)")

@@ -32,7 +32,13 @@ import zenoh
 
 from ..control.pipeline import Pipeline, PipelineEvent, StepResult
 from . import systemd
-from .codec import CommandMessage, WireError, decode_frame, encode_command
+from .codec import (
+    COMMAND_BASES,
+    CommandMessage,
+    WireError,
+    decode_frame,
+    encode_command,
+)
 from .history import TelemetryHistory
 from .zenoh_config import close_session, declare_loop_publisher, key
 
@@ -131,6 +137,8 @@ class Daemon:
     zenoh_config : zenoh.Config
     describe : callable returning a dict
         Static part of the status document (instrument, preset, modes...).
+    first_noll, basis : int, str
+        The ``first_noll`` and ``basis`` (``codec.COMMAND_BASES``) of its DM commands: the instrument's modes.
     configuration : callable returning a dict, or None
         The ``config`` queryable's document: the instrument configuration the loop runs (a simulator
         renders it: ``lowfc sim`` without ``--preset``).
@@ -143,8 +151,11 @@ class Daemon:
 
     def __init__(self, instrument: str, pipeline: Pipeline, zenoh_config, describe=None, first_noll: int = 2,
                  frame_peak: float | None = None, frame_interval_s: float = 0.25, heartbeat_timeout_s: float = 5.0,
-                 configuration=None):
+                 configuration=None, basis: str = "zernike-noll"):
+        if basis not in COMMAND_BASES:
+            raise ValueError(f"the daemon's modal basis must be one of {', '.join(COMMAND_BASES)}, got {basis!r}")
         self.instrument = instrument
+        self.basis = basis  # the ``basis`` of its DM commands
         self.pipeline = pipeline
         self.epoch = time.time_ns()  # this run's boot id: the daemon_epoch of its commands
         pipeline.epoch = self.epoch
@@ -304,7 +315,8 @@ class Daemon:
 
     def publish_command(self, result: StepResult) -> None:
         msg = CommandMessage(result.command_id, result.frame_id, result.command_rad, self.first_noll,
-                             self.pipeline.algorithm, self.pipeline.controller.gain, time.time_ns(), self.epoch)
+                             self.pipeline.algorithm, self.pipeline.controller.gain, time.time_ns(), self.epoch,
+                             basis=self.basis)
         payload, att = encode_command(msg)
         self._pub_cmd.put(payload, attachment=att)
 

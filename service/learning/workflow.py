@@ -250,11 +250,13 @@ def _epoch_printer(console):
 def _new_card(name: str, cfg, inst, norm, data: dict, settings, result, symmetries, flip_group, command,
               t0: float) -> dict:
     """The card of a model just trained (``ModelCard``'s fields, before the weights' hash)."""
+    from ..optics.modes import basis_name
+
     sets = data.get("datasets", [data])  # one record per dataset trained on
     card = {
         "name": name, "algorithm": "td", "preset": cfg.name, "instrument": cfg.model_dump(mode="json"),
         "coronagraph": cfg.coronagraph.kind,
-        "modes": {"basis": "zernike-noll", "first_noll": inst.first_noll, "num_modes": inst.num_modes, "units": "rad"},
+        "modes": {"basis": basis_name(cfg.dm), "first_noll": inst.first_noll, "num_modes": inst.num_modes, "units": "rad"},
         "frame_shape": list(inst.frame_shape), "normalisation": norm.to_dict(),
         "inputs": {"frames": f"(B, {norm.channels}, ny, nx): channel 0 the current frame, 1 the previous, normalised"
                              + (", 2 their difference" if norm.channels == 3 else ""),

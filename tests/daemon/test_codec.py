@@ -6,6 +6,7 @@ import pytest
 from lowfc.daemon.codec import (
     CommandMessage,
     WireError,
+    check_command_basis,
     decode_command,
     decode_frame,
     encode_command,
@@ -62,6 +63,30 @@ def test_commands_round_trip():
         decode_command(payload[:-1], att)
     with pytest.raises(WireError, match="'kind' must be 'absolute'"):
         decode_command(payload, json.dumps({**meta, "kind": "delta"}).encode())
+
+
+def test_a_zernike_command_is_the_bytes_it_always_was():
+    msg = CommandMessage(7, 41, np.array([0.5, -0.25]), 2, "2f2f", 0.5, 99, daemon_epoch=1234)
+    payload, att = encode_command(msg)
+    assert payload == np.array([0.5, -0.25], "<f8").tobytes()
+    assert att == (b'{"command_id": 7, "daemon_epoch": 1234, "frame_id": 41, "basis": "zernike-noll", "first_noll": 2, '
+                   b'"units": "rad", "kind": "absolute", "algorithm": "2f2f", "gain": 0.5, "t_pub_ns": 99, '
+                   b'"num_modes": 2}')
+
+
+def test_commands_carry_their_basis_and_a_receiver_refuses_another():
+    dh = CommandMessage(3, 2, np.zeros(35), 2, "ff", 0.5, 99, basis="disk-harmonics")
+    payload, att = encode_command(dh)
+    back = decode_command(payload, att)
+    assert back.basis == "disk-harmonics" and json.loads(att)["basis"] == "disk-harmonics"
+    check_command_basis(back, "disk-harmonics")  # its own basis: taken
+    with pytest.raises(WireError, match="DM command 3 is in the disk-harmonics basis; this DM's modes are "
+                                        "zernike-noll: refused") as err:
+        check_command_basis(back, "zernike-noll")
+    assert err.value.reason == "basis"
+    for bad in ("zernike", "fourier", 3, None):
+        with pytest.raises(WireError, match="'basis' must be one of 'zernike-noll', 'disk-harmonics', 'user', got"):
+            decode_command(payload, json.dumps({**json.loads(att), "basis": bad}).encode())
 
 
 def test_epochs_travel_with_frames_and_commands():

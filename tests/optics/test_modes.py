@@ -1,4 +1,5 @@
-"""The DM's modal bases: Zernike and disk harmonics, orthonormal on the pupil, each mode odd or even."""
+"""The DM's modal bases: Zernike and disk harmonics, orthonormal on the pupil, each mode odd or even; the wire's
+names of them."""
 
 import numpy as np
 import pytest
@@ -57,8 +58,9 @@ def test_a_mixed_mode_is_refused_and_the_fields_that_do_not_apply_too():
         DMConfig(basis="fourier")
 
 
-def test_only_ff_and_2f2f_run_in_disk_harmonics_and_the_daemon_says_so():
-    from lowfc.daemon.build import build_pipeline
+def test_ff_runs_in_disk_harmonics_and_so_does_the_daemon():
+    from lowfc.daemon.build import build_daemon, build_pipeline
+    from lowfc.daemon.zenoh_config import make_config
     from lowfc.estimators import make_estimator
 
     inst = instrument_from_spec("keck-osiris-k")
@@ -75,8 +77,9 @@ def test_only_ff_and_2f2f_run_in_disk_harmonics_and_the_daemon_says_so():
     assert np.abs(np.delete(got, [1, 3])).max() < 0.01
     with pytest.raises(ValueError, match="the model-based fit works in Zernike modes"):
         make_estimator("model", inst)
-    with pytest.raises(ValueError, match="the daemon's commands and telemetry are Zernike modes"):
-        build_pipeline(inst)
+    assert sorted(build_pipeline(inst).estimators) == ["2f2f", "ff"]  # the loop builds (tests/daemon runs it)
+    daemon = build_daemon("dh", inst, make_config(listen=[], connect=[]))  # not started: no session
+    assert daemon.basis == "disk-harmonics" and daemon.status()["modes"]["basis"] == "disk-harmonics"
 
 
 def test_a_user_basis_from_a_file_is_the_basis_it_holds(tmp_path):
@@ -107,3 +110,11 @@ def test_a_user_basis_from_a_file_is_the_basis_it_holds(tmp_path):
         instrument_from_spec("subaru-vampires", ["pupil_px=64", "dm.basis=user", f"dm.basis_path={tmp_path / 'small.npy'}"])
     with pytest.raises(ValidationError, match="give dm.basis user and dm.basis_path together"):
         DMConfig(basis="user")
+
+
+def test_every_basis_has_its_name_on_the_wire():
+    from lowfc.daemon.codec import COMMAND_BASES
+    from lowfc.optics.modes import BASES, basis_name
+
+    names = [basis_name(DMConfig(basis=b, basis_path="m.npy" if b == "user" else None)) for b in BASES]
+    assert names == ["zernike-noll", "disk-harmonics", "user"] and tuple(names) == COMMAND_BASES
