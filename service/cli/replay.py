@@ -66,7 +66,7 @@ def replay(
         if run:
             seq = sequence_from_iteration_run(source, inst, map_extent)
         runnable = tuple(n for n in names() if not spec(n).needs_td_model and spec(n).applies_to(
-            inst.config.coronagraph.kind) and (n != "model" or inst.config.dm.basis == "zernike"))
+            inst.config.coronagraph.kind) and (n != "model" or inst.config.dm.basis != "user"))
         default = [a for a in ("ff", "2f2f", "model") if a in runnable][:1]
         algs = _choose(algorithm, runnable) or tuple(default)
         if not algs:

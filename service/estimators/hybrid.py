@@ -27,6 +27,10 @@ class Hybrid(Estimator):
         if tuple(td.frame_shape) != tuple(model.frame_shape) or td.num_modes != model.num_modes:
             raise ValueError(f"TD ({td.frame_shape}, {td.num_modes} modes) and the model ({model.frame_shape}, "
                              f"{model.num_modes} modes) do not describe the same loop")
+        td_modes = getattr(getattr(td, "card", None), "modes", None)  # a loaded model's card says its basis
+        if td_modes is not None and td_modes.basis != model.op.basis:
+            raise ValueError(f"TD's model estimates {td_modes.basis} modes, the model-based fit {model.op.basis} "
+                             "modes: not the same loop")
         if switch_rms_rad <= 0:
             raise ValueError(f"switch_rms_rad must be positive, got {switch_rms_rad}")
         super().__init__(td.frame_shape, td.num_modes, td.first_noll)

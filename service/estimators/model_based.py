@@ -55,7 +55,11 @@ tries the points ``saddle_step_rad`` away along each even mode, both signs, and 
 best if it fits better (``info['saddle_escape']``); the twin it may pick is told apart by the
 next DM change.
 
-Extra modes (``extra_noll``, Noll 22-45 say) are fitted beside the corrected ones so that
+The modes are the DM's: Zernike modes or disk harmonics (``dm.basis``; ``lowfc.optics.modes``), each
+odd or even under r -> -r (which the twins and the saddle need). A user basis, a cube sampled on the
+pupil grid only, cannot be carried on the coarser grid below: the fit refuses it.
+
+Extra modes (``extra_noll``, Noll 22-45 say; Zernike modes only) are fitted beside the corrected ones so that
 higher orders the DM does not correct do not bias them; they are reported in
 ``info['extra_rad']`` and not corrected (to correct them, give the DM those modes).
 
@@ -76,6 +80,7 @@ from dataclasses import dataclass, replace
 import hcipy
 import numpy as np
 
+from ..optics.modes import basis_name, make_modes, mode_parity
 from ..optics.propagator import BatchedPropagator
 from ..optics.zernike import make_zernike_modes, noll_parity
 from .base import Estimator, ModalEstimate, diversity_probe
@@ -123,9 +128,12 @@ class FieldOperator:
     Z : (pupil samples, modes) float32, corrected modes first, then the extra ones
     channels : incoherent channels summed into the image
     num_corrected : modes the DM corrects (the first of Z's columns)
-    noll : Noll index of each column of Z
+    noll : Noll index of each column of Z in Zernike modes; in another basis, first_noll (2) + the
+        column's index, as the wire counts the coefficients
     peak : unocculted, unaberrated peak pixel power (the model-error floor's unit)
     pupil_px : pupil samples across D of the model
+    basis : the modes' basis as the wire names it (``lowfc.optics.modes.basis_name``)
+    parity : 'odd' or 'even' under r -> -r, each column of Z
     """
 
     shape: tuple[int, int]
@@ -135,6 +143,8 @@ class FieldOperator:
     noll: tuple[int, ...]
     peak: float
     pupil_px: int
+    basis: str
+    parity: tuple[str, ...]
 
     @property
     def num_fitted(self) -> int:
@@ -143,7 +153,7 @@ class FieldOperator:
     @property
     def even(self) -> np.ndarray:
         """True for the modes even under r -> -r (their signs flip in the twin image)."""
-        return np.array([noll_parity(j) == "even" for j in self.noll])
+        return np.array([p == "even" for p in self.parity])
 
     def fields(self, C: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per channel, camera fields E (pixels, B) and pupil phasors f (samples, B) of coefficients C (B, modes).
@@ -244,42 +254,70 @@ def operator_key(config, **params) -> str:
     return hashlib.sha256(repr(what).encode()).hexdigest()[:32]
 
 
+def _check_basis(config) -> None:
+    """The model-based fit's modal bases: Zernike and disk harmonics (functions it can evaluate on its grid)."""
+    if config.dm.basis == "user":
+        raise ValueError(f"the model-based fit evaluates its modes on its own, coarser grid; a user basis "
+                         f"(dm.basis_path {config.dm.basis_path}) is sampled on the pupil grid only: use ff or 2f2f")
+
+
+def _fitted_modes(config, n_fitted: int, grid, evaluate_on=None) -> np.ndarray:
+    """The first ``n_fitted`` modes of the DM's basis on ``grid`` (or, normalised there, on ``evaluate_on``):
+    the corrected ones (``make_modes``'s), and in Zernike modes the extra ones after them, one orthonormal set."""
+    dm = config.dm
+    if n_fitted == dm.num_modes:
+        return make_modes(dm, grid, evaluate_on=evaluate_on)
+    return make_zernike_modes(n_fitted, grid, dm.first_noll, evaluate_on=evaluate_on)
+
+
 def build_field_operator(config, *, pupil_px: int | None = 64, extra_noll: tuple[int, int] | None = None,
                          polychromatic: bool = False, rtol: float = 1e-3, seed: int = 0) -> FieldOperator:
-    """The FieldOperator of an InstrumentConfig.
+    """The FieldOperator of an InstrumentConfig, its DM in Zernike modes or disk harmonics (a user basis
+    is refused: its cube is sampled on the pupil grid only).
 
     The pupil (amplitude, stop, masks) is modelled at the configuration's own sampling; the
     pupil phasor exp(i Z c), smooth, is carried on a coarser grid of ``pupil_px`` samples across
     D and interpolated bilinearly onto it (folded into P), which bounds the time per frame
-    (None: no coarser grid). Built once, in seconds: one propagation per pupil sample and a
-    low-rank factorisation.
+    (None: no coarser grid). The modes there are the same functions with the pupil grid's
+    normalisation (``make_modes``'s ``evaluate_on``), so that a coefficient is rad rms over the
+    instrument's pupil either way. Built once, in seconds: one propagation per pupil sample and a
+    low-rank factorisation. ``extra_noll`` (Zernike modes only) adds the Noll range to the fit.
     """
     from ..optics.grids import make_symmetric_pupil_grid
     from ..optics.instrument import build_optical_system
 
     if config.pupil.kind == "user":
         raise ValueError("a user pupil array is not supported by the model-based estimator yet")
+    _check_basis(config)
     system = build_optical_system(config)
     fine = np.flatnonzero(system.pupil.ravel() > 0)
     first = config.dm.first_noll
     n_corr = config.dm.num_modes
     noll = list(range(first, first + n_corr))
     if extra_noll is not None:
+        if config.dm.basis != "zernike":
+            raise ValueError(f"extra_noll {extra_noll} names Zernike modes; this DM's modes are "
+                             f"{basis_name(config.dm)}: fit no extra modes (extra_noll None)")
         lo, hi = int(extra_noll[0]), int(extra_noll[1])
         if lo > hi or lo < first + n_corr:
             raise ValueError(f"extra_noll {extra_noll}: the extra modes must follow the corrected Noll "
                              f"{first}-{first + n_corr - 1} and be an increasing range")
         noll += list(range(lo, hi + 1))
     pick = [j - first for j in noll]
+    n_fitted = max(noll) - first + 1
     if pupil_px is None or int(pupil_px) >= system.num_pupil_px:
         interp, model_px = None, system.num_pupil_px
-        Z = make_zernike_modes(max(noll) - first + 1, system.pupil_grid, first)[pick][:, fine]
+        Z = _fitted_modes(config, n_fitted, system.pupil_grid)[pick][:, fine]
     else:
         model_px = int(pupil_px)
         coarse = make_symmetric_pupil_grid(model_px)
         interp, support = _bilinear(system.pupil_grid, fine, coarse)
-        Z = make_zernike_modes(max(noll) - first + 1, system.pupil_grid, first, evaluate_on=coarse)[pick][:, support]
+        Z = _fitted_modes(config, n_fitted, system.pupil_grid, evaluate_on=coarse)[pick][:, support]
     Z = np.ascontiguousarray(Z.T.astype(np.float32))
+    if config.dm.basis == "zernike":
+        parity = tuple(noll_parity(j) for j in noll)
+    else:  # from the modes themselves, on the pupil grid, as the Instrument's
+        parity = tuple(mode_parity(make_modes(config.dm, system.pupil_grid), tuple(system.pupil_grid.shape)))
     if polychromatic:
         bands = list(zip(np.asarray(system.wavelengths, float), np.asarray(system.weights, float)))
     else:
@@ -305,7 +343,8 @@ def build_field_operator(config, *, pupil_px: int | None = 64, extra_noll: tuple
     mono = replace(system, wavelengths=np.ones(1), weights=np.ones(1))
     flat = BatchedPropagator(mono).images(np.zeros((1, system.pupil_grid.size)), coronagraph=False)
     return FieldOperator(shape=tuple(system.camera_shape), Z=Z, channels=tuple(channels), num_corrected=n_corr,
-                         noll=tuple(noll), peak=float(flat.max()), pupil_px=model_px)
+                         noll=tuple(noll), peak=float(flat.max()), pupil_px=model_px, basis=basis_name(config.dm),
+                         parity=parity)
 
 
 @dataclass
@@ -428,10 +467,8 @@ class ModelBased(Estimator):
         """
         if seed_with not in SEED_WITH:
             raise ValueError(f"seed_with must be one of {SEED_WITH}, got {seed_with!r}")
-        if (config or instrument.config).dm.basis != "zernike":
-            raise ValueError(f"the model-based fit works in Zernike modes; this instrument's DM runs "
-                             f"{(config or instrument.config).dm.basis} (dm.basis): use ff or 2f2f")
         cfg = instrument.config if config is None else config
+        _check_basis(cfg)
         params = dict(pupil_px=pupil_px, extra_noll=extra_noll, polychromatic=polychromatic, rtol=rtol)
         key = None if operator_store is None else operator_key(cfg, **params)
         op = None if key is None else operator_store.get(key)

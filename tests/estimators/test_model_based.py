@@ -249,3 +249,44 @@ def test_on_a_lyot_2f2f_seeds_the_fit_and_a_start_that_explains_nothing_has_a_ru
         ModelBased.from_instrument(Instrument(tiny_config(), seed=0), pupil_px=32, seed_with="2f2f")
     with pytest.raises(ValueError, match="seed_with"):
         ModelBased.from_instrument(lyot, pupil_px=32, seed_with="td")
+
+
+def test_in_disk_harmonics_the_fit_recovers_the_aberration_as_in_zernike_modes(tmp_path):
+    """keck-osiris-k (no coronagraph, 35 disk harmonics over 11.3/10.9 D) and the same instrument in 35
+    Zernike modes, the fit's phasor on a 32-px grid (the modes evaluated there with the 64-px pupil's
+    normalisation): its images are the propagator's, one frame pair gives a known aberration back, and
+    a closed loop converges, in disk harmonics as well as in Zernike modes."""
+    from lowfc.files import instrument_from_spec
+    from lowfc.files.operator_store import OperatorStore
+
+    found = {}
+    for basis, over in (("disk-harmonics", []), ("zernike-noll", ["dm.basis=zernike"])):
+        inst = instrument_from_spec("keck-osiris-k", over, seed=0)  # its detector noise seeded
+        est = ModelBased.from_instrument(inst, pupil_px=32, streams=64)
+        op = est.op
+        assert op.basis == basis and op.pupil_px == 32 and list(op.parity) == list(inst.mode_parity)
+        rng = np.random.default_rng(12)
+        for rms, tol in ((0.05, 2e-3), (0.5, 3e-2)):
+            c = inst.random_aberration(rms, rng)
+            ref = inst.images(c[None])[0].ravel().astype(np.float64)
+            assert np.linalg.norm(op.images(c[None])[:, 0] - ref) / np.linalg.norm(ref) < tol, (basis, rms)
+        c, d = inst.random_aberration(0.3, rng), inst.random_aberration(0.1, rng)
+        cur, prev = (inst.images(x[None])[0].astype(np.float64) for x in (c, c - d))
+        one = np.linalg.norm(est.estimate(cur, prev, d).coefficients_rad - c)
+        initial = np.array([inst.random_aberration(r, rng) for r in (0.2, 0.4, 0.6, 0.8)])
+        loop = run_trials(inst, est, initial, LoopSettings(iterations=12, gain=0.6))
+        noisy = run_trials(inst, est, initial, LoopSettings(iterations=12, gain=0.6, noise=True))
+        assert loop.rejected_frames == 0 and noisy.rejected_frames == 0
+        found[basis] = (one, loop.final_rms_rad.max(), noisy.final_rms_rad.max(), loop.final_rms_rad.mean(),
+                        noisy.final_rms_rad.mean())
+        if basis == "disk-harmonics":  # kept and read back with its basis and parity
+            store = OperatorStore(tmp_path)
+            store.put("dh", op)
+            back = store.get("dh")
+            assert (back.basis, back.parity, back.noll) == (op.basis, op.parity, op.noll)
+    dh, zern = found["disk-harmonics"], found["zernike-noll"]
+    assert dh[0] < 0.05 and dh[1] < 0.01 and dh[2] < 0.04, found  # 0.3 rad in one pair; floors of the loops
+    assert zern[0] < 0.05 and zern[1] < 0.02 and zern[2] < 0.05, found
+    assert dh[3] <= 1.5 * zern[3] and dh[4] <= 1.5 * zern[4], found  # on average no worse than in Zernike modes
+    with pytest.raises(ValueError, match="extra_noll .* names Zernike modes; this DM's modes are disk-harmonics"):
+        build_field_operator(instrument_from_spec("keck-osiris-k").config, extra_noll=(37, 40))

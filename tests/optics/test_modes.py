@@ -75,8 +75,6 @@ def test_ff_runs_in_disk_harmonics_and_so_does_the_daemon():
     # F&F's own linearisation, as in Zernike modes (0.042 and 0.033 there)
     assert got[1] == pytest.approx(0.05, rel=0.15) and got[3] == pytest.approx(0.03, rel=0.3)
     assert np.abs(np.delete(got, [1, 3])).max() < 0.01
-    with pytest.raises(ValueError, match="the model-based fit works in Zernike modes"):
-        make_estimator("model", inst)
     assert sorted(build_pipeline(inst).estimators) == ["2f2f", "ff"]  # the loop builds (tests/daemon runs it)
     daemon = build_daemon("dh", inst, make_config(listen=[], connect=[]))  # not started: no session
     assert daemon.basis == "disk-harmonics" and daemon.status()["modes"]["basis"] == "disk-harmonics"
@@ -101,6 +99,8 @@ def test_a_user_basis_from_a_file_is_the_basis_it_holds(tmp_path):
     frame = zern.images(c)[0]
     np.testing.assert_allclose(make_estimator("ff", user).estimate(frame).coefficients_rad,
                                make_estimator("ff", zern).estimate(frame).coefficients_rad, atol=1e-3)  # piston apart
+    with pytest.raises(ValueError, match="a user basis .* is sampled on the pupil grid only: use ff or 2f2f"):
+        make_estimator("model", user)  # the fit carries its modes on a coarser grid of its own
     mixed = (zern.modes[0] + zern.modes[3]).reshape(1, n, n)  # tip + defocus: neither odd nor even
     np.save(tmp_path / "mixed.npy", np.concatenate([mixed, zern.modes[1:].reshape(-1, n, n)]))
     with pytest.raises(InstrumentFileError, match="mixed.npy: mode 0 is neither odd nor even"):
