@@ -1,4 +1,5 @@
-"""The DM's modal bases: Zernike and disk harmonics, orthonormal on the pupil, each mode odd or even."""
+"""The DM's modal bases: Zernike and disk harmonics, orthonormal on the pupil, each mode odd or even; the wire's
+names of them."""
 
 import numpy as np
 import pytest
@@ -57,8 +58,9 @@ def test_a_mixed_mode_is_refused_and_the_fields_that_do_not_apply_too():
         DMConfig(basis="fourier")
 
 
-def test_only_ff_and_2f2f_run_in_disk_harmonics_and_the_daemon_says_so():
-    from lowfc.daemon.build import build_pipeline
+def test_ff_runs_in_disk_harmonics_and_so_does_the_daemon():
+    from lowfc.daemon.build import build_daemon, build_pipeline
+    from lowfc.daemon.zenoh_config import make_config
     from lowfc.estimators import make_estimator
 
     inst = instrument_from_spec("keck-osiris-k")
@@ -73,10 +75,9 @@ def test_only_ff_and_2f2f_run_in_disk_harmonics_and_the_daemon_says_so():
     # F&F's own linearisation, as in Zernike modes (0.042 and 0.033 there)
     assert got[1] == pytest.approx(0.05, rel=0.15) and got[3] == pytest.approx(0.03, rel=0.3)
     assert np.abs(np.delete(got, [1, 3])).max() < 0.01
-    with pytest.raises(ValueError, match="the model-based fit works in Zernike modes"):
-        make_estimator("model", inst)
-    with pytest.raises(ValueError, match="the daemon's commands and telemetry are Zernike modes"):
-        build_pipeline(inst)
+    assert sorted(build_pipeline(inst).estimators) == ["2f2f", "ff"]  # the loop builds (tests/daemon runs it)
+    daemon = build_daemon("dh", inst, make_config(listen=[], connect=[]))  # not started: no session
+    assert daemon.basis == "disk-harmonics" and daemon.status()["modes"]["basis"] == "disk-harmonics"
 
 
 def test_a_user_basis_from_a_file_is_the_basis_it_holds(tmp_path):
@@ -98,6 +99,8 @@ def test_a_user_basis_from_a_file_is_the_basis_it_holds(tmp_path):
     frame = zern.images(c)[0]
     np.testing.assert_allclose(make_estimator("ff", user).estimate(frame).coefficients_rad,
                                make_estimator("ff", zern).estimate(frame).coefficients_rad, atol=1e-3)  # piston apart
+    with pytest.raises(ValueError, match="a user basis .* is sampled on the pupil grid only: use ff or 2f2f"):
+        make_estimator("model", user)  # the fit carries its modes on a coarser grid of its own
     mixed = (zern.modes[0] + zern.modes[3]).reshape(1, n, n)  # tip + defocus: neither odd nor even
     np.save(tmp_path / "mixed.npy", np.concatenate([mixed, zern.modes[1:].reshape(-1, n, n)]))
     with pytest.raises(InstrumentFileError, match="mixed.npy: mode 0 is neither odd nor even"):
@@ -107,3 +110,11 @@ def test_a_user_basis_from_a_file_is_the_basis_it_holds(tmp_path):
         instrument_from_spec("subaru-vampires", ["pupil_px=64", "dm.basis=user", f"dm.basis_path={tmp_path / 'small.npy'}"])
     with pytest.raises(ValidationError, match="give dm.basis user and dm.basis_path together"):
         DMConfig(basis="user")
+
+
+def test_every_basis_has_its_name_on_the_wire():
+    from lowfc.daemon.codec import COMMAND_BASES
+    from lowfc.optics.modes import BASES, basis_name
+
+    names = [basis_name(DMConfig(basis=b, basis_path="m.npy" if b == "user" else None)) for b in BASES]
+    assert names == ["zernike-noll", "disk-harmonics", "user"] and tuple(names) == COMMAND_BASES
