@@ -45,8 +45,11 @@ def test_the_daemon_converges_on_raw_frames_through_its_camera_calibration(tmp_p
     inst.set_aberration(inst.random_aberration(0.3, np.random.default_rng(4)))
     start = inst.residual_rms_rad
     cam = RawCamera(inst, SHIFT, dark_adu=DARK)
-    latest, lock = {}, threading.Lock()
-    with TestClient(create_app(settings)) as c:
+    latest, lock, pictures = {}, threading.Lock(), []
+    app = create_app(settings)
+    with TestClient(app) as c:
+        app.state.service.daemon.frame_interval_s = 0.0  # every frame's picture, for the dashboards
+        app.state.service.daemon.add_listener(lambda kind, doc: pictures.append(doc) if kind == "frame" else None)
         st = c.get("/status").json()
         assert st["frame_shape"] == [RAW, RAW] and st["camera"]["calibration"]["centre"] == "reference"
         session = zenoh.open(make_config(listen=[], connect=[endpoint]))
@@ -87,6 +90,8 @@ def test_the_daemon_converges_on_raw_frames_through_its_camera_calibration(tmp_p
     dy, dx = st["camera"]["calibration"]["offset_px"]  # the PSF as the camera puts it: SHIFT from the centre
     assert abs(dy - SHIFT[0]) < 0.3 and abs(dx - SHIFT[1]) < 0.3
     assert start > 0.25 and min(residuals[-10:]) < 0.05, (start, residuals)
+    # the dashboards see the crop the estimators saw (64 px, centred), not the raw 96 px frame
+    assert pictures and {tuple(p["shape"]) for p in pictures} == {(64, 64)}
 
 
 def test_a_bad_calibration_file_names_the_file_and_the_field(tmp_path):

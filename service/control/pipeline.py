@@ -141,6 +141,7 @@ class Pipeline:
         self._dm_response_inv = None if dm_response is None else np.linalg.inv(self.dm_response)
         self.raw_shape = tuple(raw_shape) if camera is not None else self.frame_shape
         self.camera_offset_px: tuple[float, float] | None = None  # the PSF's offset in the latest raw frame
+        self.calibrated: tuple[int, np.ndarray] | None = None  # (frame id, the estimators' frame) of a raw camera
         self.accepted_dtypes = tuple(accepted_dtypes)
         self.max_saturated_fraction = float(max_saturated_fraction)
         self.instrument_config = instrument_config
@@ -489,6 +490,7 @@ class Pipeline:
             except FrameError as e:  # no PSF, a PSF at the edge, no light
                 return Refusal(e.reason, str(e))
             self.camera_offset_px = cal.offset_px
+            self.calibrated = (frame_id, cal.power)
             power, saturated = cal.power, (np.zeros(self.frame_shape, bool) if cal.mask is None else cal.mask)
             if saturated.mean() > self.max_saturated_fraction:  # the crop's, bad pixels included
                 return Refusal("saturated", f"{what}: {saturated.mean():.0%} of the crop's pixels are saturated or "

@@ -407,8 +407,10 @@ class Daemon:
         if now - self._last_frame_doc < self.frame_interval_s:
             return
         self._last_frame_doc = now
-        self._notify("frame", frame_document(self.pipeline.calibration.to_power(msg.image), msg.frame_id,
-                                             self.frame_peak))
+        # a raw camera's frame as the estimators saw it (dark-subtracted, centred, cropped, normalised)
+        cal = self.pipeline.calibrated
+        power = cal[1] if cal is not None and cal[0] == msg.frame_id else self.pipeline.calibration.to_power(msg.image)
+        self._notify("frame", frame_document(power, msg.frame_id, self.frame_peak))
 
     def _notify(self, kind: str, doc: dict) -> None:
         """Hand a document to the listeners; one that fails is dropped, the loop thread goes on."""

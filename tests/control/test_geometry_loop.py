@@ -37,3 +37,27 @@ def test_a_turned_camera_and_dm_converge_with_the_geometry_and_not_without(prese
     assert "basis_residual_rms_rad" in pipe.last_estimate.info  # the estimate is reported in command coordinates
     wrong, pipe = _run(preset, algorithm, False, frames=15)
     assert min(wrong[3:]) > 0.2, wrong  # the corrections go the wrong way: it grows or the interlock opens
+
+
+def test_the_daemon_and_its_simulator_of_a_turned_instrument_close_the_loop_over_zenoh():
+    """The daemon (its pipeline given the instrument's G) and a simulator of the same configuration (its DM
+    applying G), over real Zenoh on loopback."""
+    from lowfc.daemon.build import build_daemon
+    from lowfc.daemon.zenoh_config import make_config
+    from lowfc.simulator import Simulator
+
+    from tests.net import free_endpoint, wait_for
+
+    config = apply_overrides(get_preset("subaru-vampires"), VAMPIRES_LIKE)
+    ep = free_endpoint()
+    daemon = build_daemon("turned", Instrument(config), make_config(listen=[ep], connect=[]))
+    assert daemon.pipeline.dm_response is not None
+    sim_inst = Instrument(config, seed=5)
+    sim_inst.set_aberration(sim_inst.random_aberration(0.4, np.random.default_rng(6)))
+    with daemon, Simulator(sim_inst, "turned", make_config(listen=[], connect=[ep]), rate_hz=40) as sim:
+        assert wait_for(lambda: daemon.pipeline.frames_in >= 3)
+        with daemon.lock:
+            daemon.pipeline.set_state(LoopState.CLOSED)
+        assert wait_for(lambda: sim.residual_rms_rad < 0.05, timeout=25), sim.residual_rms_rad
+        st = daemon.status()
+    assert st["state"] == "closed" and st["rejected"] == {} and sim.bad_commands == 0

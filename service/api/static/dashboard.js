@@ -147,12 +147,19 @@ function drawModes() {
   ctx.fillText(`colour: -${amax.toPrecision(2)} .. +${amax.toPrecision(2)} rad; rows: modes`, 4, h - 14);
 }
 
+// the number of the first mode: its Noll index in Zernike modes, 1 in another basis
+function firstModeNumber(st) {
+  const m = st && st.modes;
+  if (!m) return 2;
+  return m.basis === "zernike-noll" ? (m.first_noll || 2) : 1;
+}
+
 function drawCommand(cmd) {
   const cv = fit($("command")), ctx = cv.getContext("2d"), w = cv.width, h = cv.height;
   clear(ctx, w, h);
   if (!cmd || !cmd.length) return;
   const amax = Math.max(1e-6, ...cmd.map(Math.abs)), mid = (h - 14) / 2, bw = w / cmd.length;
-  const first = (view.status && view.status.modes && view.status.modes.first_noll) || 2;
+  const first = firstModeNumber(view.status);
   ctx.font = "10px sans-serif";
   cmd.forEach((v, k) => {
     const bh = (v / amax) * (mid - 4);
@@ -219,7 +226,8 @@ function logEvent(doc, bad = false) {
 function showStatus(st) {
   view.status = st;
   $("instrument").textContent = `${st.instrument} · ${st.preset} · ${st.frame_shape.join("x")} px · ${st.modes.count} modes`;
-  $("first-noll").textContent = st.modes.first_noll;
+  $("first-noll").textContent = st.modes.basis === "zernike-noll" ? `Noll from ${st.modes.first_noll}`
+                                                                  : `${st.modes.basis} modes from 1`;
   $("state").textContent = st.state; $("state").dataset.state = st.state;
   $("v-state").textContent = st.state;
   const b = st.building;
