@@ -28,6 +28,9 @@ def evaluate(
     bandwidth: Annotated[Optional[float], typer.Option(help=f"{TD_CAMPAIGNS}: fractional bandwidth")] = None,
     lyot_shift: Annotated[Optional[float], typer.Option(help=f"{TD_CAMPAIGNS}: Lyot-stop shift, fraction of D")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help=f"{TD_CAMPAIGNS}: override an instrument field")] = None,
+    render_set: Annotated[Optional[list[str]], typer.Option(
+        "--render-set", help=f"{TD_CAMPAIGNS}: render the frames with this field changed, the estimators not told "
+                             "(another renderer: pupil_px=256, pupil.supersampling=8)")] = None,
     td_precision: Annotated[Optional[str], typer.Option(
         help=f"{TD_CAMPAIGNS}: TD's dense layers, fp32 (the export) or int8 (quantised at load; "
              "the files get an -int8 suffix)")] = None,
@@ -54,6 +57,8 @@ def evaluate(
         options["algorithms"] = tuple(a.strip() for a in algorithm.split(",") if a.strip())
     if set_:
         options["overrides"] = tuple(set_)
+    if render_set:
+        options["render_overrides"] = tuple(render_set)
     _check_campaign_takes(name, options, record)
     try:
         with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread is fastest
@@ -99,7 +104,8 @@ def _check_campaign_takes(name: str, options: dict, record: bool) -> None:
         accepted = inspect.signature(CAMPAIGNS[name]).parameters
         for k in options:
             if k not in accepted:
-                flag = {"algorithms": "algorithm", "overrides": "set"}.get(k, k).replace("_", "-")
+                flag = {"algorithms": "algorithm", "overrides": "set", "render_overrides": "render-set"}.get(
+                    k, k).replace("_", "-")
                 _fail(f"campaign {name} does not take --{flag}")
     if record and name not in ("td", "td-robust", "model-based"):  # td-modes rows are per mode, not per bin
         _fail("--record writes a Tokyo Drift model card: td, td-robust and model-based only")

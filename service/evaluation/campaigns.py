@@ -287,13 +287,15 @@ def _higher_order_phases(inst: Instrument, rms: float, trials: int, seed: int, n
 
 def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                 algorithms=("td",), higher_order=None, bandwidth=None, lyot_shift=None, rms_range=(0.1, 3.5),
-                overrides=(), td_precision="fp32", td_views="group"):
+                overrides=(), td_precision="fp32", td_views="group", render_overrides=()):
     """The paper's TD campaign on the instrument ``model`` was trained for (the NIRC2 vortex by
     default): random initial states over 0.1-3.5 rad, 16 iterations, gain 0.6, rows per 0.1 rad
     bin of the initial rms; other algorithms on the same states. ``td_precision``: TD's graph
     (and the hybrid's TD), "fp32" or "int8" (``model_dir.load_td_estimator``); ``td_views``: its
     estimate averaged over the instrument's symmetries ("group") or of the pair alone ("single"). ``model``: a model
-    directory, or several comma-separated, whose estimates TD averages (``model_dir.load_td``)."""
+    directory, or several comma-separated, whose estimates TD averages (``model_dir.load_td``).
+    ``render_overrides``: fields the frames are rendered with and the estimators do not know (another
+    renderer: ``pupil_px=256``, ``pupil.supersampling=8``), the same initial states in the same modes."""
     from ..learning.model_dir import load_td
 
     config = td_config(photons, bandwidth, lyot_shift, overrides, model)
@@ -308,6 +310,9 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
     if linear and config.name not in LINEAR_SIBLINGS:  # refused before any trial runs
         raise ValueError(f"{', '.join(linear)} beside TD needs a classical Lyot sibling of {config.name!r}; there is "
                          f"one for {', '.join(LINEAR_SIBLINGS)}")
+    if render_overrides and higher_order:
+        raise ValueError("--render-set renders on other pupil samples than the higher orders' phases: give one "
+                         "or the other")
     rows, times, views_used = [], {}, td_views
     for alg in algorithms:
         run_inst, label = inst, alg
@@ -332,34 +337,40 @@ def campaign_td(trials=1000, seed=0, photons=None, iterations=16, progress=None,
             est = make_estimator(alg, run_inst, td=td, **opts)
         else:
             est = make_estimator(alg, run_inst)
-        run_inst.detector.rng = np.random.default_rng([seed, 1])  # the same noise draws for every algorithm
-        res = run_trials(run_inst, est, initial, settings, progress, extra_phase_rad=extra)
+        frames_inst = (run_inst if not render_overrides else
+                       Instrument(apply_overrides(run_inst.config, list(render_overrides)), seed=seed))
+        frames_inst.detector.rng = np.random.default_rng([seed, 1])  # the same noise draws for every algorithm
+        res = run_trials(frames_inst, est, initial, settings, progress, extra_phase_rad=extra)
         rows += _binned_rows(res, bins, label)
         times[label] = float(np.median(res.estimate_ms))
     extra_h = {"model": model, "x": "initial rms (rad), 0.1 rad bins", "estimate_ms_median": times,
                "higher_order_rms_rad": higher_order or 0.0, "lyot_shift_fraction_of_d": lyot_shift or 0.0,
                **({"higher_order_noll": list(higher_order_noll(inst))} if higher_order else {}),
-               "algorithms": list(algorithms), "td_precision": td_precision, "td_views": views_used}
+               "algorithms": list(algorithms), "td_precision": td_precision, "td_views": views_used,
+               **({"render_overrides": list(render_overrides)} if render_overrides else {})}
     return _header(config, settings, "+".join(algorithms), extra_h), rows
 
 
 def campaign_td_robust(trials=500, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                        algorithms=("td",), higher_order=None, bandwidth=None, lyot_shift=None, overrides=(),
-                       td_precision="fp32", td_views="group"):
-    """TD with what an instrument adds (higher orders, noise, bandwidth, Lyot-stop shift), up to 3 rad."""
-    if not (higher_order or photons or bandwidth or lyot_shift):
-        raise ValueError("td-robust needs at least one of --higher-order, --photons, --bandwidth, --lyot-shift")
+                       td_precision="fp32", td_views="group", render_overrides=()):
+    """TD with what an instrument adds (higher orders, noise, bandwidth, Lyot-stop shift, another renderer), up
+    to 3 rad."""
+    if not (higher_order or photons or bandwidth or lyot_shift or render_overrides):
+        raise ValueError("td-robust needs at least one of --higher-order, --photons, --bandwidth, --lyot-shift, "
+                         "--render-set")
     return campaign_td(trials, seed, photons, iterations, progress, model, algorithms, higher_order, bandwidth,
                        lyot_shift, rms_range=(0.1, 3.0), overrides=overrides, td_precision=td_precision,
-                       td_views=td_views)
+                       td_views=td_views, render_overrides=render_overrides)
 
 
 def campaign_model_based(trials=1000, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
                          algorithms=("td", "model", "hybrid"), higher_order=None, bandwidth=None, lyot_shift=None,
-                         overrides=(), td_precision="fp32", td_views="group"):
+                         overrides=(), td_precision="fp32", td_views="group", render_overrides=()):
     """The TD campaign (the model's instrument) with the model-based fit and the hybrid beside TD."""
     return campaign_td(trials, seed, photons, iterations, progress, model, algorithms, higher_order, bandwidth,
-                       lyot_shift, overrides=overrides, td_precision=td_precision, td_views=td_views)
+                       lyot_shift, overrides=overrides, td_precision=td_precision, td_views=td_views,
+                       render_overrides=render_overrides)
 
 
 def mode_response(estimate: np.ndarray, truth: np.ndarray) -> list[dict]:
@@ -566,6 +577,8 @@ def run_campaign(name: str, out_dir: str | Path = "out/evaluation", trials: int 
         suffix += f"-{options['td_precision']}"
     if options.get("td_views", "group") != "group":
         suffix += f"-{options['td_views']}"
+    if options.get("render_overrides"):  # e.g. -render-pupil_px256-pupil.supersampling8
+        suffix += "-render-" + "-".join(o.replace("=", "") for o in options["render_overrides"])
     json_path, png_path = out / f"{name}{suffix}.json", out / f"{name}{suffix}.png"
     json_path.write_text(json.dumps(doc, indent=2))
     _plot(name, header, rows, png_path)

@@ -220,6 +220,15 @@ def test_cli_data_train_and_the_td_campaign(tmp_path):
                       (["--td-views", "single", "--record"], "run without --td-views")):
         res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", *bad, "--out", str(out))
         assert res.returncode == 2 and says in res.stderr
+    # frames of another renderer than the model's (which refuses to be loaded on it): the estimator is not told
+    res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", "--iterations", "1", "--render-set",
+                "pupil.supersampling=8", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    head = json.loads((out / "td-render-pupil.supersampling8.json").read_text())["header"]
+    assert head["render_overrides"] == ["pupil.supersampling=8"]
+    res = lowfc("evaluate", "td", "--model", str(model), "--trials", "3", "--render-set", "pupil_px=64",
+                "--higher-order", "0.1", "--out", str(out))
+    assert res.returncode == 2 and "give one or the other" in res.stderr
     res = lowfc("evaluate", "td-modes", "--model", str(model), "--iterations", "3", "--out", str(out))
     assert res.returncode == 2 and "does not take --iterations" in res.stderr
     res = lowfc("evaluate", "2f2f-vs-rms", "--model", str(model), "--out", str(out))

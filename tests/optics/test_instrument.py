@@ -140,7 +140,8 @@ def test_a_cold_stop_cuts_the_imaged_pupil_and_keeps_the_telescopes_sampling():
 def test_the_pupils_supersampling_converges_and_the_default_is_not_yet_converged():
     """Frames of the NIRC2 L' vortex (its Keck pupil's gaps and edges averaged over s x s sub-pixels)
     against twice the supersampling: the difference falls as s grows. The default, 4, is 1.8 % rms of
-    the frame from 8 (the shipped Tokyo Drift model was trained on it; the 0.1 % bar needs about 32)."""
+    the frame from 8 (the shipped Tokyo Drift model was trained on it). Point samples do not resolve the
+    3 mm gaps: 16 differs from 32 by 0.4 %, more than 8 from 16 (docs/results.md), not measured here."""
     from lowfc.files import instrument_from_spec
 
     frames = {}
