@@ -35,6 +35,9 @@ def replay(
         help="the daemon's camera calibration file (LOWFC_CAMERA_CALIBRATION): a record of a raw camera is "
              "calibrated as the daemon did; replaces --centre, --normalisation, --dark, --flat, --bad-pixels, "
              "--reference")] = None,
+    basis: Annotated[Optional[str], typer.Option(
+        help="the modes the estimators run in and the comparison is made in: zernike or disk-harmonics (default: "
+             "the instrument's; the same as --set dm.basis=...)")] = None,
     map_extent: Annotated[float, typer.Option(
         help="a run of iter_NNN/ folders: the width of its pupil maps, units of D (the Keck runs': 11.3 m over "
              "10.9 m)")] = 11.3 / 10.9,
@@ -51,6 +54,11 @@ def replay(
     from ..files import FrameFileError, instrument_from_spec
     from ..progress import ProgressReport
 
+    if basis is not None:
+        if basis not in ("zernike", "disk-harmonics"):
+            _fail(f"--basis must be zernike or disk-harmonics (a user basis: --set dm.basis=user --set "
+                  f"dm.basis_path=...), got {basis!r}")
+        set_ = [f"dm.basis={basis}", *(set_ or [])]
     for flag, value, allowed in (("--centre", centre, CENTRING), ("--normalisation", normalisation, NORMALISATIONS)):
         if value is not None and value not in allowed:
             _fail(f"{flag} must be one of {', '.join(allowed)}, got {value!r}")

@@ -177,6 +177,16 @@ def test_lowfc_replay_of_a_real_keck_run_agrees_with_its_own_estimates(tmp_path)
     assert all(abs(r["strehl"] / r["reference_strehl"] - 1) < 0.05 for r in compared), [
         (r["strehl"], r["reference_strehl"]) for r in compared]
     assert (tmp_path / "replay.png").stat().st_size > 1000
+    # the same frames compared in Zernike modes: the recorded maps projected on them, F&F run in them
+    res = subprocess.run([exe(), "replay", KECK_RUN, "--preset", "keck-osiris-k", "--basis", "zernike",
+                          "--out", str(tmp_path / "z")], capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    zdoc = json.loads((tmp_path / "z" / "replay.json").read_text())
+    assert zdoc["header"]["modes"]["basis"] == "zernike-noll" and zdoc["header"]["modes"]["count"] == 35
+    assert 0.6 < min(r["correlation_odd"] for r in zdoc["rows"][:4]) < 0.95  # another basis, another answer
+    res = subprocess.run([exe(), "replay", KECK_RUN, "--preset", "keck-osiris-k", "--basis", "pixels"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "--basis must be zernike or disk-harmonics" in res.stderr
 
 
 def _write_run(tmp_path, inst, gain=0.3, leak=0.99, iterations=4, seed=0):
