@@ -166,6 +166,23 @@ def bench_build(
         _fail(str(e))
 
 
+@bench_app.command("renderer")
+def bench_renderer(
+    json_path: JsonOpt = None,
+    preset: Annotated[str, typer.Option("--preset", "-p", help="preset or instrument file")] = "keck-nirc2-lp-vortex",
+    rms: Annotated[float, typer.Option(help="the aberration's rms over the preset's modes, rad")] = 0.3,
+    seed: Annotated[int, typer.Option(help="seed of the aberration")] = 1,
+):
+    """How far apart two renderer settings put the same frame (supersampling, exact or point-sampled pupils,
+    pupil samples): the renderer's convergence."""
+    from ..bench import renderer
+
+    try:
+        renderer.run(json_path, preset=preset, rms=rms, seed=seed)
+    except ValueError as e:
+        _fail(str(e))
+
+
 @bench_app.command("soak")
 def bench_soak(
     json_path: JsonOpt = None,

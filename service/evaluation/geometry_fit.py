@@ -108,20 +108,10 @@ class _PokeModel:
         self.evaluations = 0
 
     def _fine_pupil(self, user_pupil) -> np.ndarray:
-        from ..optics.grids import make_symmetric_pupil_grid
-        from ..optics.pupils import make_pupil
+        from ..optics.pupils import render_pupil
 
-        p, m = self.config.pupil, self.n * self.sub
-        if p.kind == "user":
-            fine = make_pupil("user", make_symmetric_pupil_grid(m), user_array=user_pupil)
-        else:
-            fine = make_pupil(p.kind, make_symmetric_pupil_grid(m), obstruction_ratio=p.obstruction_ratio,
-                              num_spiders=p.num_spiders, spider_width=p.spider_width,
-                              keck_gap_padding=p.keck_gap_padding, supersampling=2)
-        if p.cold_stop_diameter_fraction < 1.0:
-            fine = fine * make_pupil("circular", make_symmetric_pupil_grid(m), diameter=p.cold_stop_diameter_fraction,
-                                     supersampling=2)
-        return np.asarray(fine, dtype=np.float64).reshape(m, m)
+        m = self.n * self.sub
+        return np.asarray(render_pupil(self.config.pupil, m, 2, user_pupil), dtype=np.float64).reshape(m, m)
 
     def pupil_amplitude(self, t: np.ndarray) -> np.ndarray:
         """The camera's pupil (amplitude in the propagator's units) for T."""

@@ -289,13 +289,15 @@ def check_matches(card: ModelCard, instrument) -> None:
     optics = {"band.name": cfg.band.name, "coronagraph.charge": cfg.coronagraph.charge,
               "detector.pixel_scale_mas": cfg.detector.pixel_scale_mas, "detector.binning": cfg.detector.binning,
               "telescope_diameter_m": cfg.telescope_diameter_m, "pupil_px": cfg.pupil_px,
-              "pupil.supersampling": cfg.pupil.supersampling}
+              "pupil.supersampling": cfg.pupil.supersampling, "pupil.rendering": cfg.pupil.rendering}
     for k, v in optics.items():  # the optics behind the frames, where the card records them
         node = ci
         for part in k.split("."):
             node = node.get(part) if isinstance(node, dict) else None
         if node is None and k == "pupil.supersampling" and ci:
             node = 4  # a card from before the field: every model was rendered at 4
+        if node is None and k == "pupil.rendering" and ci:
+            node = "sampled"  # and by point samples
         if node is not None:
             want[k], have[k] = v, node
     # the camera's view of the pupil (the DM's rotation and scale are the loop's, not the frames'): a card from

@@ -20,7 +20,7 @@ from .dm import ModalDM, StrokeReport
 from .grids import make_camera_grid, make_symmetric_pupil_grid
 from .presets import InstrumentConfig
 from .propagator import BatchedPropagator
-from .pupils import make_lyot_stop, make_pupil
+from .pupils import make_lyot_stop, render_pupil
 from .system import OpticalSystem, band_wavelengths
 from .geometry import camera_matrix, dm_matrix, dm_response_matrix, is_identity, transform_array, \
     transform_generated, transformed_grid
@@ -39,11 +39,7 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
     t = camera_matrix(config.geometry)  # the pupil as the camera sees it (lowfc.optics.geometry)
 
     def evaluate(num_px: int, supersampling: int) -> np.ndarray:
-        if p.kind == "user":
-            return make_pupil("user", make_symmetric_pupil_grid(num_px), user_array=user_pupil)
-        return make_pupil(p.kind, make_symmetric_pupil_grid(num_px), obstruction_ratio=p.obstruction_ratio,
-                          num_spiders=p.num_spiders, spider_width=p.spider_width,
-                          keck_gap_padding=p.keck_gap_padding, supersampling=supersampling)
+        return render_pupil(p, num_px, supersampling, user_pupil)
 
     if is_identity(t):
         pupil = evaluate(config.pupil_px, p.supersampling)
@@ -51,13 +47,11 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
         pupil = np.clip(transform_array(evaluate(config.pupil_px, 1).reshape(pg.shape), t), 0.0, 1.0).ravel()
     else:
         pupil = transform_generated(evaluate, config.pupil_px, p.supersampling, t)
-    if p.cold_stop_diameter_fraction < 1.0:
-        pupil = pupil * make_pupil("circular", pg, diameter=p.cold_stop_diameter_fraction,
-                                   supersampling=p.supersampling)
     c = config.coronagraph
     stop = make_lyot_stop(c.lyot_stop.kind, pg, pupil, outer_diameter_fraction=c.lyot_stop.outer_diameter_fraction,
                           inner_diameter_fraction=c.lyot_stop.inner_diameter_fraction,
-                          shift_fraction=(c.lyot_stop.shift_x_fraction, c.lyot_stop.shift_y_fraction))
+                          shift_fraction=(c.lyot_stop.shift_x_fraction, c.lyot_stop.shift_y_fraction),
+                          exact=p.rendering == "exact")
     wavelengths, weights = band_wavelengths(config.bandwidth_fraction, config.band.num_wavelengths)
     camera = make_camera_grid(config.detector.num_px, config.px_per_lod)
     return OpticalSystem(pupil_grid=pg, pupil=pupil, camera_grid=camera, wavelengths=wavelengths, weights=weights,

@@ -67,7 +67,12 @@ class PupilConfig(_Strict):
     keck_gap_padding: float = Field(1.0, ge=1.0, le=20.0, description="widening of the 3 mm Keck segment gaps")
     path: str | None = Field(None, description="FITS or .npy transmission map for kind 'user'")
     supersampling: int = Field(4, ge=1, le=32, description="sub-pixels per pixel side over which the pupil's "
-                                                         "(and the cold stop's) transmission is averaged")
+                                                         "(and the cold stop's) transmission is averaged; "
+                                                         "rendering exact: lines per pixel row")
+    rendering: Literal["sampled", "exact"] = Field(
+        "sampled", description="sampled: the mean of supersampling x supersampling point samples a pixel "
+                               "(hcipy's); exact: each pixel's exact area (exact in x, a midpoint rule in y split at "
+                               "horizontal edges), which converges on the 3 mm Keck gaps (lowfc.optics.exact_pupils)")
     cold_stop_diameter_fraction: float = Field(
         1.0, gt=0.3, le=1.0, description="a circular stop conjugate to the pupil, before any focal-plane mask (a "
                                          "cold stop), diameter / D: the imaged pupil is the telescope's within it; "
@@ -81,6 +86,9 @@ class PupilConfig(_Strict):
             raise ValueError(f"pupil.path is only used with pupil.kind 'user', not {self.kind!r}")
         _refuse_unused("pupil", self, {"obstruction_ratio": ("obstructed",), "num_spiders": ("obstructed",),
                                        "spider_width": ("obstructed",), "keck_gap_padding": ("keck",)})
+        if self.rendering == "exact" and self.kind == "user":
+            raise ValueError("pupil.rendering exact draws the analytic pupils (circular, obstructed, keck, subaru); a "
+                             "user pupil is a map: leave pupil.rendering sampled")
         if (self.num_spiders > 0) != (self.spider_width > 0):
             raise ValueError(f"pupil.num_spiders {self.num_spiders} with pupil.spider_width {self.spider_width:g} "
                              "draws no spider: give both, or neither")

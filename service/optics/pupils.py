@@ -17,7 +17,8 @@ from hcipy import (
 )
 from scipy.ndimage import map_coordinates, zoom
 
-__all__ = ["make_pupil", "make_lyot_stop", "resample_pupil_array", "KECK_DIAMETER_M", "SUBARU_DIAMETER_M"]
+__all__ = ["make_pupil", "make_lyot_stop", "render_pupil", "resample_pupil_array", "KECK_DIAMETER_M",
+           "SUBARU_DIAMETER_M"]
 
 KECK_DIAMETER_M = 10.95  # circumscribed, hcipy make_keck_aperture
 SUBARU_DIAMETER_M = 7.95  # hcipy make_subaru_aperture
@@ -84,20 +85,45 @@ def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spi
     raise ValueError(f"unknown pupil kind {kind!r}; expected circular, obstructed, keck, subaru or user")
 
 
+def render_pupil(config, num_px: int, supersampling: int, user_array: np.ndarray | None = None) -> np.ndarray:
+    """The imaged pupil of a ``PupilConfig`` (the telescope's within its cold stop) on the symmetric grid of
+    ``num_px`` across D, as its ``rendering`` says: point samples (``make_pupil``) or exact areas
+    (``lowfc.optics.exact_pupils``)."""
+    from .grids import make_symmetric_pupil_grid
+
+    p = config
+    if p.rendering == "exact":
+        from .exact_pupils import exact_aperture, render_exact
+
+        aperture = exact_aperture(p.kind, obstruction_ratio=p.obstruction_ratio, num_spiders=p.num_spiders,
+                                  spider_width=p.spider_width, keck_gap_padding=p.keck_gap_padding,
+                                  cold_stop_diameter=p.cold_stop_diameter_fraction)
+        return render_exact(aperture, num_px, supersampling)
+    grid = make_symmetric_pupil_grid(num_px)
+    pupil = make_pupil(p.kind, grid, obstruction_ratio=p.obstruction_ratio, num_spiders=p.num_spiders,
+                       spider_width=p.spider_width, keck_gap_padding=p.keck_gap_padding, user_array=user_array,
+                       supersampling=supersampling)
+    if p.cold_stop_diameter_fraction < 1.0:
+        pupil = pupil * make_pupil("circular", grid, diameter=p.cold_stop_diameter_fraction,
+                                   supersampling=supersampling)
+    return pupil
+
+
 def make_lyot_stop(kind: str, pupil_grid, pupil: np.ndarray, *, outer_diameter_fraction: float = 1.0,
-                   inner_diameter_fraction: float = 0.0, shift_fraction: tuple[float, float] = (0.0, 0.0)
-                   ) -> np.ndarray | None:
+                   inner_diameter_fraction: float = 0.0, shift_fraction: tuple[float, float] = (0.0, 0.0),
+                   exact: bool = False) -> np.ndarray | None:
     """Lyot stop transmission, or None for no stop.
 
     'circular': an annulus of outer/inner diameter fractions of D.
     'pupil': the pupil itself, scaled about its centre by ``outer_diameter_fraction``
     (an undersized, pupil-shaped stop), times the circular annulus.
     ``shift_fraction`` (x, y): a misaligned stop, moved by these fractions of D (linear
-    interpolation of the aligned one).
+    interpolation of the aligned one). ``exact``: the annulus by its exact areas (``lowfc.optics.exact_pupils``),
+    else 4 x 4 point samples a pixel.
     """
     if kind == "none":
         return None
-    stop = _aligned_lyot_stop(kind, pupil_grid, pupil, outer_diameter_fraction, inner_diameter_fraction)
+    stop = _aligned_lyot_stop(kind, pupil_grid, pupil, outer_diameter_fraction, inner_diameter_fraction, exact)
     dx, dy = shift_fraction
     if dx == 0 and dy == 0:
         return stop
@@ -109,9 +135,18 @@ def make_lyot_stop(kind: str, pupil_grid, pupil: np.ndarray, *, outer_diameter_f
     return np.clip(moved, 0.0, 1.0).ravel()
 
 
-def _aligned_lyot_stop(kind, pupil_grid, pupil, outer_diameter_fraction, inner_diameter_fraction) -> np.ndarray:
-    annulus = make_obstructed_circular_aperture(outer_diameter_fraction, inner_diameter_fraction / max(outer_diameter_fraction, 1e-12))
-    stop = _evaluate(annulus, pupil_grid)
+def _aligned_lyot_stop(kind, pupil_grid, pupil, outer_diameter_fraction, inner_diameter_fraction,
+                       exact: bool = False) -> np.ndarray:
+    if exact:
+        from .exact_pupils import ExactAperture, Shape, render_exact
+
+        holes = (Shape(radius=inner_diameter_fraction / 2),) if inner_diameter_fraction > 0 else ()
+        stop = render_exact(ExactAperture((Shape(radius=outer_diameter_fraction / 2),), holes),
+                            pupil_grid.shape[0], 16)
+    else:
+        annulus = make_obstructed_circular_aperture(outer_diameter_fraction,
+                                                    inner_diameter_fraction / max(outer_diameter_fraction, 1e-12))
+        stop = _evaluate(annulus, pupil_grid)
     if kind == "circular":
         return stop
     if kind == "pupil":

@@ -121,6 +121,9 @@ def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrum
     turned = {**doc["instrument"], "geometry": {"camera_rotation_deg": 90.0}}
     with pytest.raises(ModelDirectoryError, match="geometry.camera_rotation_deg"):  # frames of a turned camera
         check_matches(ModelCard.from_dict({**doc, "instrument": turned}), tiny_instrument)
+    exact = tiny_config().model_copy(update={"pupil": tiny_config().pupil.model_copy(update={"rendering": "exact"})})
+    with pytest.raises(ModelDirectoryError, match="pupil.rendering"):  # a card from before it: point samples
+        check_matches(card, Instrument(exact))
     check_matches(card, tiny_instrument)  # and the right one passes
     # the DM's rotation and scale are the loop's (its G), not the frames': a model runs with them
     dm_only = tiny_config().model_copy(update={"geometry": GeometryConfig(dm_rotation_deg=6.0, dm_actuation_scale=1.3)})
