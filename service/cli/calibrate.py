@@ -114,7 +114,8 @@ def geometry(
         seconds = time.perf_counter() - t0
     except (ValueError, FrameFileError, GeometryFitError, OSError) as e:
         _fail(" ".join(str(e).split()))
-    errors = None if truth is None else _errors(fit.geometry, truth, fit.camera_rotation_determined)
+    compared = None if truth is None else _canonical_truth(truth, fit.camera_rotation_determined)
+    errors = None if truth is None else _errors(fit, compared)
     doc = {"header": {"kind": "geometry-fit", "instrument": config.name, "preset": preset, "set": set_ or [],
                       "frames": fit.frames, "modes": n, "poke_rad": poke_rad if simulate else None,
                       "source": {"frames": frames, "commands": commands, "units": units} if simulate is None else
@@ -123,7 +124,7 @@ def geometry(
                       "model_evaluations": fit.evaluations},
            "geometry": fit.geometry, "misfit": fit.misfit, "reduced_chi2": fit.reduced_chi2,
            "camera_rotation_determined": fit.camera_rotation_determined, "equivalent": fit.equivalent,
-           "errors": errors}
+           "compared_truth": compared, "errors": errors}
     outdir = Path(out)
     outdir.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=outdir, prefix=".geometry-", suffix=".json", delete=False) as tmp:
@@ -133,7 +134,7 @@ def geometry(
     for k in _GEOMETRY_KEYS:
         line = f"{k:<22} {str(fit.geometry[k]):>10}"
         if truth:
-            line += f" {str(truth[k]):>10} {'' if errors[k] is None else f'{errors[k]:.3g}':>9}"
+            line += f" {str(compared[k]):>10} {'' if errors[k] is None else f'{errors[k]:.3g}':>9}"
         typer.echo(line)
     typer.echo(f"{fit.frames} frames, misfit {fit.misfit:.2%} of the frames, reduced chi2 {fit.reduced_chi2:.2f}, "
                f"{seconds:.0f} s")
@@ -147,23 +148,36 @@ def geometry(
     typer.echo(f"wrote {outdir / 'geometry.json'}")
 
 
-def _errors(found: dict, truth: dict, determined: bool) -> dict:
-    """Fitted minus true, per field: angles wrapped to (-180, 180] deg, the scale as a fraction, the flip 0/1.
-    Where the pupil fixes no camera rotation, that of the DM as the camera sees it (theta -+ alpha) is
-    compared, and the DM's rotation is not."""
-    truth = dict(truth)
+def _canonical_truth(truth: dict, determined: bool) -> dict:
+    """The simulated geometry as the fit reports one: the camera's map as R(theta) F_x (a flip_y or a transpose
+    folded in), the DM's rotation from A = T R(alpha); where the pupil fixes no camera rotation, the DM's
+    orientation as the camera sees it, with the DM aligned."""
+    from ..evaluation.geometry_fit import _canonical, _dm_rotation
+    from ..optics.geometry import camera_matrix, dm_matrix
+    from ..optics.presets import GeometryConfig
+
+    g = GeometryConfig.model_validate(truth)
+    (flip, theta), (_, phi) = _canonical(camera_matrix(g)), _canonical(dm_matrix(g))
     if not determined:
-        sign = -1.0 if truth["camera_flip_x"] else 1.0
-        truth["camera_rotation_deg"] = truth["camera_rotation_deg"] + sign * truth["dm_rotation_deg"]
-    out = {}
-    for k in _GEOMETRY_KEYS:
-        a, b = found[k], truth[k]
-        if k == "dm_rotation_deg" and not determined:
-            out[k] = None
-        elif isinstance(b, bool):
-            out[k] = float(a != b)
-        elif k.endswith("_deg"):
-            out[k] = round(float((a - b + 180.0) % 360.0 - 180.0), 4)
-        else:
-            out[k] = round(float(a / b - 1.0), 5)
-    return out
+        theta = phi
+    return {"camera_flip_x": flip, "camera_rotation_deg": round(theta % 360.0, 6),
+            "dm_rotation_deg": round(_dm_rotation(flip, theta, phi), 6) + 0.0,
+            "dm_actuation_scale": g.dm_actuation_scale}
+
+
+def _errors(fit, truth: dict) -> dict:
+    """Fitted minus true per field, against the equivalent solution nearest the truth: angles wrapped to
+    (-180, 180] deg, the scale as a fraction, the flip 0/1; the DM's rotation not measured where the pupil
+    fixes no camera rotation."""
+    def diff(a, b):
+        return float((a - b + 180.0) % 360.0 - 180.0)
+
+    def err(g):
+        return {"camera_flip_x": float(g["camera_flip_x"] != truth["camera_flip_x"]),
+                "camera_rotation_deg": round(diff(g["camera_rotation_deg"], truth["camera_rotation_deg"]), 4),
+                "dm_rotation_deg": (round(diff(g["dm_rotation_deg"], truth["dm_rotation_deg"]), 4)
+                                    if fit.camera_rotation_determined else None),
+                "dm_actuation_scale": round(g["dm_actuation_scale"] / truth["dm_actuation_scale"] - 1.0, 5)}
+
+    return min((err(g) for g in [fit.geometry, *fit.equivalent]),
+               key=lambda e: abs(e["camera_rotation_deg"]) + abs(e["dm_rotation_deg"] or 0.0) + 360 * e["camera_flip_x"])

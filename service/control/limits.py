@@ -276,7 +276,8 @@ class EstimateGate:
                                                f"(shape {c.shape})", {"shape": list(c.shape)})
         if probe is not None:
             return None  # a diversity move, no measurement: the step limit bounds it
-        rms = float(np.sqrt(np.sum(c * c)))
+        # the residual's own rms (an estimate in a turned DM's commands keeps it in info: lowfc.optics.geometry)
+        rms = float(est.info.get("basis_residual_rms_rad", np.sqrt(np.sum(c * c))))
         if self.max_rms_rad is not None and rms > self.max_rms_rad:
             return Refusal("estimate-rms", f"{what}: estimated residual {rms:.3f} rad rms is above the ceiling "
                                            f"{self.max_rms_rad:g} rad (LOWFC_MAX_ESTIMATE_RMS_RAD)",

@@ -69,6 +69,11 @@ def run_trials(instrument, estimator, initial_rad: np.ndarray, settings: LoopSet
     ``extra_phase_rad`` (T, pupil samples): a static phase outside the corrected modes per trial
     (higher orders the DM does not correct); the residual is still measured over the corrected modes.
     """
+    g = instrument.config.geometry
+    if g.dm_rotation_deg != 0 or g.dm_actuation_scale != 1:
+        raise ValueError("the campaigns correct the residual directly (an ideal DM): geometry.dm_rotation_deg and "
+                         "geometry.dm_actuation_scale do not apply to them; leave them out (the camera's geometry "
+                         "applies)")
     ab = np.atleast_2d(np.asarray(initial_rad, dtype=np.float64))
     T, n = ab.shape
     calib = FrameCalibration.from_detector_config(instrument.config.detector)

@@ -61,8 +61,10 @@ class GeometryFit:
     evaluations: int = 0
 
     def as_set(self) -> list[str]:
-        """``--set`` options that give an instrument this geometry."""
-        return [f"geometry.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in self.geometry.items()]
+        """``--set`` options that give an instrument this geometry (the camera's other fields reset, for an
+        instrument that has them)."""
+        full = {"camera_transpose": False, "camera_flip_y": False, **self.geometry}
+        return [f"geometry.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in full.items()]
 
 
 def _rotation(deg: float) -> np.ndarray:
@@ -80,7 +82,7 @@ def _wrap(deg: float) -> float:
 
 
 class _PokeModel:
-    """The instrument without a focal-plane mask, rendering frames for a trial geometry."""
+    """The instrument with its focal-plane mask out (its Lyot stop in), rendering frames for a trial geometry."""
 
     def __init__(self, config, user_pupil=None, user_modes=None):
         from ..optics.geometry import transformed_grid
@@ -90,7 +92,6 @@ class _PokeModel:
 
         doc = config.model_dump()
         doc["geometry"] = {}
-        doc["coronagraph"] = {"kind": "none"}
         self.config = InstrumentConfig.model_validate(doc)
         self.inst = Instrument(self.config, user_pupil=user_pupil, user_modes=user_modes)
         sysm = self.inst.system
@@ -113,17 +114,24 @@ class _PokeModel:
         m = self.n * self.sub
         return np.asarray(render_pupil(self.config.pupil, m, 2, user_pupil), dtype=np.float64).reshape(m, m)
 
-    def pupil_amplitude(self, t: np.ndarray) -> np.ndarray:
-        """The camera's pupil (amplitude in the propagator's units) for T."""
+    def pupil_and_stop(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The camera's pupil (amplitude in the propagator's units) and Lyot stop (None: none) for T."""
         from scipy.ndimage import map_coordinates
 
         from ..optics.geometry import _index_coords
+        from ..optics.pupils import make_lyot_stop
 
         s = self.sub
         coords = _index_coords(self.n, t, sub=s) * s + (s - 1) / 2
         a = map_coordinates(self._fine, coords, order=1, cval=0.0).reshape(self.n, s, self.n, s).mean(axis=(1, 3))
         a = np.clip(a, 0.0, 1.0)
-        return a / np.sqrt(np.sum(a * a) * self.dA)
+        c = self.config.coronagraph.lyot_stop
+        shift = t @ np.array([c.shift_x_fraction, c.shift_y_fraction])
+        stop = make_lyot_stop(c.kind, self.grid, a.ravel(), outer_diameter_fraction=c.outer_diameter_fraction,
+                              inner_diameter_fraction=c.inner_diameter_fraction,
+                              shift_fraction=(float(shift[0]), float(shift[1])),
+                              exact=self.config.pupil.rendering == "exact")
+        return a / np.sqrt(np.sum(a * a) * self.dA), None if stop is None else stop.reshape(self.n, self.n)
 
     def frames(self, flip: bool, theta: float, phi: float, scale: float, commands: np.ndarray,
                aberration: np.ndarray | None = None) -> np.ndarray:
@@ -131,13 +139,15 @@ class _PokeModel:
         angle phi as seen by the camera, scale)."""
         self.evaluations += 1
         f = _flip(flip)
-        amplitude = self.pupil_amplitude(_rotation(theta) @ f)
+        amplitude, stop = self.pupil_and_stop(_rotation(theta) @ f)
         dm = self._modes(_rotation(phi) @ f)
         phase = scale * (np.asarray(commands) @ dm)
         if aberration is not None:
             phase = phase + np.asarray(aberration) @ self.inst.modes
         amp = np.repeat(amplitude[None], len(phase), axis=0)
-        return self.inst.propagator.images(phase, coronagraph=False, pupil_amplitude=amp).numpy().astype(np.float64)
+        stops = None if stop is None else np.repeat(stop[None], len(phase), axis=0)
+        return self.inst.propagator.images(phase, coronagraph=False, pupil_amplitude=amp,
+                                           lyot_stop=stops).numpy().astype(np.float64)
 
 
 def _noise_sigma(frames: np.ndarray, photons_per_frame: float, pixel_noise: float) -> np.ndarray:
@@ -282,6 +292,9 @@ def simulate_pokes(config, truth: dict, poke_rad: float, aberration_rms_rad: flo
     from ..optics.geometry import camera_matrix, dm_matrix
     from ..optics.presets import GeometryConfig, InstrumentConfig
 
+    if config.dm.basis == "user":
+        raise GeometryFitError("--simulate renders on twice the pupil samples, where a user basis's cube does not "
+                               "exist: simulate with a Zernike or disk-harmonic basis")
     try:
         g = GeometryConfig.model_validate(truth)
         cfg = InstrumentConfig.model_validate({**config.model_dump(), "pupil_px": int(pupil_px or 2 * config.pupil_px)})
@@ -321,7 +334,7 @@ def markdown_table(doc: dict) -> str:
     lines = [f"`{h['instrument']}{extra}`: {h['frames']} frames of {h['modes']} modes ({what}); misfit "
              f"{doc['misfit']:.2%}, reduced chi2 {doc['reduced_chi2']:.2f}; {h['seconds']} s"
              + ("" if doc["camera_rotation_determined"] else "; the pupil fixes no camera rotation"), ""]
-    truth, errors = src.get("simulated"), doc.get("errors")
+    truth, errors = doc.get("compared_truth") or src.get("simulated"), doc.get("errors")
     head = ["field", "fitted"] + (["true", "error"] if truth else [])
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for k in _FIELDS:

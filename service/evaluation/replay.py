@@ -75,6 +75,7 @@ class ReplaySequence:
     preset: str | None = None  # the instrument preset the source names, if any
     pair_with: str = "previous"  # or "next": the frame each is estimated with
     reference_psf: np.ndarray | None = None  # the source's unaberrated PSF (raw), for the Strehl
+    basis: str | None = None  # the basis of its commands and estimates, where the source says (a record's BASIS)
 
 
 def sequence_from_record(path) -> ReplaySequence:
@@ -90,7 +91,7 @@ def sequence_from_record(path) -> ReplaySequence:
                                  "record does not hold")
         steps.append(ReplayStep(k, f.image, f.source, cmd, rec.estimates.get(f.frame_id)))
     return ReplaySequence(str(rec.path), "lowfc-record", steps, "the daemon's estimates (TELEMTAB)",
-                          rec.header.get("PRESET") or None)
+                          rec.header.get("PRESET") or None, basis=rec.header.get("BASIS") or None)
 
 
 def sequence_from_iteration_run(path, inst, map_extent_d: float = KECK_FPWFSC_MAP_EXTENT_D,
@@ -211,6 +212,15 @@ def replay_sequence(seq: ReplaySequence, inst, algorithms, calibration: CameraCa
 
     if not seq.steps:
         raise ValueError(f"{seq.source}: no frame to replay")
+    if seq.basis is not None and seq.basis != basis_name(inst.config.dm):
+        raise ValueError(f"{seq.source}: its commands and estimates are in the {seq.basis} basis, the instrument's "
+                         f"modes {basis_name(inst.config.dm)}: replay it in its own basis (a record's are not "
+                         "projected)")
+    g = inst.dm_response  # a geometry (lowfc.optics.geometry): G du to the estimators, G^-1 e reported, as the loop
+    if g is not None and seq.kind == "iteration-run":
+        raise ValueError(f"{seq.source}: a run of iter_NNN/ folders holds pupil maps of its own frame; replay it "
+                         "without a geometry")
+    g_inv = None if g is None else np.linalg.inv(g)
     parity = np.asarray(inst.mode_parity)
     for s in seq.steps:
         for name, c in (("DM command", s.command_rad), ("reference estimate", s.reference_rad)):
@@ -251,13 +261,14 @@ def replay_sequence(seq: ReplaySequence, inst, algorithms, calibration: CameraCa
             previous, change, prev_mask = pairing.pair(s.command_rad)
             mask = cal.mask if prev_mask is None else (prev_mask if cal.mask is None else cal.mask | prev_mask)
             try:
-                e = est.estimate(cal.power, previous, change, mask=mask)
+                e = est.estimate(cal.power, previous, change if g is None or change is None else g @ change,
+                                 mask=mask)
             except FrameError as err:
                 row.update(refused=err.reason, message=str(err))
                 pairing.forget()
                 continue
             pairing.remember(cal.power, s.command_rad, cal.mask)
-            c = np.asarray(e.coefficients_rad, float)
+            c = np.asarray(e.coefficients_rad, float) if g_inv is None else g_inv @ e.coefficients_rad
             row.update(rms_rad=_rms(c), sign_resolved=bool(e.sign_resolved), quality=float(e.quality),
                        paired=previous is not None, offset_px=list(cal.offset_px),
                        strehl=None if reference_psf is None else _strehl(cal.power, reference_psf),

@@ -24,6 +24,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..estimators.card import CARD_FORMAT, SCHEMA_VERSION, CardError, ModelCard
@@ -304,9 +305,16 @@ def check_matches(card: ModelCard, instrument) -> None:
     # before the geometry has the identity
     from ..optics.presets import GeometryConfig
 
+    from ..optics.geometry import camera_matrix
+
     card_geometry = GeometryConfig.model_validate(ci.get("geometry") or {})
-    for k in ("camera_transpose", "camera_flip_x", "camera_flip_y", "camera_rotation_deg"):
-        want[f"geometry.{k}"], have[f"geometry.{k}"] = getattr(cfg.geometry, k), getattr(card_geometry, k)
+    if not np.allclose(camera_matrix(card_geometry), camera_matrix(cfg.geometry), atol=1e-9):  # the same map
+        fields = ("camera_transpose", "camera_flip_x", "camera_flip_y", "camera_rotation_deg")
+        raise ModelDirectoryError(
+            f"model {card.name!r} was trained for a camera geometry of "
+            f"{ {k: getattr(card_geometry, k) for k in fields} }; the running instrument has "
+            f"{ {k: getattr(cfg.geometry, k) for k in fields} } (geometry.camera_rotation_deg and the flips: "
+            "another view of the pupil)")
     for k in want:
         if have[k] != want[k]:
             raise ModelDirectoryError(f"model {card.name!r} was trained for {k} = {have[k]!r}; "

@@ -44,18 +44,22 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
     if is_identity(t):
         pupil = evaluate(config.pupil_px, p.supersampling)
     elif p.kind == "user":
-        pupil = np.clip(transform_array(evaluate(config.pupil_px, 1).reshape(pg.shape), t), 0.0, 1.0).ravel()
+        pupil = np.clip(transform_array(evaluate(config.pupil_px, p.supersampling).reshape(pg.shape), t), 0.0,
+                        1.0).ravel()
     else:
         pupil = transform_generated(evaluate, config.pupil_px, p.supersampling, t)
     c = config.coronagraph
+    # the stop's shift is the instrument's, in the pupil frame: turned into the camera's
+    shift = t @ np.array([c.lyot_stop.shift_x_fraction, c.lyot_stop.shift_y_fraction])
     stop = make_lyot_stop(c.lyot_stop.kind, pg, pupil, outer_diameter_fraction=c.lyot_stop.outer_diameter_fraction,
                           inner_diameter_fraction=c.lyot_stop.inner_diameter_fraction,
-                          shift_fraction=(c.lyot_stop.shift_x_fraction, c.lyot_stop.shift_y_fraction),
-                          exact=p.rendering == "exact")
+                          shift_fraction=(float(shift[0]), float(shift[1])), exact=p.rendering == "exact")
+    # a mirrored camera sees a scalar vortex of the opposite charge (a vector vortex has both)
+    charge = -c.charge if c.kind == "vortex" and np.linalg.det(t) < 0 else c.charge
     wavelengths, weights = band_wavelengths(config.bandwidth_fraction, config.band.num_wavelengths)
     camera = make_camera_grid(config.detector.num_px, config.px_per_lod)
     return OpticalSystem(pupil_grid=pg, pupil=pupil, camera_grid=camera, wavelengths=wavelengths, weights=weights,
-                         coronagraph=c.kind, fpm_radius_lod=config.fpm_radius_lod, charge=c.charge,
+                         coronagraph=c.kind, fpm_radius_lod=config.fpm_radius_lod, charge=charge,
                          vvc_leakage=c.vvc_leakage, lyot_stop=stop, vortex_q=c.vortex_q)
 
 

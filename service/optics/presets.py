@@ -217,11 +217,6 @@ class GeometryConfig(_Strict):
     def is_identity(self) -> bool:
         return self == GeometryConfig()
 
-    @property
-    def camera_is_identity(self) -> bool:
-        return (not (self.camera_transpose or self.camera_flip_x or self.camera_flip_y)
-                and self.camera_rotation_deg % 360.0 == 0.0)
-
 
 class InstrumentConfig(_Strict):
     """One instrument: telescope pupil, coronagraph, band, camera and DM."""
@@ -301,9 +296,13 @@ class InstrumentConfig(_Strict):
         """A short hash (16 hex digits) of every field but the name and description: the identity that a
         simulator's frames carry (``instrument_config``) and the daemon checks, so that frames of another
         instrument, or of the same preset with other settings, are refused."""
-        # the identity geometry is left out: the ids of configurations written before it existed stay theirs
+        # the identity geometry and point-sampled rendering are left out: the ids of configurations written before
+        # those fields existed stay theirs
         exclude = {"name", "description"} | ({"geometry"} if self.geometry.is_identity else set())
-        doc = _canonical(self.model_dump(mode="json", exclude=exclude))
+        doc = self.model_dump(mode="json", exclude=exclude)
+        if doc["pupil"]["rendering"] == "sampled":
+            del doc["pupil"]["rendering"]
+        doc = _canonical(doc)
         return hashlib.sha256(repr(doc).encode()).hexdigest()[:16]
 
 

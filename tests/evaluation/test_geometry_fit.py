@@ -95,3 +95,35 @@ def test_the_command_plans_fits_and_writes_geometry_json(tmp_path):
     assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "none" / "geometry.json").exists()
     res = runner.invoke(app, ["calibrate", "geometry", "-p", "subaru-vampires", "--simulate", "camera_spin=3"])
     assert res.exit_code == 2 and "camera_spin" in res.output
+
+
+def test_frames_of_the_instrument_itself_with_its_lyot_stop_are_fitted():
+    """Frames made by the Instrument (not by the fit's own model): keck-nirc2-k's undersized pupil-shaped Lyot
+    stop, turned with the camera, stays in the beam when the focal-plane mask is out."""
+    from lowfc.optics.instrument import Instrument
+
+    config = get_preset("keck-nirc2-k")
+    assert config.coronagraph.lyot_stop.kind == "pupil"
+    inst = Instrument(apply_overrides(config, [f"geometry.{k}={str(v).lower()}" for k, v in TRUTH.items()]))
+    commands = poke_plan(inst.num_modes, 0.5)
+    frames = np.array([inst.image(u, coronagraph=False) for u in commands])
+    fit = fit_geometry(config, frames, commands)
+    g = fit.geometry
+    assert _angle_error(g["camera_rotation_deg"], 235.0) < 0.5 and _angle_error(g["dm_rotation_deg"], 6.0) < 0.5
+    assert g["dm_actuation_scale"] == pytest.approx(1.3, rel=0.02) and fit.misfit < 0.02
+
+
+def test_a_simulated_geometry_is_compared_in_the_form_the_fit_reports():
+    """A mirror in y is a mirror in x turned by 180 degrees; an equivalent solution of the pupil's symmetry is
+    no error."""
+    from lowfc.cli.calibrate import _canonical_truth, _errors
+    from lowfc.evaluation.geometry_fit import GeometryFit
+
+    truth = _canonical_truth({"camera_flip_y": True, "camera_rotation_deg": 30.0, "dm_rotation_deg": 40.0}, True)
+    assert truth["camera_flip_x"] is True and truth["camera_rotation_deg"] == pytest.approx(210.0)
+    assert truth["dm_rotation_deg"] == pytest.approx(40.0)
+    fitted = {"camera_flip_x": True, "camera_rotation_deg": 150.0, "dm_rotation_deg": -20.0, "dm_actuation_scale": 1.0}
+    other = {**fitted, "camera_rotation_deg": 210.1, "dm_rotation_deg": 40.1}  # 60 degrees on: Keck's hexagon
+    errors = _errors(GeometryFit(fitted, 0.01, 1.0, True, [other]), truth)
+    assert errors["camera_rotation_deg"] == pytest.approx(0.1) and errors["dm_rotation_deg"] == pytest.approx(0.1)
+    assert errors["camera_flip_x"] == 0.0

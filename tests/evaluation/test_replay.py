@@ -105,6 +105,10 @@ def test_a_record_keeps_its_refused_frames_and_the_replay_refuses_them(tmp_path,
     assert seq.preset == "subaru-vampires" and len(seq.steps) == 3
     rows = replay_sequence(seq, vampires, ["ff"], calibration_for(vampires, kind="lowfc-record"))["rows"]
     assert [r["refused"] for r in rows] == [None, "non-finite", None]
+    assert seq.basis == "zernike-noll"  # the record's BASIS: its commands are not taken as another basis's
+    disk = instrument_from_spec("subaru-vampires", [*VAMPIRES, "dm.basis=disk-harmonics"])
+    with pytest.raises(ValueError, match="in the zernike-noll basis, the instrument's modes disk-harmonics"):
+        replay_sequence(seq, disk, ["ff"], calibration_for(disk, kind="lowfc-record"))
 
 
 def test_a_record_naming_a_command_it_lacks_is_refused_with_the_file(tmp_path):
@@ -264,3 +268,29 @@ def test_a_broken_iteration_run_names_the_file_and_the_field(tmp_path):
     (tmp_path / "iter_001" / "phase_estimate.fits").unlink()
     with pytest.raises(FrameFileError, match=r"iter_001: no square phase_estimate map"):
         sequence_from_iteration_run(tmp_path, inst)
+
+
+def test_a_record_of_a_turned_instrument_is_replayed_in_its_commands():
+    """A loop of a mirrored, turned camera and a turned, scaled DM records commands and estimates in the DM's
+    commands (G^-1 e): the replay gives its estimators G du and compares G^-1 e, as the loop did."""
+    from lowfc.estimators import make_estimator
+
+    inst = instrument_from_spec("subaru-vampires", [*VAMPIRES, "geometry.camera_flip_x=true",
+                                                    "geometry.camera_rotation_deg=235", "geometry.dm_rotation_deg=6",
+                                                    "geometry.dm_actuation_scale=1.3"], seed=0)
+    g, g_inv = inst.dm_response, np.linalg.inv(inst.dm_response)
+    inst.set_aberration(inst.random_aberration(0.25, np.random.default_rng(3)))
+    est, cal = make_estimator("ff", inst), calibration_for(inst, kind="lowfc-record")
+    cmd, prev, prev_cmd, steps = np.zeros(inst.num_modes), None, None, []
+    for k in range(6):
+        frame = inst.frame(cmd)
+        steps.append(ReplayStep(k, frame.astype(np.float64), f"step {k}", cmd.copy(), g_inv @ inst.residual_rad))
+        power = cal.apply(frame).power
+        e = est.estimate(power, prev, None if prev is None else g @ (cmd - prev_cmd))
+        prev, prev_cmd = power, cmd.copy()
+        cmd = cmd - 0.5 * (g_inv @ e.coefficients_rad)
+    doc = replay_sequence(ReplaySequence("a turned loop", "lowfc-record", steps, "the true residual"), inst, ["ff"],
+                          cal)
+    rows = doc["rows"]
+    assert all(r["correlation_odd"] > 0.9 for r in rows[1:4]), [r["correlation_odd"] for r in rows]
+    assert rows[1]["correlation_even"] > 0.9 and 0.7 < rows[1]["rms_ratio"] < 1.3

@@ -119,7 +119,7 @@ def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrum
     with pytest.raises(ModelDirectoryError, match="band.name"):
         check_matches(ModelCard.from_dict({**doc, "instrument": other_band}), tiny_instrument)
     turned = {**doc["instrument"], "geometry": {"camera_rotation_deg": 90.0}}
-    with pytest.raises(ModelDirectoryError, match="geometry.camera_rotation_deg"):  # frames of a turned camera
+    with pytest.raises(ModelDirectoryError, match="camera geometry"):  # frames of a turned camera
         check_matches(ModelCard.from_dict({**doc, "instrument": turned}), tiny_instrument)
     exact = tiny_config().model_copy(update={"pupil": tiny_config().pupil.model_copy(update={"rendering": "exact"})})
     with pytest.raises(ModelDirectoryError, match="pupil.rendering"):  # a card from before it: point samples

@@ -57,7 +57,9 @@ def test_the_dm_response_maps_zernike_modes_as_the_camera_sees_them():
     assert flipped.dm_response[0, 0] == pytest.approx(-1, abs=1e-9)
     assert flipped.dm_response[1, 1] == pytest.approx(1, abs=1e-9)
     quarter = Instrument(_config("geometry.dm_rotation_deg=90"))
-    assert abs(quarter.dm_response[1, 0]) == pytest.approx(1, abs=1e-6)  # tip becomes tilt
+    # tip (x) turned counter-clockwise by 90 degrees is tilt (y); tilt becomes -tip
+    assert quarter.dm_response[1, 0] == pytest.approx(1, abs=1e-6)
+    assert quarter.dm_response[0, 1] == pytest.approx(-1, abs=1e-6)
     g = Instrument(_config("geometry.camera_rotation_deg=235", "geometry.dm_rotation_deg=6",
                            "geometry.dm_actuation_scale=1.3")).dm_response
     np.testing.assert_allclose(np.linalg.svd(g)[1], 1.3, rtol=2e-3)  # a rotation within each radial order, scaled
@@ -86,8 +88,26 @@ def test_bad_geometry_fields_are_refused_naming_them():
         _config("geometry.camera_spin=3")
 
 
-def test_the_identity_geometry_keeps_the_configuration_id():
+def test_the_new_fields_at_their_defaults_keep_the_configuration_ids():
+    """The ids of commit 91095f7, before the geometry and the rendering fields: a simulator or a camera of that
+    release still names the daemon's configuration."""
+    assert get_preset("keck-nirc2-k").config_id == "a7cf2529f572b3c2"
+    assert get_preset("subaru-vampires").config_id == "6992581a4242903c"
     base = _config()
-    same = base.model_copy(update={"geometry": GeometryConfig()})
-    turned = base.model_copy(update={"geometry": GeometryConfig(dm_rotation_deg=1.0)})
-    assert same.config_id == base.config_id and turned.config_id != base.config_id
+    assert base.model_copy(update={"geometry": GeometryConfig(dm_rotation_deg=1.0)}).config_id != base.config_id
+    assert apply_overrides(base, ["pupil.rendering=exact"]).config_id != base.config_id
+
+
+@pytest.mark.parametrize("preset, extra", [("keck-nirc2-lp-vortex", []), ("keck-nirc2-k",
+                                           ["coronagraph.lyot_stop.shift_x_fraction=0.02"])])
+def test_a_mirrored_camera_sees_the_mirrored_frame(preset, extra):
+    """Physics, not the model's bookkeeping: the camera-frame instrument of a camera mirrored in x renders, for
+    the same DM command, the mirror image of the frame the unmirrored camera sees (a scalar vortex's charge,
+    a Lyot stop's shift and the DM's modes all turn with it)."""
+    from lowfc.files import instrument_from_spec
+
+    u = np.random.default_rng(0).normal(0, 0.1, 20)
+    plain = instrument_from_spec(preset, extra)
+    mirrored = instrument_from_spec(preset, [*extra, "geometry.camera_flip_x=true"])
+    a, b = plain.image(u), mirrored.image(u)
+    assert np.sqrt(np.mean((b - a[:, ::-1]) ** 2)) < 1e-4 * np.sqrt(np.mean(a ** 2))

@@ -137,7 +137,7 @@ def test_a_cold_stop_cuts_the_imaged_pupil_and_keeps_the_telescopes_sampling():
     assert stopped.unocculted_peak / open_.unocculted_peak == pytest.approx(ratio, rel=0.01)
 
 
-def test_the_pupils_supersampling_converges_and_the_default_is_not_yet_converged():
+def test_point_samples_of_the_pupil_change_the_frames_and_the_default_is_far_from_converged():
     """Frames of the NIRC2 L' vortex (its Keck pupil's gaps and edges averaged over s x s sub-pixels)
     against twice the supersampling: the difference falls as s grows. The default, 4, is 1.8 % rms of
     the frame from 8 (the shipped Tokyo Drift model was trained on it). Point samples do not resolve the
