@@ -180,4 +180,5 @@ def _errors(fit, truth: dict) -> dict:
                 "dm_actuation_scale": round(g["dm_actuation_scale"] / truth["dm_actuation_scale"] - 1.0, 5)}
 
     return min((err(g) for g in [fit.geometry, *fit.equivalent]),
-               key=lambda e: abs(e["camera_rotation_deg"]) + abs(e["dm_rotation_deg"] or 0.0) + 360 * e["camera_flip_x"])
+               key=lambda e: (abs(e["camera_rotation_deg"]) + abs(e["dm_rotation_deg"] or 0.0)
+                              + 360 * e["camera_flip_x"]))

@@ -276,7 +276,8 @@ def _dm_rotation(flip: bool, theta: float, phi: float) -> float:
 
 def _geometry(flip: bool, theta: float, phi: float, scale: float) -> dict:
     return {"camera_flip_x": bool(flip), "camera_rotation_deg": round(float(theta % 360.0), 3),
-            "dm_rotation_deg": round(_dm_rotation(flip, theta, phi), 3) + 0.0, "dm_actuation_scale": round(float(scale), 4)}
+            "dm_rotation_deg": round(_dm_rotation(flip, theta, phi), 3) + 0.0,
+            "dm_actuation_scale": round(float(scale), 4)}
 
 
 def simulate_pokes(config, truth: dict, poke_rad: float, aberration_rms_rad: float = 0.0, seed: int = 0,

@@ -81,7 +81,8 @@ def test_the_command_plans_fits_and_writes_geometry_json(tmp_path):
     np.save(tmp_path / "frames.npy", frames)
     out = tmp_path / "fit"
     res = runner.invoke(app, ["calibrate", "geometry", "-p", "subaru-vampires", "--frames",
-                              str(tmp_path / "frames.npy"), "--commands", str(plan), "--units", "power", "--out", str(out)])
+                              str(tmp_path / "frames.npy"), "--commands", str(plan), "--units", "power",
+                              "--out", str(out)])
     assert res.exit_code == 0, res.output
     doc = json.loads((out / "geometry.json").read_text())
     assert doc["header"]["frames"] == 21 and doc["geometry"]["camera_flip_x"] is True
