@@ -49,6 +49,8 @@ class ModesStatus(_Doc):
 class CameraCalibrationStatus(_Doc):
     centre: str = Field(description="reference, each or none (LOWFC_CAMERA_CALIBRATION)")
     normalisation: str
+    digest: str = Field(description="16 hex digits of sha256 over the calibration's settings and arrays: a lowfc "
+                                    "record keeps it (CAMCALSH), and lowfc replay checks its --camera-calibration")
     offset_px: list[float] | None = Field(description="[dy, dx]: the PSF's centre in the latest raw frame from the "
                                                       "centre of the crop (None: no frame yet)")
 

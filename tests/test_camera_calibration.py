@@ -140,3 +140,41 @@ def test_a_raw_frame_saturated_in_the_crop_or_without_its_psf_never_moves_the_dm
     res = pipe.step(burnt, 3)
     assert not res.accepted and res.reject_reason == "saturated" and "of the crop's pixels" in res.reject_message
     assert res.command_rad is None
+
+
+def test_a_raw_cameras_record_is_replayed_only_through_the_daemons_calibration(tmp_path):
+    """The daemon's status names its calibration's digest; lowfc record keeps it (CAMCALSH); lowfc replay asks
+    for that calibration, refuses another, and runs with it."""
+    import subprocess
+
+    from lowfc.daemon.build import build_pipeline
+    from lowfc.daemon.codec import FrameMessage
+    from lowfc.files.telemetry_files import LoopRecord, write_fits
+    from tests.test_service_processes import exe
+
+    inst = instrument_from_spec("subaru-vampires", seed=1)
+    path = _calibration_file(tmp_path, inst)
+    camera, shape = load_camera_calibration(path, inst)
+    status = build_pipeline(inst, algorithm="ff", camera=camera, raw_shape=shape).status(0)
+    digest = status["camera"]["calibration"]["digest"]
+    assert digest == camera.digest and len(digest) == 16
+    cam = RawCamera(inst, SHIFT, dark_adu=DARK, seed=9)
+    rec = LoopRecord("raw", {"frame_shape": [RAW, RAW], "modes": {"count": 10}, "preset": "subaru-vampires",
+                             "camera": status["camera"]})
+    for k in range(3):
+        rec.frames.append(FrameMessage(k + 1, cam.frame(np.zeros(10)), 0, 0.001))
+    record = write_fits(rec, tmp_path / "raw.fits")
+    other = tmp_path / "other.yaml"
+    other.write_text(path.read_text().replace(f"dark: {DARK}", f"dark: {DARK + 5}"))
+
+    def replay(*extra):
+        return subprocess.run([exe(), "replay", str(record), "--out", str(tmp_path / "out"), *extra],
+                              capture_output=True, text=True, timeout=180, cwd=tmp_path)
+
+    res = replay()
+    assert res.returncode == 2 and f"digest {digest}" in res.stderr and "--camera-calibration" in res.stderr
+    res = replay("--camera-calibration", str(other))
+    assert res.returncode == 2 and "is not the calibration the daemon ran" in res.stderr
+    res = replay("--camera-calibration", str(path))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "out" / "replay.json").read_text())["rows"][0]["refused"] is None

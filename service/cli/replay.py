@@ -87,10 +87,16 @@ def replay(
             from ..files.camera_files import load_camera_calibration
 
             cal, raw_shape = load_camera_calibration(camera_calibration, inst)
+            if seq.camera_digest is not None and cal.digest != seq.camera_digest:
+                _fail(f"{camera_calibration} is not the calibration the daemon ran for {source} (digest {cal.digest}, "
+                      f"the record's {seq.camera_digest}): give that one")
             if seq.steps[0].image.shape != raw_shape:
                 _fail(f"{source}: frames of shape {list(seq.steps[0].image.shape)}, the camera calibration's "
                       f"frame_shape {list(raw_shape)}")
         else:
+            if seq.camera_digest is not None:
+                _fail(f"{source} holds a raw camera's frames, calibrated by the daemon's camera calibration (digest "
+                      f"{seq.camera_digest}): give that file with --camera-calibration")
             cal = calibration_for(inst, centre=centre, normalisation=normalisation,
                                   kind=seq.kind, dark=_array_or_level(dark, "--dark"),
                                   flat=_array_or_level(flat, "--flat"), bad_pixels=_bool_map(bad_pixels),

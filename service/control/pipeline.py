@@ -133,6 +133,7 @@ class Pipeline:
             raise ValueError(f"a camera calibration needs the raw frame shape and a crop of the estimators' "
                              f"{self.frame_shape[0]} px (got {raw_shape}, {camera.frame_px} px)")
         self.camera = camera
+        self._camera_digest = None if camera is None else camera.digest  # what a record of this loop names
         # G (lowfc.optics.geometry): the estimators' coefficients a DM command makes; None: the identity
         self.dm_response = None if dm_response is None else np.asarray(dm_response, dtype=np.float64)
         if self.dm_response is not None and self.dm_response.shape != (self.num_modes,) * 2:
@@ -581,6 +582,7 @@ class Pipeline:
                            "timeout_s": self._timeout_s(self.limits.camera_timeout_s),
                            "calibration": None if self.camera is None else {
                                "centre": self.camera.centre, "normalisation": self.camera.normalisation,
+                               "digest": self._camera_digest,
                                "offset_px": None if self.camera_offset_px is None else list(self.camera_offset_px)}},
                 "limits": asdict(self.limits), "last_opened": self.last_opened,
                 "last_estimate": None if self.last_estimate is None else {

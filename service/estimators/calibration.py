@@ -173,6 +173,20 @@ class CameraCalibration:
         self._origin = self._ref_origin
         self._mask_at: tuple[tuple[float, float], np.ndarray | None] | None = None  # (origin, bad-pixel mask)
 
+    @property
+    def digest(self) -> str:
+        """16 hex digits of sha256 over every setting and array of the calibration: what a record names, so that
+        a replay is calibrated as the loop was."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for v in (self.frame_px, self.centre, self.normalisation, self.photons_per_frame, self.noise_adu,
+                  self.min_peak_snr, self.centroid_radius_px):
+            h.update(repr(v).encode())
+        for a in (self.dark, self.flat, self.bad_pixels, self.reference):
+            h.update(b"-" if a is None else np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes())
+        return h.hexdigest()[:16]
+
     def forget_registration(self) -> None:
         """``centre='reference'`` without a reference PSF: the next frame sets the offset again."""
         self._origin = self._ref_origin

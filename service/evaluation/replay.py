@@ -76,6 +76,7 @@ class ReplaySequence:
     pair_with: str = "previous"  # or "next": the frame each is estimated with
     reference_psf: np.ndarray | None = None  # the source's unaberrated PSF (raw), for the Strehl
     basis: str | None = None  # the basis of its commands and estimates, where the source says (a record's BASIS)
+    camera_digest: str | None = None  # a raw camera's record: the digest of the daemon's calibration (CAMCALSH)
 
 
 def sequence_from_record(path) -> ReplaySequence:
@@ -91,7 +92,8 @@ def sequence_from_record(path) -> ReplaySequence:
                                  "record does not hold")
         steps.append(ReplayStep(k, f.image, f.source, cmd, rec.estimates.get(f.frame_id)))
     return ReplaySequence(str(rec.path), "lowfc-record", steps, "the daemon's estimates (TELEMTAB)",
-                          rec.header.get("PRESET") or None, basis=rec.header.get("BASIS") or None)
+                          rec.header.get("PRESET") or None, basis=rec.header.get("BASIS") or None,
+                          camera_digest=rec.header.get("CAMCALSH") or None)
 
 
 def sequence_from_iteration_run(path, inst, map_extent_d: float = KECK_FPWFSC_MAP_EXTENT_D,

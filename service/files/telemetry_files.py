@@ -78,6 +78,9 @@ def _primary_header(record: LoopRecord):
     h["CUNITS"] = ("rad", "coefficients: rad rms of phase at lambda_0")
     h["NFRAMES"] = (len(record.frames), "camera frames recorded")
     h["NCMDS"] = (len(record.commands), "DM commands recorded")
+    cal = (record.status.get("camera") or {}).get("calibration")
+    if cal and cal.get("digest"):  # a raw camera: replayed through the same calibration only
+        h["CAMCALSH"] = (str(cal["digest"]), "sha256 of the camera calibration")
     return h
 
 
