@@ -176,6 +176,10 @@ def train_model(data_dir, out_dir, spec: DatasetSpec | None, settings, net_kwarg
     if not ranks.root:
         console = None
     t0 = time.perf_counter()
+    if init_model is not None and spec is not None:  # refused before any shard is made, not after
+        from .model_dir import check_matches, load_card
+
+        check_matches(load_card(init_model), Instrument(spec.instrument_config, seed=0))
     gen = _make_data(data_dir, spec, workers, disable=not ranks.root)
     spec = read_spec(data_dir)
     if len(data_dirs) > 1:

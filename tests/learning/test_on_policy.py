@@ -190,6 +190,12 @@ def test_cli_on_policy_data_and_fine_tuning(tiny_model, tmp_path):
     assert res.returncode == 2 and "no model directory" in res.stderr and "nothing" in res.stderr
     res = lowfc("train", "--data", str(data), "--out", str(out), "--search", "2", "--init", str(tiny_model))
     assert res.returncode == 2 and "takes no --init" in res.stderr
+    # a model of another renderer is refused before any pair is made for it
+    res = lowfc("train", "--data", str(tmp_path / "exact"), "--out", str(tmp_path / "e"), "--preset", str(inst),
+                "--set", "pupil.supersampling=8", "--pairs", "40", "--shard-size", "20", "--workers", "1",
+                "--init", str(tiny_model))
+    assert res.returncode == 2 and "trained for pupil.supersampling = 4" in res.stderr
+    assert not list((tmp_path / "exact").glob("shard-*.npz"))
     res = lowfc("train", "--data", str(data), "--out", str(tmp_path / "z"), "--loop-recipe", "ideal")
     assert res.returncode == 2 and "give --loop-rounds too" in res.stderr and not (tmp_path / "z").exists()
     res = lowfc("train", "--data", str(data), "--out", str(tmp_path / "z"), "--loop-rounds", "1",
