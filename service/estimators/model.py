@@ -12,6 +12,12 @@ real-even and R has a structure the estimators exploit: an odd mode's response i
   say, and only an approximation of the coronagraph's response.
 
 Without a coronagraph both are the F&F model (X = A, R_k = i F{A Z_k}).
+
+A binned camera sums the power of b x b native pixels, which no single field per read-out pixel
+describes exactly. The model keeps one (the estimators' algebra is per pixel) chosen so that the
+binned image is right to first order: x_b^2 = sum_s x_s^2 and x_b R_b = sum_s x_s R_s over the
+native pixels s of each read-out pixel (x_b takes the sign of sum_s x_s), which leaves only the
+quadratic term |R c|^2 approximate (Cauchy-Schwarz: never above the true sum_s |R_s c|^2).
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import numpy as np
 from . import registry
 from ..optics.grids import flip_index
 from ..optics.propagator import BatchedPropagator
-from ..optics.system import PHASE_MASKS
+from ..optics.system import PHASE_MASKS, bin_pixels
 
 __all__ = ["LinearFieldModel", "build_linear_model", "MODEL_VARIANTS"]
 
@@ -88,6 +94,8 @@ def build_linear_model(instrument, variant: str = "exact") -> LinearFieldModel:
         x = prop.fields(lyot[None], coronagraph=False).numpy()[0]
         resp = prop.fields(1j * lyot[None] * modes, coronagraph=False).numpy()
     shape = system.camera_shape
+    if system.binning > 1:
+        x, resp = _binned_fields(x.astype(np.complex128), resp.astype(np.complex128), system.binning)
     R = resp.reshape(len(modes), -1).T.astype(np.complex128)
     odd = np.asarray(instrument.mode_parity) == "odd"
     # Impose the exact symmetry that float32 propagation leaves at the 1e-7 level.
@@ -98,3 +106,17 @@ def build_linear_model(instrument, variant: str = "exact") -> LinearFieldModel:
         odd[None, :], 0.0, 0.5 * (R.imag + R.imag[flip]))
     return LinearFieldModel(shape=shape, x=xr, R=sym, odd=odd, flip=flip, variant=variant,
                             first_noll=instrument.first_noll)
+
+
+def _binned_fields(x: np.ndarray, resp: np.ndarray, binning: int) -> tuple[np.ndarray, np.ndarray]:
+    """One field per read-out pixel from the native pixels' (module docstring): x (ny b, nx b) real up to
+    float32 round-off, resp (modes, ny b, nx b) -> x_b (ny, nx), R_b (modes, ny, nx), first-order exact."""
+    xr = x.real
+    power = bin_pixels(xr * xr, binning)
+    sign = np.where(bin_pixels(xr, binning) < 0, -1.0, 1.0)
+    xb = sign * np.sqrt(power)
+    lin = bin_pixels(xr[None] * resp, binning)  # sum_s x_s R_s
+    dark = power <= 1e-12 * power.max()  # no light to first order: the native pixels' mean response
+    safe = np.where(dark, 1.0, xb)
+    rb = np.where(dark[None], bin_pixels(resp, binning) / binning**2, lin / safe[None])
+    return xb, rb

@@ -134,6 +134,8 @@ class FieldOperator:
     pupil_px : pupil samples across D of the model
     basis : the modes' basis as the wire names it (``lowfc.optics.modes.basis_name``)
     parity : 'odd' or 'even' under r -> -r, each column of Z
+    binning : native detector pixels per side of a read-out pixel: the fields are on the native pixels,
+        the images and Jacobians their power summed, as the camera bins charge
     """
 
     shape: tuple[int, int]
@@ -145,6 +147,15 @@ class FieldOperator:
     pupil_px: int
     basis: str
     parity: tuple[str, ...]
+    binning: int = 1
+
+    def _binned(self, a: np.ndarray) -> np.ndarray:
+        """Rows of native pixels (ny b * nx b, ...) summed into the read-out pixels (ny * nx, ...)."""
+        b = self.binning
+        if b == 1:
+            return a
+        ny, nx = self.shape
+        return a.reshape(ny, b, nx, b, *a.shape[1:]).sum(axis=(1, 3)).reshape(ny * nx, *a.shape[1:])
 
     @property
     def num_fitted(self) -> int:
@@ -156,7 +167,8 @@ class FieldOperator:
         return np.array([p == "even" for p in self.parity])
 
     def fields(self, C: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per channel, camera fields E (pixels, B) and pupil phasors f (samples, B) of coefficients C (B, modes).
+        """Per channel, camera fields E (native pixels, B) and pupil phasors f (samples, B) of coefficients C
+        (B, modes).
 
         Batched: the factors are read from memory once for all B columns (a matrix-vector
         product here is bound by memory, not arithmetic).
@@ -176,7 +188,7 @@ class FieldOperator:
         img = np.zeros(fields[0][0].shape, np.float64)
         for ch, (e, _) in zip(self.channels, fields):
             img += ch.weight * (e.real.astype(np.float64) ** 2 + e.imag.astype(np.float64) ** 2)
-        return img
+        return self._binned(img)
 
     def jacobian(self, fields, column: int) -> np.ndarray:
         """dI/dc (pixels, modes) of one column of ``fields``, float32: 2 w Re(conj(E) U Wh (i s Z f))."""
@@ -187,7 +199,7 @@ class FieldOperator:
             ec = e[:, column]
             part = (2.0 * ch.weight) * (ec.real[:, None] * D.real + ec.imag[:, None] * D.imag)
             J = part if J is None else J + part
-        return J
+        return self._binned(J)
 
 
 def _low_rank(P: np.ndarray, rtol: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -244,7 +256,7 @@ def _bilinear(fine_grid, samples: np.ndarray, coarse_grid):
 
 #: The field operator's build: bumped when build_field_operator changes what it computes, so that a
 #: cached operator (``operator_key``) of an older build is not used.
-OPERATOR_BUILD = 1
+OPERATOR_BUILD = 2  # 2: a binned camera's native pixels summed
 
 
 def operator_key(config, **params) -> str:
@@ -344,7 +356,7 @@ def build_field_operator(config, *, pupil_px: int | None = 64, extra_noll: tuple
     flat = BatchedPropagator(mono).images(np.zeros((1, system.pupil_grid.size)), coronagraph=False)
     return FieldOperator(shape=tuple(system.camera_shape), Z=Z, channels=tuple(channels), num_corrected=n_corr,
                          noll=tuple(noll), peak=float(flat.max()), pupil_px=model_px, basis=basis_name(config.dm),
-                         parity=parity)
+                         parity=parity, binning=system.binning)
 
 
 @dataclass

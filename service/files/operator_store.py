@@ -20,7 +20,8 @@ from ..estimators.model_based import FieldChannel, FieldOperator
 
 __all__ = ["OperatorStore", "cache_root", "operator_digest"]
 
-_FORMAT = 2  # the file layout below; a change makes every older file a miss (2: the modes' basis and parity)
+_FORMAT = 3  # the file layout below; a change makes every older file a miss (2: the modes' basis and parity;
+#              3: the camera's binning)
 
 
 def cache_root(root=None) -> Path:
@@ -34,7 +35,7 @@ def cache_root(root=None) -> Path:
 def _arrays(op: FieldOperator) -> dict[str, np.ndarray]:
     out = {"format": np.array(_FORMAT), "shape": np.array(op.shape), "Z": op.Z, "noll": np.array(op.noll),
            "num_corrected": np.array(op.num_corrected), "peak": np.array(op.peak), "pupil_px": np.array(op.pupil_px),
-           "basis": np.array(op.basis), "parity": np.array(op.parity),
+           "basis": np.array(op.basis), "parity": np.array(op.parity), "binning": np.array(op.binning),
            "channels": np.array([[c.weight, c.phase_scale] for c in op.channels], dtype=np.float64)}
     for i, c in enumerate(op.channels):
         out[f"U{i}"], out[f"Wh{i}"] = c.U, c.Wh
@@ -82,7 +83,7 @@ class OperatorStore:
                                  num_corrected=int(arrays["num_corrected"]),
                                  noll=tuple(int(j) for j in arrays["noll"]), peak=float(arrays["peak"]),
                                  pupil_px=int(arrays["pupil_px"]), basis=str(arrays["basis"]),
-                                 parity=tuple(str(p) for p in arrays["parity"]))
+                                 parity=tuple(str(p) for p in arrays["parity"]), binning=int(arrays["binning"]))
         except (KeyError, TypeError, ValueError):  # a file of another layout
             return None
 

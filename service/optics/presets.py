@@ -70,9 +70,10 @@ class PupilConfig(_Strict):
                                                          "(and the cold stop's) transmission is averaged; "
                                                          "rendering exact: lines per pixel row")
     rendering: Literal["sampled", "exact"] = Field(
-        "sampled", description="sampled: the mean of supersampling x supersampling point samples a pixel "
-                               "(hcipy's); exact: each pixel's exact area (exact in x, a midpoint rule in y split at "
-                               "horizontal edges), which converges on the 3 mm Keck gaps (lowfc.optics.exact_pupils)")
+        "exact", description="exact: each pixel's exact area (exact in x, a midpoint rule in y split at horizontal "
+                             "edges), which converges on the 3 mm Keck gaps (lowfc.optics.exact_pupils); sampled: the "
+                             "mean of supersampling x supersampling point samples a pixel (hcipy's; the default "
+                             "before 2026-12-24). A user pupil is a map, used as it is either way")
     cold_stop_diameter_fraction: float = Field(
         1.0, gt=0.3, le=1.0, description="a circular stop conjugate to the pupil, before any focal-plane mask (a "
                                          "cold stop), diameter / D: the imaged pupil is the telescope's within it; "
@@ -86,9 +87,6 @@ class PupilConfig(_Strict):
             raise ValueError(f"pupil.path is only used with pupil.kind 'user', not {self.kind!r}")
         _refuse_unused("pupil", self, {"obstruction_ratio": ("obstructed",), "num_spiders": ("obstructed",),
                                        "spider_width": ("obstructed",), "keck_gap_padding": ("keck",)})
-        if self.rendering == "exact" and self.kind == "user":
-            raise ValueError("pupil.rendering exact draws the analytic pupils (circular, obstructed, keck, subaru); a "
-                             "user pupil is a map: leave pupil.rendering sampled")
         if (self.num_spiders > 0) != (self.spider_width > 0):
             raise ValueError(f"pupil.num_spiders {self.num_spiders} with pupil.spider_width {self.spider_width:g} "
                              "draws no spider: give both, or neither")

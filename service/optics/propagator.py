@@ -3,7 +3,8 @@
 The same physics as ``lowfc.optics.reference`` (hcipy, one wavefront at a time):
 
 * camera:  E_cam(k) = (1 / (i s)) sum_x E(x) exp(-2 pi i k.x / s) dA_pupil, pixel power
-  |E_cam|^2 dA_camera, with s = lambda / lambda_0 and the camera grid in lambda_0/D;
+  |E_cam|^2 dA_camera, with s = lambda / lambda_0 and the camera grid in lambda_0/D; a binned camera's
+  read-out pixel sums the power of its native pixels (``OpticalSystem.binning``);
 * classical Lyot (Soummer et al. 2007, the Babinet form of hcipy's ``LyotCoronagraph``):
   E_lyot = E - B_s[spot * F_s[E]] on a small grid that covers the spot;
 * vortex: hcipy's multi-scale masks (``MultiScaleCoronagraph``) reused as they are: one FFT
@@ -28,7 +29,7 @@ import torch
 from hcipy import VortexCoronagraph
 
 from .reference import make_lyot_mask_transmission
-from .system import OpticalSystem
+from .system import OpticalSystem, bin_pixels
 
 __all__ = ["BatchedPropagator"]
 
@@ -163,10 +164,10 @@ class BatchedPropagator:
         self._inv_s = self._tensor(1.0 / s, torch.float32).view(-1, 1, 1, 1)
         self._weights = self._tensor(system.weights, torch.float32).view(-1, 1, 1, 1)
         dA_pupil = float(np.prod(system.pupil_grid.delta))
-        dA_cam = float(np.prod(system.camera_grid.delta))
+        dA_cam = float(np.prod(system.detector_grid.delta))
         # Camera: the 1/(i s) factor of the Fraunhofer integral is a global phase; only its
-        # modulus 1/s matters for the power.
-        pairs = [_mft_pair(system.pupil_grid, system.camera_grid, sk, dA_pupil * np.sqrt(dA_cam) / sk) for sk in s]
+        # modulus 1/s matters for the power. Propagated to the native pixels, binned in _camera_power.
+        pairs = [_mft_pair(system.pupil_grid, system.detector_grid, sk, dA_pupil * np.sqrt(dA_cam) / sk) for sk in s]
         self._to_camera = self._separable(pairs)
         self._lyot_stop = None if system.lyot_stop is None else self._tensor(system.lyot_stop.reshape(n, n), torch.float32)
         if system.coronagraph == "lyot":
@@ -249,7 +250,7 @@ class BatchedPropagator:
         if stop is not None:
             field = field * stop
         e, t = self._to_camera(field)
-        return _natural(e.real.square() + e.imag.square(), t)
+        return _natural(bin_pixels(e.real.square() + e.imag.square(), self.system.binning), t)
 
     def _lyot_plane(self, field: torch.Tensor, kind: str) -> torch.Tensor:
         """Field after a scalar coronagraph ('none', 'lyot' or 'vortex'), before the stop."""
@@ -294,7 +295,9 @@ class BatchedPropagator:
         The propagation is linear in the pupil field: this is what the estimators use to build
         exact linear responses (a mode's field response is ``fields(1j * pupil * Z_k)``).
         Fields are normalised like ``images``: |E|^2 is pixel power when the pupil field is
-        ``system.pupil_field`` times a phasor.
+        ``system.pupil_field`` times a phasor. They are on the detector's native pixels
+        (``system.detector_shape``): a binned camera's read-out pixel is the sum of its native
+        pixels' |E|^2 (``lowfc.optics.system.bin_pixels``).
 
         Parameters
         ----------

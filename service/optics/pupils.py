@@ -88,11 +88,11 @@ def make_pupil(kind: str, pupil_grid, *, obstruction_ratio: float = 0.0, num_spi
 def render_pupil(config, num_px: int, supersampling: int, user_array: np.ndarray | None = None) -> np.ndarray:
     """The imaged pupil of a ``PupilConfig`` (the telescope's within its cold stop) on the symmetric grid of
     ``num_px`` across D, as its ``rendering`` says: point samples (``make_pupil``) or exact areas
-    (``lowfc.optics.exact_pupils``)."""
+    (``lowfc.optics.exact_pupils``); a user pupil's map as it is."""
     from .grids import make_symmetric_pupil_grid
 
     p = config
-    if p.rendering == "exact":
+    if p.rendering == "exact" and p.kind != "user":  # a user pupil is a map: used as it is
         from .exact_pupils import exact_aperture, render_exact
 
         aperture = exact_aperture(p.kind, obstruction_ratio=p.obstruction_ratio, num_spiders=p.num_spiders,

@@ -22,7 +22,7 @@ from hcipy import (
 )
 
 from .grids import make_mask_grid
-from .system import OpticalSystem
+from .system import OpticalSystem, bin_pixels
 
 __all__ = ["HcipyReference", "make_lyot_mask_transmission", "vvc_retardance"]
 
@@ -47,7 +47,7 @@ class HcipyReference:
         grid = system.pupil_grid
         self._pupil_field = system.pupil_field
         self._lyot_stop = None if system.lyot_stop is None else Apodizer(Field(system.lyot_stop, grid))
-        self._to_camera = FraunhoferPropagator(grid, system.camera_grid)
+        self._to_camera = FraunhoferPropagator(grid, system.detector_grid)  # native pixels, binned in image()
         kind = system.coronagraph
         if kind == "lyot":
             mask = make_lyot_mask_transmission(system.fpm_radius_lod, system.fpm_px_per_lod)
@@ -75,7 +75,7 @@ class HcipyReference:
             the Lyot stop.
         """
         s = self.system
-        out = np.zeros(s.camera_grid.size)
+        out = np.zeros(s.detector_grid.size)
         grid = s.pupil_grid
         for wl, w in zip(s.wavelengths, s.weights):
             field = Field(self._pupil_field * np.exp(1j * np.asarray(phase_rad) / wl), grid)
@@ -89,4 +89,4 @@ class HcipyReference:
                 wf = self._lyot_stop.forward(wf)
             focal = self._to_camera.forward(wf)
             out += w * np.asarray(focal.power)
-        return out.reshape(s.camera_shape)
+        return bin_pixels(out.reshape(s.detector_shape), s.binning)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["OpticalSystem", "CORONAGRAPH_KINDS", "PHASE_MASKS", "band_wavelengths", "default_vortex_q"]
+__all__ = ["OpticalSystem", "CORONAGRAPH_KINDS", "PHASE_MASKS", "band_wavelengths", "default_vortex_q", "bin_pixels"]
 
 CORONAGRAPH_KINDS = ("none", "lyot", "vortex", "vector-vortex")
 PHASE_MASKS = ("vortex", "vector-vortex")  # not real-even: no F&F or 2F2F behind them
@@ -28,6 +28,15 @@ def band_wavelengths(bandwidth_fraction: float, num_wavelengths: int) -> tuple[n
         return np.ones(1), np.ones(1)
     s = 1 + bandwidth_fraction * (np.arange(num_wavelengths) / (num_wavelengths - 1) - 0.5)
     return s, np.full(num_wavelengths, 1.0 / num_wavelengths)
+
+
+def bin_pixels(power, binning: int):
+    """Sums ``binning`` x ``binning`` blocks of the last two axes (numpy or torch): the read-out pixels of a
+    binned camera from its native pixels' power."""
+    if binning == 1:
+        return power
+    *lead, ny, nx = power.shape
+    return power.reshape(*lead, ny // binning, binning, nx // binning, binning).sum((-3, -1))
 
 
 def default_vortex_q(charge: int, vector: bool = False) -> int:
@@ -55,7 +64,7 @@ class OpticalSystem:
     pupil : ndarray, (num_pupil_px**2,)
         Pupil transmission.
     camera_grid : hcipy.Grid
-        Science-camera pixel centres, units of lambda_0/D.
+        Science-camera (read-out) pixel centres, units of lambda_0/D.
     wavelengths : ndarray
         lambda / lambda_0 of each monochromatic component.
     weights : ndarray
@@ -74,6 +83,9 @@ class OpticalSystem:
         hcipy multi-scale vortex parameters.
     fpm_px_per_lod : float
         Sampling of the Lyot focal-plane mask grid.
+    binning : int
+        Native detector pixels per side summed into one read-out pixel. The optics are propagated to the
+        native pixels (``detector_grid``) and their power summed (``bin_pixels``), as a camera bins charge.
     """
 
     pupil_grid: object
@@ -90,7 +102,9 @@ class OpticalSystem:
     vortex_scaling_factor: int = 4
     vortex_window_size: int = 32
     fpm_px_per_lod: float = 16.0
+    binning: int = 1
     camera_shape: tuple[int, int] = field(init=False)
+    detector_grid: object = field(init=False)
 
     def __post_init__(self):
         if self.coronagraph not in CORONAGRAPH_KINDS:
@@ -100,8 +114,23 @@ class OpticalSystem:
         if not 0 <= self.vvc_leakage < 1:
             raise ValueError(f"vvc_leakage must be in [0, 1), got {self.vvc_leakage}")
         object.__setattr__(self, "camera_shape", tuple(int(n) for n in self.camera_grid.shape))
+        b = int(self.binning)
+        if b < 1:
+            raise ValueError(f"binning must be a positive integer, got {self.binning}")
+        if b == 1:
+            native = self.camera_grid
+        else:  # the same field of view, b times finer: the native pixels, centred alike (flip-symmetric)
+            from .grids import make_camera_grid
+            ny, nx = self.camera_shape
+            native = make_camera_grid(nx * b, b / float(self.camera_grid.delta[0]))
+        object.__setattr__(self, "detector_grid", native)
         if self.vortex_q is None:
             object.__setattr__(self, "vortex_q", default_vortex_q(self.charge, self.coronagraph == "vector-vortex"))
+
+    @property
+    def detector_shape(self) -> tuple[int, int]:
+        """The native pixels' frame shape (``camera_shape`` times ``binning``)."""
+        return tuple(int(n) for n in self.detector_grid.shape)
 
     @property
     def num_pupil_px(self) -> int:

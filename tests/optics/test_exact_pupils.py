@@ -9,6 +9,7 @@ from hcipy import (evaluate_supersampled, make_circular_aperture, make_keck_aper
 from lowfc.files import apply_overrides, instrument_from_spec
 from lowfc.optics.exact_pupils import exact_aperture, render_exact
 from lowfc.optics.presets import get_preset
+from lowfc.optics.pupils import render_pupil
 
 GRID = make_pupil_grid(128, 1.0)
 CASES = {
@@ -48,13 +49,14 @@ def test_the_keck_gaps_converge_exactly_and_point_samples_do_not():
     assert padded.sum() == pytest.approx(hcipy_padded.sum(), rel=5e-4) and padded.sum() < exact[16].sum()
 
 
-def test_frames_of_the_exact_renderer_agree_with_twice_its_lines_to_a_thousandth():
-    """The issue's bar for a converged renderer, on the NIRC2 L' vortex: its frames at 8 lines a pixel agree with
-    those at 16 to 0.1 % rms of the frame (measured 0.002 %; 4 against 8: 0.04 %)."""
+def test_frames_of_the_default_renderer_agree_with_twice_its_lines_to_a_thousandth():
+    """The issue's bar for a converged renderer, on the NIRC2 L' vortex: the default (exact areas, 4 lines a
+    pixel) agrees with 8 lines to 0.1 % rms of the frame (measured 0.04 %), and 8 with 16 closer still."""
+    config = get_preset("keck-nirc2-lp-vortex")
+    assert (config.pupil.rendering, config.pupil.supersampling) == ("exact", 4)
     frames = {}
     for s in (4, 8, 16):
-        inst = instrument_from_spec("keck-nirc2-lp-vortex", ["pupil.rendering=exact", f"pupil.supersampling={s}"],
-                                    seed=0)
+        inst = instrument_from_spec("keck-nirc2-lp-vortex", [f"pupil.supersampling={s}"], seed=0)
         frames[s] = inst.images(inst.random_aberration(0.3, np.random.default_rng(1)))[0].astype(np.float64)
 
     def rel(a, b):
@@ -68,8 +70,12 @@ def test_a_cold_stop_and_a_user_pupil():
     g = stopped.system.pupil_grid
     r = np.hypot(np.asarray(g.x), np.asarray(g.y))
     assert stopped.system.pupil[r > 0.45 + 1 / 128].max() == 0 and stopped.system.pupil[r < 0.3].max() == 1
-    with pytest.raises(ValueError, match="a user pupil is a map"):
-        apply_overrides(get_preset("keck-nirc2-k"), ["pupil.kind=user", "pupil.path=p.npy", "pupil.rendering=exact"])
+    # a user pupil is a map, used as it is whatever the rendering
+    user = np.pad(np.ones((60, 60)), 2)
+    for rendering in ("exact", "sampled"):
+        cfg = apply_overrides(get_preset("keck-nirc2-k"), ["pupil_px=64", "pupil.kind=user", "pupil.path=p.npy",
+                                                           f"pupil.rendering={rendering}"])
+        assert np.array_equal(render_pupil(cfg.pupil, 64, 4, user).reshape(64, 64), user)
 
 
 def test_the_renderer_benchmark_tables_two_settings_apart(tmp_path):
@@ -79,7 +85,8 @@ def test_the_renderer_benchmark_tables_two_settings_apart(tmp_path):
     from lowfc.bench.renderer import run
 
     out = tmp_path / "renderer.json"
-    pairs = (("sampled 4 against 8", ("pupil.supersampling=4",), ("pupil.supersampling=8",)),
+    pairs = (("sampled 4 against 8", ("pupil.rendering=sampled", "pupil.supersampling=4"),
+              ("pupil.rendering=sampled", "pupil.supersampling=8")),
              ("exact 8 against 16", ("pupil.rendering=exact", "pupil.supersampling=8"),
               ("pupil.rendering=exact", "pupil.supersampling=16")))
     result = run(str(out), preset="keck-nirc2-k", pairs=pairs)

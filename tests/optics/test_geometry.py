@@ -88,14 +88,16 @@ def test_bad_geometry_fields_are_refused_naming_them():
         _config("geometry.camera_spin=3")
 
 
-def test_the_new_fields_at_their_defaults_keep_the_configuration_ids():
-    """The ids of commit 91095f7, before the geometry and the rendering fields: a simulator or a camera of that
-    release still names the daemon's configuration."""
-    assert get_preset("keck-nirc2-k").config_id == "a7cf2529f572b3c2"
-    assert get_preset("subaru-vampires").config_id == "6992581a4242903c"
+def test_the_new_fields_at_their_old_values_keep_the_configuration_ids():
+    """The ids of commit 91095f7, before the geometry and the rendering fields: the identity geometry and the
+    point-sampled pupil (the default then) still name that release's configurations; the exact pupil, the
+    default now, makes other frames and has another id."""
+    for preset, old in (("keck-nirc2-k", "a7cf2529f572b3c2"), ("subaru-vampires", "6992581a4242903c")):
+        assert apply_overrides(get_preset(preset), ["pupil.rendering=sampled"]).config_id == old
+        assert get_preset(preset).pupil.rendering == "exact" and get_preset(preset).config_id != old
     base = _config()
     assert base.model_copy(update={"geometry": GeometryConfig(dm_rotation_deg=1.0)}).config_id != base.config_id
-    assert apply_overrides(base, ["pupil.rendering=exact"]).config_id != base.config_id
+    assert apply_overrides(base, ["pupil.rendering=sampled"]).config_id != base.config_id
 
 
 @pytest.mark.parametrize("preset, extra", [("keck-nirc2-lp-vortex", []), ("keck-nirc2-k",

@@ -137,16 +137,18 @@ def test_a_cold_stop_cuts_the_imaged_pupil_and_keeps_the_telescopes_sampling():
     assert stopped.unocculted_peak / open_.unocculted_peak == pytest.approx(ratio, rel=0.01)
 
 
-def test_point_samples_of_the_pupil_change_the_frames_and_the_default_is_far_from_converged():
-    """Frames of the NIRC2 L' vortex (its Keck pupil's gaps and edges averaged over s x s sub-pixels)
-    against twice the supersampling: the difference falls as s grows. The default, 4, is 1.8 % rms of
-    the frame from 8 (the shipped Tokyo Drift model was trained on it). Point samples do not resolve the
-    3 mm gaps: 16 differs from 32 by 0.4 %, more than 8 from 16 (docs/results.md), not measured here."""
+def test_point_samples_of_the_pupil_change_the_frames_and_are_far_from_converged():
+    """Frames of the NIRC2 L' vortex with the point-sampled pupil (pupil.rendering sampled: its Keck pupil's gaps
+    and edges averaged over s x s sub-pixels, the default before the exact renderer) against twice the
+    supersampling: the difference falls as s grows. 4, the shipped Tokyo Drift model's renderer before, is 1.8 %
+    rms of the frame from 8. Point samples do not resolve the 3 mm gaps: 16 differs from 32 by 0.4 %, more than 8
+    from 16 (docs/results.md), not measured here."""
     from lowfc.files import instrument_from_spec
 
     frames = {}
     for s in (4, 8, 16):
-        inst = instrument_from_spec("keck-nirc2-lp-vortex", [f"pupil.supersampling={s}"], seed=0)
+        inst = instrument_from_spec("keck-nirc2-lp-vortex", ["pupil.rendering=sampled", f"pupil.supersampling={s}"],
+                                    seed=0)
         frames[s] = inst.images(inst.random_aberration(0.3, np.random.default_rng(1)))[0].astype(np.float64)
 
     def rel(a, b):
