@@ -70,3 +70,11 @@ def run(json_path: str | None, preset: str = "keck-nirc2-lp-vortex", rms: float 
               "machine": machine_info()}
     write_json(result, json_path, console)
     return result
+
+
+def markdown_table(doc: dict) -> str:
+    """The benchmark's JSON as a markdown table (``lowfc report``)."""
+    lines = [f"`bench renderer` ({doc['preset']}; {doc['rms_rad']} rad rms, seed {doc['seed']}; noise-free; the frames' "
+             "rms difference over the rms of the second)", "", "| settings | frame rms difference |", "|---|---|"]
+    lines += [f"| {r['pair']} | {100 * r['frame_rms_difference']:.3f} % |" for r in doc["rows"]]
+    return "\n".join(lines)

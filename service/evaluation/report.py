@@ -45,6 +45,12 @@ def _pivot(rows: list[dict], key: str = "algorithm",
 
 
 def markdown_table(doc: dict) -> str:
+    """A campaign's or a known benchmark's JSON as a markdown table; a KeyError or TypeError where the document
+    is neither (``report`` names the file)."""
+    if doc.get("benchmark") == "renderer":
+        from ..bench.renderer import markdown_table as renderer_table
+
+        return renderer_table(doc)
     if doc.get("benchmark") == "soak":
         from ..bench.soak import markdown_table as soak_table
 
@@ -81,7 +87,20 @@ def report(directory: str | Path) -> str:
     docs = sorted(Path(directory).glob("*.json"))
     if not docs:
         raise ValueError(f"no campaign JSON in {directory}")
-    return "\n\n".join(markdown_table(json.loads(p.read_text())) for p in docs)
+    return "\n\n".join(_table_of(p) for p in docs)
+
+
+def _table_of(path: Path) -> str:
+    """The table of one JSON file; a ValueError naming the file where it holds no table lowfc knows."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable JSON file ({e})") from None
+    try:
+        return markdown_table(doc)
+    except (KeyError, TypeError, AttributeError, IndexError) as e:
+        raise ValueError(f"{path}: not a campaign or benchmark table lowfc report knows (missing or malformed "
+                         f"{e})") from None
 
 
 # NAME may name a sub-folder (``vampires-vvc-35/td``: another model's campaigns beside the default's).
@@ -103,7 +122,7 @@ def update_markdown(markdown_path: str | Path, directory: str | Path) -> int:
         if not src.is_file():
             raise ValueError(f"{path}: no {src} for the table block {m.group('name')!r}")
         count += 1
-        return m.group(1) + markdown_table(json.loads(src.read_text())).rstrip("\n") + "\n" + m.group(3)
+        return m.group(1) + _table_of(src).rstrip("\n") + "\n" + m.group(3)
 
     path.write_text(_BLOCK.sub(fill, text))
     return count

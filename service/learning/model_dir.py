@@ -258,8 +258,8 @@ def load_network(directory, card: ModelCard | None = None) -> tuple[ModelCard, T
 
 
 def trained_instrument(card: ModelCard):
-    """The InstrumentConfig a model was trained for: its card's ``instrument``, or, for a card
-    that records none, its ``preset``."""
+    """The InstrumentConfig a model was trained for: its card's ``instrument`` (one written before
+    ``pupil.rendering`` existed was point-sampled), or, for a card that records none, its ``preset``."""
     from ..optics.presets import InstrumentConfig, get_preset
 
     if card.instrument is None:
@@ -268,8 +268,12 @@ def trained_instrument(card: ModelCard):
         except ValueError as e:
             raise ModelDirectoryError(f"model {card.name!r}: the card records no instrument, and its preset "
                                       f"is not known here: {e}") from None
+    doc = card.instrument
+    pupil = doc.get("pupil") if isinstance(doc, dict) else None
+    if isinstance(pupil, dict) and "rendering" not in pupil:  # a card from before the field: point samples
+        doc = {**doc, "pupil": {**pupil, "rendering": "sampled"}}
     try:
-        return InstrumentConfig.model_validate(card.instrument)
+        return InstrumentConfig.model_validate(doc)
     except ValueError as e:
         raise ModelDirectoryError(f"model {card.name!r}: the card's instrument is not valid: {e}") from None
 

@@ -478,6 +478,10 @@ def test_the_trained_instrument_is_the_cards_or_its_preset():
         trained_instrument(card(name="old", preset="nowhere"))
     with pytest.raises(ModelDirectoryError, match="instrument is not valid"):
         trained_instrument(card(name="bad", instrument={"pupil_px": "many"}))
+    # a card written before pupil.rendering: its frames were point-sampled, not the exact areas of the default now
+    before = tiny_config().model_dump(mode="json")
+    del before["pupil"]["rendering"]
+    assert trained_instrument(card(name="older", instrument=before)).pupil.rendering == "sampled"
 
 
 def _shipped_pairs(seed=5):
