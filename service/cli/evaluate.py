@@ -8,11 +8,12 @@ import typer
 
 from .common import _fail
 
-TD_CAMPAIGNS = "td, td-robust, td-modes, model-based"  # the campaigns of a Tokyo Drift model and an instrument
+TD_CAMPAIGNS = "td, td-robust, td-modes, td-single-mode, model-based"  # the campaigns of a Tokyo Drift model and an instrument
 
 
 def evaluate(
-    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, td-modes, model-based, 2f2f-vs-rms, 2f2f-vs-mask, "
+    name: Annotated[str, typer.Argument(help="campaign: td, td-robust, td-modes, td-single-mode, model-based, 2f2f-vs-rms, "
+                                             "2f2f-vs-mask, "
                                              "2f2f-variants, ff-vs-rms, first-step")],
     trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,

@@ -22,6 +22,8 @@
   converged still means the corrected modes <= 0.1 rad.
 * ``td-modes``: single loop steps, rows per corrected mode (x its Noll index): the slope of TD's
   estimate on the truth, their correlation and the sign accuracy (which modes a model sees).
+* ``td-single-mode``: the loop from an error in one mode alone (x its Noll index), at a few amplitudes and
+  both signs: the states a random draw over every mode never comes near (a pure drift of one mode).
 * ``model-based``: the ``td`` campaign with the model-based fit (``model``) and the TD + model
   hybrid beside TD. In ``td`` and ``td-robust`` these run on the vortex too; their optical model is
   the nominal instrument (it is not told the bandwidth or the stop shift of the frames), and
@@ -36,6 +38,7 @@ lambda/D); converged means a final residual <= 0.1 rad rms over the corrected mo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -423,8 +426,44 @@ def campaign_td_modes(trials=300, seed=0, photons=None, progress=None, model=DEF
     return _header(config, settings, "td", extra_h), rows
 
 
+SINGLE_MODE_LEVELS = (0.2, 0.3, 0.5, 0.8, 1.2)
+
+
+def campaign_td_single_mode(trials=None, seed=0, photons=None, iterations=16, progress=None, model=DEFAULT_TD_MODEL,
+                            overrides=(), levels=SINGLE_MODE_LEVELS, td_precision="fp32", td_views="group"):
+    """TD's loop from a pure error in one corrected mode: for each mode, +a and -a for every a of ``levels``
+    (rad), 16 iterations at gain 0.6; a row per mode (x its Noll index) over those 2 len(levels) trials.
+    ``trials`` is not taken (the states are the grid); ``seed`` draws the noise."""
+    from ..learning.model_dir import load_td
+
+    if trials is not None:
+        raise ValueError(f"td-single-mode runs {2 * len(levels)} states a mode (+-{', '.join(map(str, levels))} "
+                         "rad): it takes no --trials")
+    config = td_config(photons, None, None, overrides, model)
+    settings = LoopSettings(iterations=iterations, gain=0.6, noise=photons is not None)
+    inst = Instrument(config, seed=seed)
+    n, amps = inst.num_modes, np.concatenate([np.asarray(levels, float), -np.asarray(levels, float)])
+    initial = np.zeros((n * amps.size, n))
+    for k in range(n):
+        initial[k * amps.size:(k + 1) * amps.size, k] = amps
+    est = load_td(model, inst, precision=td_precision, views=td_views)
+    inst.detector.rng = np.random.default_rng([seed, 1])
+    res = run_trials(inst, est, initial, settings, progress)
+    rows = []
+    for k in range(n):
+        part = slice(k * amps.size, (k + 1) * amps.size)
+        sub = dataclasses.replace(res, initial_rms_rad=res.initial_rms_rad[part], final_rms_rad=res.final_rms_rad[part],
+                                  history_rms_rad=res.history_rms_rad[part],
+                                  final_residual_rad=None if res.final_residual_rad is None else res.final_residual_rad[part])
+        rows.append(summarise(inst.first_noll + k, sub))
+    extra_h = {"model": model, "x": "Noll index of the mode in error", "levels_rad": list(map(float, levels)),
+               "td_precision": td_precision, "td_views": est.views_used}
+    return _header(config, settings, "td", extra_h), rows
+
+
 CAMPAIGNS = {
     "td": campaign_td,
+    "td-single-mode": campaign_td_single_mode,
     "td-modes": campaign_td_modes,
     "model-based": campaign_model_based,
     "td-robust": campaign_td_robust,
@@ -513,6 +552,8 @@ def campaign_steps(name: str, **kwargs) -> int:
               "first-step": 2 * len(FIRST_STEP_RULES) * len(FIRST_STEP_LEVELS)}
     if name == "td-modes":
         return sweeps[name]
+    if name == "td-single-mode":
+        return int(a["iterations"])
     runs = sweeps.get(name, len(a.get("algorithms", ())))  # td, td-robust, model-based: one run per algorithm
     return runs * int(a["iterations"])
 

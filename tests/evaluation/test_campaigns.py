@@ -163,3 +163,19 @@ def test_a_campaign_makes_the_steps_its_progress_bar_counts_and_its_table_fits_8
     lines = buf.getvalue().splitlines()
     assert all(len(line) <= 80 for line in lines) and not any("…" in line or "[" in line for line in lines)
     assert sum(line.startswith("│") for line in lines) == len(rows), "\n".join(lines)
+
+
+def test_the_single_mode_campaign_runs_each_mode_alone():
+    """td-single-mode (the shipped model, two iterations): a row per corrected mode (x its Noll index), over
+    +-a for each level; no --trials."""
+    from lowfc.evaluation.campaigns import campaign_td_single_mode
+
+    header, rows = campaign_td_single_mode(levels=(0.3, 0.6), iterations=2)
+    assert [r["x"] for r in rows] == list(range(2, 2 + len(rows))) and len(rows) == 20
+    assert all(r["trials"] == 4 for r in rows) and header["levels_rad"] == [0.3, 0.6]
+    # each row's errors sit in its own mode: the median final residual of the other modes is (near) zero
+    for k, r in enumerate(rows):
+        others = np.delete(np.asarray(r["final_mode_abs_median_rad"]), k)
+        assert np.all(others <= np.asarray(r["final_mode_abs_median_rad"])[k] + 0.2)
+    with pytest.raises(ValueError, match="takes no --trials"):
+        campaign_td_single_mode(trials=10)
