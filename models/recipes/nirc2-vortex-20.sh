@@ -13,9 +13,13 @@
 #     loops met): the model. The loops' generation is counted once (training.datasets_counted), in the rounds'
 #     cards.
 # Every round of both phases fine-tunes at a peak learning rate of ROUND_LR (2e-3). The model before this one
-# (commit 5823edc) was this recipe with LAST_EPOCHS=3 and WORK=data/v8; the one before that (commit 3324f64),
-# with every round and the last step at 5e-4 too.
-# LOW_RECIPE and LOW: another recipe for step 2's rounds, and the directory they go to (a variant tried with
+# (commit 0d1ba61) was this recipe on the renderer before (the pupil point-sampled, pupil.rendering sampled; a
+# binned pixel sampled at its centre) with WORK=data/v9: a WORK made by an older renderer must not be reused (its
+# intermediate models are skipped over when present). The one before that (commit 5823edc) was this recipe with
+# LAST_EPOCHS=3 and WORK=data/v8; the one before that (commit 3324f64), with every round and the last step at
+# 5e-4 too.
+# RECIPE: step 1's recipe (mixed, or a JSON file of recipe fields). LOW_RECIPE and LOW: another recipe for
+# step 2's rounds, and the directory they go to (a variant tried with
 # models/recipes/nirc2-rounds.json, CHANGELOG.md). ROUND_LR= (empty), LAST_LR=5e-4 and LAST_EPOCHS=3 with
 # WORK=data/nirc2-vortex-20-v4 are the chain of the model of commit 3324f64.
 # The recipe before this one (the shipped model of commit e81e684: 5 mixed rounds, their mean trained 6 epochs
@@ -23,10 +27,11 @@
 #   bash models/recipes/nirc2-vortex-20.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-WORK=${WORK:-data/v9}
+WORK=${WORK:-data/v10}
 OUT=${OUT:-models/nirc2-vortex-20}
 ROUNDS=5
 LOW_FLUX_ROUNDS=${LOW_FLUX_ROUNDS:-4}
+RECIPE=${RECIPE:-mixed}
 LOW_RECIPE=${LOW_RECIPE:-models/recipes/nirc2-low-flux.json}
 ROUND_LR=${ROUND_LR-2e-3}
 LAST_LR=${LAST_LR:-4e-3}
@@ -37,7 +42,7 @@ export OMP_NUM_THREADS=1
 FLAGS=(--augment --soft-floor 1e-4 --difference-scale 3e-4 --precision bf16)
 
 MEAN=$WORK/nirc2-vortex-20-mean
-[ -f "$MEAN/card.json" ] || lowfc train --preset keck-nirc2-lp-vortex --recipe mixed --pairs 200000 --data "$WORK" \
+[ -f "$MEAN/card.json" ] || lowfc train --preset keck-nirc2-lp-vortex --recipe "$RECIPE" --pairs 200000 --data "$WORK" \
     --out "$MEAN" --epochs 7 --max-minutes 10 "${FLAGS[@]}" \
     --loop-rounds $ROUNDS --loop-pairs 30000 --loop-epochs 3 --loop-average $ROUNDS ${ROUND_FLAGS[@]+"${ROUND_FLAGS[@]}"}
 LOW=${LOW:-$WORK/low-flux}

@@ -64,6 +64,9 @@ class DataRecipe(BaseModel):
     gain_range: Range = Field((0.01, 1.99), description="gain of the imperfect correction")
     actuation_error_fraction: float = Field(0.3, ge=0, description="max independent actuation error, x initial rms")
     actuation_error_rms_rad: float = Field(0.05, ge=0, description="max independent actuation error, absolute (rad)")
+    sparse_fraction: float = Field(0.0, ge=0, le=1, description="samples whose initial error lies in a few modes "
+                                                                "only (a drift of one mode), not spread over all")
+    sparse_max_modes: int = Field(3, ge=1, description="a sparse error's modes: 1 to this many, drawn at random")
     probe_fraction: float = Field(0.1, ge=0, le=1, description="samples whose actuation is a small probe")
     probe_rms_rad: Range = Field((0.02, 0.15), description="rms range of the probes (rad)")
     sign_flip_probability: float = Field(0.5, ge=0, le=1, description="per-mode actuation sign flip")
@@ -164,6 +167,18 @@ def _random_directions(rng: np.random.Generator, n: int, m: int, rms: np.ndarray
     return c * (rms / np.maximum(np.linalg.norm(c, axis=1), 1e-300))[:, None]
 
 
+def _sparse(e: np.ndarray, which: np.ndarray, rng: np.random.Generator, k_max: int, rms: np.ndarray) -> np.ndarray:
+    """``e`` with the rows ``which`` redrawn in 1 to ``k_max`` random modes only, at the same rms."""
+    out = e.copy()
+    n, m = e.shape
+    for i in np.flatnonzero(which):
+        modes = rng.choice(m, size=int(rng.integers(1, k_max + 1)), replace=False)
+        c = np.zeros(m)
+        c[modes] = rng.normal(size=modes.size)
+        out[i] = c * (rms[i] / max(np.linalg.norm(c), 1e-300))
+    return out
+
+
 def _log_uniform(rng: np.random.Generator, r: Range, n: int) -> np.ndarray:
     return np.exp(rng.uniform(np.log(r[0]), np.log(r[1]), n))
 
@@ -237,6 +252,8 @@ class Generator:
         small = rng.random(n) < r.small_error_fraction
         rms = np.where(small, _log_uniform(rng, r.small_rms_rad, n), rng.uniform(*r.initial_rms_rad, n))
         e1 = _random_directions(rng, n, m, rms)
+        if r.sparse_fraction > 0:  # drawn only then: a recipe without it makes the samples it made before
+            e1 = _sparse(e1, rng.random(n) < r.sparse_fraction, rng, min(r.sparse_max_modes, m), rms)
         gain = rng.uniform(*r.gain_range, n)
         err_rms = rng.uniform(0, 1, n) * (r.actuation_error_fraction * rms + r.actuation_error_rms_rad)
         act = -gain[:, None] * e1 + _random_directions(rng, n, m, err_rms)

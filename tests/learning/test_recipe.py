@@ -14,6 +14,23 @@ from lowfc.learning.recipe import DataRecipe, Generator
 from .conftest import tiny_config
 
 
+def test_a_sparse_share_of_the_errors_lies_in_a_few_modes(tiny_instrument):
+    """sparse_fraction: that share of the initial errors in 1 to sparse_max_modes modes (a drift of one mode),
+    at the rms the others have; without it every error spreads over all the modes."""
+    rng = np.random.default_rng(3)
+    d = Generator(tiny_instrument, DataRecipe(sparse_fraction=0.5, sparse_max_modes=2)).draw_errors(4000, rng)
+    nonzero = np.count_nonzero(d["initial_rad"], axis=1)
+    assert set(np.unique(nonzero)) == {1, 2, 20} and abs(np.mean(nonzero <= 2) - 0.5) < 0.03
+    assert np.mean(nonzero == 1) == pytest.approx(0.25, abs=0.03)
+    dense = Generator(tiny_instrument, DataRecipe()).draw_errors(4000, np.random.default_rng(3))
+    assert np.all(np.count_nonzero(dense["initial_rad"], axis=1) == 20)
+    # the same rms range either way (the small-error share included)
+    for draws in (d, dense):
+        assert np.linalg.norm(draws["initial_rad"], axis=1).max() <= DataRecipe().initial_rms_rad[1] + 1e-9
+    sparse_rms = np.linalg.norm(d["initial_rad"][nonzero <= 2], axis=1)
+    assert np.median(sparse_rms) == pytest.approx(np.median(np.linalg.norm(dense["initial_rad"], axis=1)), rel=0.1)
+
+
 def test_modal_statistics_follow_the_paper(tiny_instrument):
     r = DataRecipe()
     d = Generator(tiny_instrument, r).draw_errors(40_000, np.random.default_rng(1))

@@ -548,9 +548,10 @@ def _chain_to(card, name: str) -> tuple[list[dict], dict]:
     return chain[::-1], node
 
 
-def _run_recipe_logging_its_commands(script: str, tmp_path, python: bool = False) -> list[str]:
+def _run_recipe_logging_its_commands(script: str, tmp_path, python: bool = False, **variables) -> list[str]:
     """Run models/recipes/SCRIPT from nothing in tmp_path (it runs from its tree's root) with a lowfc (and with
-    ``python``, a python run as ``python -c CODE A B``) that only writes down its arguments; returns those lines."""
+    ``python``, a python run as ``python -c CODE A B``) that only writes down its arguments, ``variables`` (the
+    script's, e.g. OUT) in its environment; returns those lines."""
     import stat
     import subprocess
 
@@ -564,7 +565,7 @@ def _run_recipe_logging_its_commands(script: str, tmp_path, python: bool = False
         (bin_dir / exe).write_text(f'#!/bin/sh\necho {logged} >> "$LOWFC_LOG"\n')
         (bin_dir / exe).chmod((bin_dir / exe).stat().st_mode | stat.S_IEXEC)
     log = tmp_path / "commands.log"
-    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "LOWFC_LOG": str(log)}
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "LOWFC_LOG": str(log), **variables}
     subprocess.run(["bash", str(recipes / script)], check=True, env=env, cwd=tmp_path)
     return log.read_text().splitlines()
 
@@ -572,9 +573,11 @@ def _run_recipe_logging_its_commands(script: str, tmp_path, python: bool = False
 def test_the_shipped_recipe_runs_the_commands_its_card_records(tmp_path):
     """models/recipes/nirc2-vortex-20.sh, run from nothing with a lowfc (and a python) that only write down
     their arguments, issues the first training's command, each low-flux round's data and training, the mean of
-    those rounds and the last step: the commands and the data its card records."""
-    log = _run_recipe_logging_its_commands("nirc2-vortex-20.sh", tmp_path, python=True)
+    those rounds and the last step: the commands and the data its card records. The last step wrote the model
+    where its card says (--out), from which it was copied into models/: the script runs with that OUT."""
     card = read_model(SHIPPED)[0]
+    out = card.command.split(" --out ")[1].split()[0]
+    log = _run_recipe_logging_its_commands("nirc2-vortex-20.sh", tmp_path, python=True, OUT=out)
     rounds, first = _chain_to(card, "nirc2-vortex-20-mean")
     low = card.data["datasets"][5:]
     expected = [first["command"]]
@@ -610,9 +613,11 @@ def test_the_shipped_model_verifies_fits_its_instrument_and_carries_its_campaign
         [a["weights_sha256"] for a in init["averaged"][:3]]
     made = first["loop_rounds"]["made"]
     assert first["loop_rounds"]["rounds"] == 5 and len(first["averaged"]) == 5 and made[0]["pairs"] == 200_000
-    low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json")).model_dump(mode="json")
-    mixed = load_recipe("mixed").model_dump(mode="json")
-    assert [d["recipe"] for d in sets] == [mixed] * 5 + [low] * 4 and card.data["pairs"] == 270_000
+    low = load_recipe(str(SHIPPED.parent / "recipes" / "nirc2-low-flux.json"))
+    mixed = load_recipe("mixed")
+    # a recipe field added since (at its default) is absent from the card: compared as recipes, not as text
+    assert [type(mixed).model_validate(d["recipe"]) for d in sets] == [mixed] * 5 + [low] * 4
+    assert card.data["pairs"] == 270_000
     assert [d["seed"] for d in sets] == [1, 2, 3, 4, 5, 101, 102, 103, 104]
     # each loop steered by the model before it: the mixed rounds' models, then the mean, then each low-flux round
     policies = [m["weights_sha256"] for m in made[:5]] + [first["weights_sha256"]] + \
