@@ -8,7 +8,7 @@ import typer
 
 from .common import _fail
 
-TD_CAMPAIGNS = "td, td-robust, td-modes, td-single-mode, model-based"  # the campaigns of a Tokyo Drift model and an instrument
+TD_CAMPAIGNS = "td, td-robust, td-modes, model-based"  # the campaigns of a Tokyo Drift model and an instrument
 
 
 def evaluate(
@@ -19,7 +19,9 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
     photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
     iterations: Annotated[Optional[int], typer.Option(help="closed-loop iterations per trial (default: the campaign's)")] = None,
-    model: Annotated[Optional[str], typer.Option(help=f"{TD_CAMPAIGNS}: TD model directory (the campaign runs its instrument); several comma-separated: the mean of their estimates (an ensemble)")] = None,
+    model: Annotated[Optional[str], typer.Option(
+        help=f"{TD_CAMPAIGNS}, td-single-mode: TD model directory (the campaign runs its instrument); "
+             "several comma-separated: the mean of their estimates (an ensemble)")] = None,
     algorithm: Annotated[Optional[str], typer.Option(
         help="algorithms, comma-separated: td, td-robust, model-based: td,2f2f,model,hybrid; 2f2f-vs-rms: 2f2f,model; "
              "ff-vs-rms: ff,model")] = None,
@@ -28,15 +30,16 @@ def evaluate(
              "corrected ones (22-45 for 20 modes)")] = None,
     bandwidth: Annotated[Optional[float], typer.Option(help=f"{TD_CAMPAIGNS}: fractional bandwidth")] = None,
     lyot_shift: Annotated[Optional[float], typer.Option(help=f"{TD_CAMPAIGNS}: Lyot-stop shift, fraction of D")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help=f"{TD_CAMPAIGNS}: override an instrument field")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option(
+        "--set", help=f"{TD_CAMPAIGNS}, td-single-mode: override an instrument field")] = None,
     render_set: Annotated[Optional[list[str]], typer.Option(
         "--render-set", help=f"{TD_CAMPAIGNS}: render the frames with this field changed, the estimators not told "
                              "(another renderer: pupil_px=256, pupil.supersampling=8)")] = None,
     td_precision: Annotated[Optional[str], typer.Option(
-        help=f"{TD_CAMPAIGNS}: TD's dense layers, fp32 (the export) or int8 (quantised at load; "
+        help=f"{TD_CAMPAIGNS}, td-single-mode: TD's dense layers, fp32 (the export) or int8 (quantised at load; "
              "the files get an -int8 suffix)")] = None,
     td_views: Annotated[Optional[str], typer.Option(
-        help=f"{TD_CAMPAIGNS}: TD's estimate averaged over the instrument's frame symmetries "
+        help=f"{TD_CAMPAIGNS}, td-single-mode: TD's estimate averaged over the instrument's frame symmetries "
              "(group, the default), over the pair and its half turn (half-turn) or of the pair alone (single); the "
              "files get a -half-turn or -single suffix")] = None,
     record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,

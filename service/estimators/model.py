@@ -94,29 +94,37 @@ def build_linear_model(instrument, variant: str = "exact") -> LinearFieldModel:
         x = prop.fields(lyot[None], coronagraph=False).numpy()[0]
         resp = prop.fields(1j * lyot[None] * modes, coronagraph=False).numpy()
     shape = system.camera_shape
-    if system.binning > 1:
-        x, resp = _binned_fields(x.astype(np.complex128), resp.astype(np.complex128), system.binning)
-    R = resp.reshape(len(modes), -1).T.astype(np.complex128)
     odd = np.asarray(instrument.mode_parity) == "odd"
-    # Impose the exact symmetry that float32 propagation leaves at the 1e-7 level.
-    flip = flip_index(shape)
-    xr = x.ravel().real.astype(np.float64)
-    xr = 0.5 * (xr + xr[flip])
-    sym = np.where(odd[None, :], 0.5 * (R.real - R.real[flip]), 0.0) + 1j * np.where(
-        odd[None, :], 0.0, 0.5 * (R.imag + R.imag[flip]))
-    return LinearFieldModel(shape=shape, x=xr, R=sym, odd=odd, flip=flip, variant=variant,
+    xr, sym = _symmetric(x, resp.reshape(len(modes), -1).T, odd, flip_index(system.detector_shape))
+    if system.binning > 1:  # symmetric on the native pixels first: a read-out pixel and its flip agree exactly
+        nat = system.detector_shape
+        xb, rb = _binned_fields(xr.reshape(nat), sym.T.reshape(len(modes), *nat), system.binning)
+        xr, sym = _symmetric(xb, rb.reshape(len(modes), -1).T, odd, flip_index(shape))
+    return LinearFieldModel(shape=shape, x=xr, R=sym, odd=odd, flip=flip_index(shape), variant=variant,
                             first_noll=instrument.first_noll)
 
 
+def _symmetric(x: np.ndarray, R: np.ndarray, odd: np.ndarray, flip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x real-even and R's odd modes real-odd, its even ones imaginary-even, exactly: the symmetry that float32
+    propagation leaves at the 1e-7 level imposed. x (pixels,) or an image, R (pixels, modes)."""
+    xr = np.asarray(x).ravel().real.astype(np.float64)
+    xr = 0.5 * (xr + xr[flip])
+    R = np.asarray(R, dtype=np.complex128)
+    sym = np.where(odd[None, :], 0.5 * (R.real - R.real[flip]), 0.0) + 1j * np.where(
+        odd[None, :], 0.0, 0.5 * (R.imag + R.imag[flip]))
+    return xr, sym
+
+
 def _binned_fields(x: np.ndarray, resp: np.ndarray, binning: int) -> tuple[np.ndarray, np.ndarray]:
-    """One field per read-out pixel from the native pixels' (module docstring): x (ny b, nx b) real up to
-    float32 round-off, resp (modes, ny b, nx b) -> x_b (ny, nx), R_b (modes, ny, nx), first-order exact."""
-    xr = x.real
+    """One field per read-out pixel from the native pixels' (module docstring): x (ny b, nx b) real, resp (modes,
+    ny b, nx b) -> x_b (ny, nx), R_b (modes, ny, nx), first-order exact. The even modes enter an image through the
+    quadratic term only, which this is not exact for: their responses on a binned camera are approximate."""
+    xr = np.asarray(x).real
     power = bin_pixels(xr * xr, binning)
     sign = np.where(bin_pixels(xr, binning) < 0, -1.0, 1.0)
     xb = sign * np.sqrt(power)
     lin = bin_pixels(xr[None] * resp, binning)  # sum_s x_s R_s
-    dark = power <= 1e-12 * power.max()  # no light to first order: the native pixels' mean response
+    dark = power <= 1e-12 * power.max()  # no light to first order: what a uniform x gives, sum_s R_s / b
     safe = np.where(dark, 1.0, xb)
-    rb = np.where(dark[None], bin_pixels(resp, binning) / binning**2, lin / safe[None])
+    rb = np.where(dark[None], bin_pixels(resp, binning) / binning, lin / safe[None])
     return xb, rb

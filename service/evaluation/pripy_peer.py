@@ -102,6 +102,9 @@ def run_pripy_trials(config, initials: list, settings: LoopSettings, seed: int =
     """
     if importlib.util.find_spec("pripy") is None:
         raise RuntimeError(f"pripy is not installed: pip install --no-deps pripy=={PRIPY_VERSION}")
+    if config.detector.binning > 1 and config.detector.binning_model == "sum":
+        raise ValueError("pripy models a pixel by its centre's field: it has no binned camera (detector.binning "
+                         f"{config.detector.binning}); run it on an unbinned one")
     q = config.px_per_lod if fft_oversampling is None else fft_oversampling
     if abs(q - round(q)) > 1e-6:
         raise ValueError(f"pripy needs an integer number of px per lambda/D, this camera has {q:.4f}")

@@ -98,7 +98,7 @@ def _table_of(path: Path) -> str:
         raise ValueError(f"{path}: not a readable JSON file ({e})") from None
     try:
         return markdown_table(doc)
-    except (KeyError, TypeError, AttributeError, IndexError) as e:
+    except (KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a campaign or benchmark table lowfc report knows (missing or malformed "
                          f"{e})") from None
 

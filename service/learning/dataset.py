@@ -124,10 +124,12 @@ class DatasetSpec:
 
     @classmethod
     def from_dict(cls, d: dict) -> "DatasetSpec":
-        from ..optics.presets import InstrumentConfig
+        from ..optics.presets import InstrumentConfig, legacy_instrument_doc
 
         policy = None if d.get("policy") is None else LoopPolicy.model_validate(d["policy"])
-        return cls(InstrumentConfig.model_validate(d["instrument"]), DataRecipe.model_validate(d["recipe"]),
+        # data written before the renderer's fields was rendered by the renderer of then
+        return cls(InstrumentConfig.model_validate(legacy_instrument_doc(d["instrument"])),
+                   DataRecipe.model_validate(d["recipe"]),
                    d["seed"], d["shard_size"], d["num_shards"], policy)
 
 

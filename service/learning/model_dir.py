@@ -258,8 +258,9 @@ def load_network(directory, card: ModelCard | None = None) -> tuple[ModelCard, T
 
 
 def trained_instrument(card: ModelCard):
-    """The InstrumentConfig a model was trained for: its card's ``instrument`` (one written before
-    ``pupil.rendering`` existed was point-sampled), or, for a card that records none, its ``preset``."""
+    """The InstrumentConfig a model was trained for: its card's ``instrument`` (one written before the
+    renderer's fields with what rendered it: ``presets.legacy_instrument_doc``), or, for a card that records
+    none, its ``preset``."""
     from ..optics.presets import InstrumentConfig, get_preset
 
     if card.instrument is None:
@@ -268,10 +269,9 @@ def trained_instrument(card: ModelCard):
         except ValueError as e:
             raise ModelDirectoryError(f"model {card.name!r}: the card records no instrument, and its preset "
                                       f"is not known here: {e}") from None
-    doc = card.instrument
-    pupil = doc.get("pupil") if isinstance(doc, dict) else None
-    if isinstance(pupil, dict) and "rendering" not in pupil:  # a card from before the field: point samples
-        doc = {**doc, "pupil": {**pupil, "rendering": "sampled"}}
+    from ..optics.presets import legacy_instrument_doc
+
+    doc = legacy_instrument_doc(card.instrument) if isinstance(card.instrument, dict) else card.instrument
     try:
         return InstrumentConfig.model_validate(doc)
     except ValueError as e:
@@ -289,20 +289,23 @@ def check_matches(card: ModelCard, instrument) -> None:
     have = {"preset": card.preset, "modes.basis": card.modes.basis, "modes.num_modes": card.modes.num_modes, "modes.first_noll": card.modes.first_noll,
             "frame_shape": list(card.frame_shape),
             "coronagraph": want["coronagraph"] if card.coronagraph is None else card.coronagraph}
-    cfg, ci = instrument.config, card.instrument or {}
+    from ..optics.presets import legacy_instrument_doc
+
+    cfg, ci = instrument.config, legacy_instrument_doc(card.instrument or {})
     # the optics and the renderer's discretisation behind the frames (pupil samples, supersampling, binning)
     optics = {"band.name": cfg.band.name, "coronagraph.charge": cfg.coronagraph.charge,
               "detector.pixel_scale_mas": cfg.detector.pixel_scale_mas, "detector.binning": cfg.detector.binning,
               "telescope_diameter_m": cfg.telescope_diameter_m, "pupil_px": cfg.pupil_px,
-              "pupil.supersampling": cfg.pupil.supersampling, "pupil.rendering": cfg.pupil.rendering}
+              "pupil.supersampling": cfg.pupil.supersampling, "pupil.rendering": cfg.pupil.rendering,
+              "detector.binning_model": cfg.detector.binning_model}
     for k, v in optics.items():  # the optics behind the frames, where the card records them
         node = ci
         for part in k.split("."):
             node = node.get(part) if isinstance(node, dict) else None
         if node is None and k == "pupil.supersampling" and ci:
             node = 4  # a card from before the field: every model was rendered at 4
-        if node is None and k == "pupil.rendering" and ci:
-            node = "sampled"  # and by point samples
+        if node is None and k == "detector.binning_model" and ci:
+            node = "sum"  # an unbinned camera (a binned one's card is completed by legacy_instrument_doc)
         if node is not None:
             want[k], have[k] = v, node
     # the camera's view of the pupil (the DM's rotation and scale are the loop's, not the frames'): a card from

@@ -61,7 +61,7 @@ def build_optical_system(config: InstrumentConfig, user_pupil: np.ndarray | None
     return OpticalSystem(pupil_grid=pg, pupil=pupil, camera_grid=camera, wavelengths=wavelengths, weights=weights,
                          coronagraph=c.kind, fpm_radius_lod=config.fpm_radius_lod, charge=charge,
                          vvc_leakage=c.vvc_leakage, lyot_stop=stop, vortex_q=c.vortex_q,
-                         binning=config.detector.binning)
+                         binning=config.detector.binning if config.detector.binning_model == "sum" else 1)
 
 
 def _dm_response(config: InstrumentConfig, pupil_grid, modes: np.ndarray) -> np.ndarray | None:

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 __all__ = [
     "PupilConfig", "LyotStopConfig", "CoronagraphConfig", "BandConfig", "DetectorConfig", "DMConfig",
     "GeometryConfig", "InstrumentConfig", "PRESETS", "get_preset", "list_presets", "RAD_TO_MAS",
-    "NIRC2_FOCAL_PLANE_MASKS_MAS", "NIRC2_FILTERS_UM", "VAMPIRES_FILTERS_UM",
+    "NIRC2_FOCAL_PLANE_MASKS_MAS", "NIRC2_FILTERS_UM", "VAMPIRES_FILTERS_UM", "legacy_instrument_doc",
 ]
 
 RAD_TO_MAS = 180.0 / 3.141592653589793 * 3600e3
@@ -156,6 +156,10 @@ class DetectorConfig(_Strict):
     num_px: int = Field(64, ge=8, le=512, description="frame is num_px x num_px")
     pixel_scale_mas: float = Field(..., gt=0.0)
     binning: int = Field(1, ge=1, le=8, description="pixels per side summed into one read-out pixel")
+    binning_model: Literal["sum", "centre"] = Field(
+        "sum", description="how a binned frame is rendered: sum, the native pixels' power summed (as the camera "
+                           "bins); centre, the field sampled at the read-out pixel's centre (lowfc's renderer "
+                           "before 2026-12-24, kept to reproduce what was made on it)")
     photons_per_frame: float = Field(1e8, gt=0.0, description="photons entering the pupil per frame")
     photon_noise: bool = True
     read_noise_e: float = Field(0.0, ge=0.0)
@@ -163,6 +167,30 @@ class DetectorConfig(_Strict):
     full_well_e: float | None = Field(None, gt=0.0, description="saturation level; None: never saturates")
     gain_e_per_adu: float = Field(1.0, gt=0.0)
     dtype: Literal["uint16", "float32"] = "float32"
+
+    @model_validator(mode="after")
+    def _check_binning(self):
+        if self.binning == 1 and self.binning_model != "sum":
+            raise ValueError(f"detector.binning_model {self.binning_model!r} does nothing with detector.binning 1: "
+                             "remove it")
+        if self.num_px * self.binning > 1024:
+            raise ValueError(f"detector.num_px {self.num_px} x detector.binning {self.binning} is "
+                             f"{self.num_px * self.binning} native pixels a side; at most 1024 are rendered")
+        return self
+
+
+def legacy_instrument_doc(doc: dict) -> dict:
+    """An InstrumentConfig document as written before the renderer's fields, with what it was rendered by: no
+    ``pupil.rendering``, point samples; no ``detector.binning_model`` on a binned camera, the read-out pixel's
+    centre sampled, unless its pupil is recorded as exact (exact areas and summed pixels came together)."""
+    doc = dict(doc)
+    pupil, det = doc.get("pupil"), doc.get("detector")
+    if isinstance(pupil, dict) and "rendering" not in pupil:
+        doc["pupil"] = pupil = {**pupil, "rendering": "sampled"}
+    if isinstance(det, dict) and "binning_model" not in det and int(det.get("binning", 1)) > 1:
+        exact = isinstance(pupil, dict) and pupil.get("rendering") == "exact"
+        doc["detector"] = {**det, "binning_model": "sum" if exact else "centre"}
+    return doc
 
 
 class DMConfig(_Strict):
@@ -294,12 +322,14 @@ class InstrumentConfig(_Strict):
         """A short hash (16 hex digits) of every field but the name and description: the identity that a
         simulator's frames carry (``instrument_config``) and the daemon checks, so that frames of another
         instrument, or of the same preset with other settings, are refused."""
-        # the identity geometry and point-sampled rendering are left out: the ids of configurations written before
-        # those fields existed stay theirs
+        # the identity geometry, point-sampled rendering and centre-sampled binning are left out: the ids of
+        # configurations written before those fields existed stay theirs
         exclude = {"name", "description"} | ({"geometry"} if self.geometry.is_identity else set())
         doc = self.model_dump(mode="json", exclude=exclude)
         if doc["pupil"]["rendering"] == "sampled":
             del doc["pupil"]["rendering"]
+        if doc["detector"]["binning"] == 1 or doc["detector"]["binning_model"] == "centre":
+            del doc["detector"]["binning_model"]  # the renderer before the field
         doc = _canonical(doc)
         return hashlib.sha256(repr(doc).encode()).hexdigest()[:16]
 

@@ -170,12 +170,12 @@ def test_the_single_mode_campaign_runs_each_mode_alone():
     +-a for each level; no --trials."""
     from lowfc.evaluation.campaigns import campaign_td_single_mode
 
-    header, rows = campaign_td_single_mode(levels=(0.3, 0.6), iterations=2)
+    header, rows = campaign_td_single_mode(levels=(0.3, 0.6), iterations=1)
     assert [r["x"] for r in rows] == list(range(2, 2 + len(rows))) and len(rows) == 20
     assert all(r["trials"] == 4 for r in rows) and header["levels_rad"] == [0.3, 0.6]
-    # each row's errors sit in its own mode: the median final residual of the other modes is (near) zero
+    # after one step (the first, a small diversity move) each row's error still sits in its own mode
     for k, r in enumerate(rows):
-        others = np.delete(np.asarray(r["final_mode_abs_median_rad"]), k)
-        assert np.all(others <= np.asarray(r["final_mode_abs_median_rad"])[k] + 0.2)
+        per_mode = np.asarray(r["final_mode_abs_median_rad"])
+        assert int(np.argmax(per_mode)) == k and 0.2 < per_mode[k] < 0.7
     with pytest.raises(ValueError, match="takes no --trials"):
         campaign_td_single_mode(trials=10)

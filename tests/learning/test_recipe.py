@@ -274,3 +274,19 @@ def test_bench_data_times_both_ways_of_loading_the_same_arrays(tiny_dataset, tmp
     assert res.returncode == 2 and "--shards and --repeats must be at least 1" in res.stderr
     res = lowfc("bench", "data", str(tmp_path / "nothing"))
     assert res.returncode == 2 and "nothing" in res.stderr
+
+
+def test_data_of_the_renderer_before_is_not_extended_with_frames_of_today(tmp_path):
+    """A dataset.json written before pupil.rendering and detector.binning_model was rendered by point samples
+    and the read-out pixel's centre: a spec of today's default renderer is refused in that directory."""
+    from lowfc.learning.dataset import SPEC_FILE, read_spec, write_spec
+
+    spec = DatasetSpec(tiny_config(), DataRecipe(), seed=3, shard_size=16, num_shards=3)
+    write_spec(tmp_path, spec)
+    doc = json.loads((tmp_path / SPEC_FILE).read_text())
+    del doc["instrument"]["pupil"]["rendering"], doc["instrument"]["detector"]["binning_model"]
+    (tmp_path / SPEC_FILE).write_text(json.dumps(doc))
+    old = read_spec(tmp_path).instrument_config
+    assert (old.pupil.rendering, old.detector.binning_model) == ("sampled", "centre")
+    with pytest.raises(ValueError, match="different instrument"):
+        write_spec(tmp_path, spec)

@@ -16,6 +16,7 @@ from lowfc.estimators import FrameError
 from lowfc.estimators.tokyo_drift import TokyoDrift
 from lowfc.learning.dataset import load_arrays, read_spec
 from lowfc.estimators.card import ModelCard
+from lowfc.files import apply_overrides
 from lowfc.learning.model_dir import (ModelDirectoryError, check_matches, list_models, load_network,
                                         load_td_estimator, quantize_dense_int8, read_model, trained_instrument)
 from lowfc.learning.network import NetworkConfig, TokyoDriftNet
@@ -121,9 +122,15 @@ def test_mismatched_models_are_refused_naming_the_field(tiny_model, tiny_instrum
     turned = {**doc["instrument"], "geometry": {"camera_rotation_deg": 90.0}}
     with pytest.raises(ModelDirectoryError, match="camera geometry"):  # frames of a turned camera
         check_matches(ModelCard.from_dict({**doc, "instrument": turned}), tiny_instrument)
-    exact = tiny_config().model_copy(update={"pupil": tiny_config().pupil.model_copy(update={"rendering": "exact"})})
-    with pytest.raises(ModelDirectoryError, match="pupil.rendering"):  # a card from before it: point samples
-        check_matches(card, Instrument(exact))
+    sampled = apply_overrides(tiny_config(), ["pupil.rendering=sampled"])
+    with pytest.raises(ModelDirectoryError, match="pupil.rendering"):  # point samples: other frames
+        check_matches(card, Instrument(sampled))
+    # a card from before detector.binning_model (its binned frames sampled at the read-out pixel's centre) is
+    # refused on frames that sum the native pixels
+    before = {**doc["instrument"], "pupil": {**doc["instrument"]["pupil"], "rendering": "sampled"},
+              "detector": {k: v for k, v in doc["instrument"]["detector"].items() if k != "binning_model"}}
+    with pytest.raises(ModelDirectoryError, match="detector.binning_model"):
+        check_matches(ModelCard.from_dict({**doc, "instrument": before}), Instrument(sampled))
     check_matches(card, tiny_instrument)  # and the right one passes
     # the DM's rotation and scale are the loop's (its G), not the frames': a model runs with them
     dm_only = tiny_config().model_copy(update={"geometry": GeometryConfig(dm_rotation_deg=6.0, dm_actuation_scale=1.3)})
@@ -480,8 +487,9 @@ def test_the_trained_instrument_is_the_cards_or_its_preset():
         trained_instrument(card(name="bad", instrument={"pupil_px": "many"}))
     # a card written before pupil.rendering: its frames were point-sampled, not the exact areas of the default now
     before = tiny_config().model_dump(mode="json")
-    del before["pupil"]["rendering"]
-    assert trained_instrument(card(name="older", instrument=before)).pupil.rendering == "sampled"
+    del before["pupil"]["rendering"], before["detector"]["binning_model"]
+    older = trained_instrument(card(name="older", instrument=before))
+    assert older.pupil.rendering == "sampled" and older.detector.binning_model == "centre"  # a binned camera
 
 
 def _shipped_pairs(seed=5):
@@ -595,6 +603,7 @@ def test_the_shipped_model_verifies_fits_its_instrument_and_carries_its_campaign
     directory = SHIPPED
     assert sorted(p.name for p in directory.iterdir()) == ["card.json", "weights.safetensors"]
     card, onnx_bytes = read_model(directory)
+    assert card.name == directory.name  # what the service lists and loads it by
     check_matches(card, Instrument(trained_instrument(card), seed=0))
     assert set(card.metrics) >= {"td", "td-1e08", "td-robust-ho0.2", "td-robust-1e06", "td-robust-lyot0.02",
                                     "td-robust-bw0.1"}

@@ -31,10 +31,35 @@ def test_a_binned_frame_is_the_sum_of_the_native_frame():
         assert _rel(frame, summed) < 1e-6 and frame.sum() == pytest.approx(summed.sum(), rel=1e-5)
     reference = HcipyReference(binned.system).image(binned.phases(c)[0].numpy())
     assert reference.shape == (64, 64) and _rel(reference, binned.images(c)[0]) < 1e-5
-    # what sampling the read-out pixel's centre gave instead: a percent apart (1.6 % rms of the unocculted frame)
-    centre = instrument_from_spec("keck-nirc2-lp-vortex", ["pupil_px=64", "detector.binning=1",
-                                                           "detector.pixel_scale_mas=19.884"], seed=0)
+    # what sampling the read-out pixel's centre gave instead (detector.binning_model centre, the renderer before):
+    # the frame of an unbinned camera of twice the pixel scale, a percent apart (1.6 % rms of the unocculted frame)
+    centre = instrument_from_spec("keck-nirc2-lp-vortex", ["pupil_px=64", "detector.binning_model=centre"], seed=0)
+    twice = instrument_from_spec("keck-nirc2-lp-vortex", ["pupil_px=64", "detector.binning=1",
+                                                          "detector.pixel_scale_mas=19.884"], seed=0)
+    assert centre.system.binning == 1 and np.array_equal(centre.images(c)[0], twice.images(c)[0])
     assert _rel(centre.images(c, coronagraph=False)[0], binned.images(c, coronagraph=False)[0]) > 5e-3
+
+
+def test_the_binning_model_is_checked_and_recorded():
+    from lowfc.optics.presets import legacy_instrument_doc
+
+    base = get_preset("keck-nirc2-lp-vortex")
+    with pytest.raises(ValueError, match="binning_model 'centre' does nothing with detector.binning 1"):
+        apply_overrides(base, ["detector.binning=1", "detector.binning_model=centre"])
+    with pytest.raises(ValueError, match="at most 1024"):
+        apply_overrides(base, ["detector.num_px=512", "detector.binning=4"])
+    centre = apply_overrides(base, ["detector.binning_model=centre"])
+    assert centre.config_id != base.config_id
+    # a document from before the fields: point samples and the centre; exact areas came with the sum
+    doc = base.model_dump(mode="json")
+    del doc["pupil"]["rendering"], doc["detector"]["binning_model"]
+    old = legacy_instrument_doc(doc)
+    assert old["pupil"]["rendering"] == "sampled" and old["detector"]["binning_model"] == "centre"
+    doc["pupil"]["rendering"] = "exact"
+    assert legacy_instrument_doc(doc)["detector"]["binning_model"] == "sum"
+    unbinned = get_preset("keck-nirc2-k").model_dump(mode="json")
+    del unbinned["detector"]["binning_model"]
+    assert "binning_model" not in legacy_instrument_doc(unbinned)["detector"]
 
 
 def test_the_linear_model_of_a_binned_camera_is_right_to_first_order():
