@@ -304,8 +304,6 @@ def check_matches(card: ModelCard, instrument) -> None:
             node = node.get(part) if isinstance(node, dict) else None
         if node is None and k == "pupil.supersampling" and ci:
             node = 4  # a card from before the field: every model was rendered at 4
-        if node is None and k == "detector.binning_model" and ci:
-            node = "sum"  # an unbinned camera (a binned one's card is completed by legacy_instrument_doc)
         if node is not None:
             want[k], have[k] = v, node
     # the camera's view of the pupil (the DM's rotation and scale are the loop's, not the frames'): a card from
