@@ -91,6 +91,8 @@ class Settings(BaseSettings):
                           "centring, normalisation; docs/operators.md): the camera sends raw frames of that shape")
     gain: float = Field(0.5, gt=0, le=1)
     leak: float = Field(1.0, gt=0, le=1)
+    frames_per_estimate: int = Field(1, ge=1, le=1000, description="frames under one DM command averaged into each "
+                                                                   "estimate (in speckle or photon noise: 4-8)")
     # -- the loop's plausibility limits and watchdogs (service/control/limits.py; 0 switches one off) --
     frame_time_window_s: float = Field(_LIMITS.frame_time_window_s, ge=0,
                                        description="a frame's t_acq_ns within this many seconds of this host's clock")

@@ -79,6 +79,7 @@ class CorrectionService:
                                    extra_estimators=extra, limits=settings.loop_limits(), **self._camera(settings),
                                    heartbeat_timeout_s=settings.heartbeat_timeout_s)
         self.pipeline = self.daemon.pipeline
+        self.pipeline.averager.set_frames(saved.get("frames_per_estimate", settings.frames_per_estimate))
         self._restore_offset(saved.get("dm"))
         self._saved_offset = self.pipeline.offset()[:2]
         self.daemon.add_tick(self._persist_offset)
@@ -109,6 +110,9 @@ class CorrectionService:
             v = data.get(k)
             if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1:
                 state[k] = float(v)
+        v = data.get("frames_per_estimate")
+        if isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 1000:
+            state["frames_per_estimate"] = v
         return state
 
     def _restore_offset(self, dm) -> None:
@@ -148,6 +152,7 @@ class CorrectionService:
             doc = {"algorithm": self.pipeline.algorithm, "gain": self.pipeline.controller.gain,
                    "leak": self.pipeline.controller.leak,
                    "first_step_gain": self.pipeline.controller.first_step_gain, "model": getattr(td, "model_name", None),
+                   "frames_per_estimate": self.pipeline.averager.frames,
                    "dm": {"epoch": epoch, "command_id": command_id, "command_rad": command.tolist(),
                           "units": "rad", "basis": self.daemon.basis, "first_noll": self.instrument.first_noll}}
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
@@ -282,6 +287,15 @@ class CorrectionService:
             now = {"gain": ctl.gain, "leak": ctl.leak, "first_step_gain": ctl.first_step_gain}
         self.daemon.emit(PipelineEvent("gains", f"gain {now['gain']}, leak {now['leak']}, first step "
                                                 f"{now['first_step_gain']}", now))
+        self.save_state()
+        return self.status()
+
+    def set_averaging(self, frames_per_estimate: int) -> dict:
+        """Frames averaged per estimate; the average in progress starts again."""
+        with self.daemon.lock:
+            self.pipeline.averager.set_frames(frames_per_estimate)
+        n = self.pipeline.averager.frames
+        self.daemon.emit(PipelineEvent("averaging", f"{n} frame(s) averaged per estimate", {"frames_per_estimate": n}))
         self.save_state()
         return self.status()
 

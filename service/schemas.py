@@ -133,6 +133,8 @@ class Status(_Doc):
     gain: float = Field(description="integrator gain")
     first_step_gain: float = Field(description="gain while the even modes' signs are unresolved (one frame)")
     leak: float = Field(description="integrator leak (1: none)")
+    frames_per_estimate: int = Field(1, description="frames under one DM command averaged into each estimate")
+    frames_averaging: int = Field(0, description="frames of the average in progress")
     model: str | None = Field(description="the Tokyo Drift model loaded, if any")
     td_precision: str | None
     td_views: str | None

@@ -7,6 +7,10 @@ of the command in effect during the exposure (``dm_command_id``, with that comma
 slowly drifting aberration (random walk, rad rms per sqrt(s)) and the preset's detector noise.
 A command it cannot apply (undecodable, in another modal basis than its instrument's DM, with
 another number of modes) is refused: counted in ``bad_commands``, the reason in ``last_refusal``.
+
+With a night (``lowfc.evaluation.night.NightWorld``: AO residuals, drifting NCPA, jitter, the band, a shifted
+Lyot stop, the night's flux) the frames are the night's, frame after frame, and carry the nominal
+instrument's config_id (what the daemon models).
 """
 
 from __future__ import annotations
@@ -58,9 +62,9 @@ class Simulator:
     seed : int
     """
 
-    def __init__(self, instrument: Instrument, instrument_name: str, zenoh_config, rate_hz: float = 20.0,
+    def __init__(self, instrument: Instrument | None, instrument_name: str, zenoh_config, rate_hz: float = 20.0,
                  drift_rad_per_sqrt_s: float = 0.0, seed: int = 0, burst_rate_hz: float = 0.0,
-                 burst_rms_rad: float = 0.0):
+                 burst_rms_rad: float = 0.0, night=None):
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         if burst_rate_hz < 0 or burst_rms_rad < 0 or drift_rad_per_sqrt_s < 0:
@@ -68,8 +72,12 @@ class Simulator:
         self.burst_rate_hz = float(burst_rate_hz)
         self.burst_rms_rad = float(burst_rms_rad)
         self.bursts = 0
+        self.night = night
+        if night is not None:
+            instrument = night.truth
         self.instrument = instrument
-        self._config_id = instrument.config.config_id  # on every frame: the daemon refuses another instrument's
+        # on every frame: the daemon refuses another instrument's
+        self._config_id = (night.nominal if night is not None else instrument).config.config_id
         self.basis = basis_name(instrument.config.dm)  # a command in another basis is refused
         self.name = instrument_name
         self.rate_hz = float(rate_hz)
@@ -130,7 +138,15 @@ class Simulator:
 
     @property
     def residual_rms_rad(self) -> float:
+        if self.night is not None:  # the night's true low-order residual: NCPA + drift + DM
+            return float(np.linalg.norm(self.night.low_order_rad() + self.instrument.dm_command_rad))
         return self.instrument.residual_rms_rad
+
+    def _night_frame(self) -> np.ndarray:
+        n, i = self.night, self.frame_id  # frame_id counts the frames sent: this one is frame i of the night
+        n.advance_drift(i)
+        image = n.images((n.low_order_rad() + self.instrument.dm_command_rad)[None], n.other_phase(i))[0]
+        return n.read(image, i)
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
@@ -141,6 +157,11 @@ class Simulator:
             if pending is not None:  # the DM moves between exposures
                 self.command_id, self.command_epoch = pending[0], pending[1]
                 self.instrument.apply_dm(pending[2])
+            if self.night is not None:
+                frame = self._night_frame()
+                self._publish(frame, period)
+                next_t = self._wait(next_t, period)
+                continue
             ab = self.instrument.aberration_rad
             if self.drift:
                 ab = ab + self._rng.normal(0, self.drift * np.sqrt(period), self.instrument.num_modes)
@@ -149,14 +170,19 @@ class Simulator:
                 self.bursts += 1
             if self.drift or self.burst_rate_hz:
                 self.instrument.set_aberration(ab, self.instrument.extra_phase_rad)
-            frame = self.instrument.frame()
-            self.frame_id += 1
-            payload, att = encode_frame(frame, self.frame_id, time.time_ns(), period, self.command_id, "simulator",
-                                        self.camera_epoch, self.command_epoch, self._config_id)
-            self._pub.put(payload, attachment=att)
-            next_t += period
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                next_t = time.perf_counter()
+            self._publish(self.instrument.frame(), period)
+            next_t = self._wait(next_t, period)
+
+    def _publish(self, frame: np.ndarray, period: float) -> None:
+        self.frame_id += 1
+        payload, att = encode_frame(frame, self.frame_id, time.time_ns(), period, self.command_id, "simulator",
+                                    self.camera_epoch, self.command_epoch, self._config_id)
+        self._pub.put(payload, attachment=att)
+
+    def _wait(self, next_t: float, period: float) -> float:
+        next_t += period
+        delay = next_t - time.perf_counter()
+        if delay > 0:
+            self._stop.wait(delay)
+            return next_t
+        return time.perf_counter()

@@ -45,6 +45,8 @@ def test_mutations_need_the_token(settings):
     ("/loop", {"state": "shut"}, "state"),
     ("/gains", {"gain": 1.5}, "gain"),
     ("/gains", {"gain": 0.5, "leak": 0}, "leak"),
+    ("/averaging", {"frames_per_estimate": 0}, "frames_per_estimate"),
+    ("/averaging", {"frames_per_estimate": 2.5}, "frames_per_estimate"),
     ("/estimator", {"algorithm": "magic"}, "algorithm"),
     ("/models/load", {"name": "../etc"}, "name"),
 ])
@@ -60,6 +62,7 @@ def test_gains_and_algorithm_persist_across_a_restart(settings):
     with TestClient(create_app(settings)) as c:
         assert c.put("/gains", json={"gain": 0.3, "leak": 0.99}, headers=AUTH).json()["gain"] == 0.3
         assert c.put("/gains", json={"first_step_gain": 0.15}, headers=AUTH).json()["leak"] == 0.99
+        assert c.put("/averaging", json={"frames_per_estimate": 4}, headers=AUTH).json()["frames_per_estimate"] == 4
         assert c.put("/loop", json={"state": "closed"}, headers=AUTH).status_code == 200
         r = c.put("/estimator", json={"algorithm": "ff"}, headers=AUTH)
         assert r.status_code == 409 and "lyot" in r.json()["detail"]
@@ -68,6 +71,7 @@ def test_gains_and_algorithm_persist_across_a_restart(settings):
     with TestClient(create_app(settings)) as c:
         st = c.get("/status").json()
         assert (st["gain"], st["leak"], st["first_step_gain"], st["state"]) == (0.3, 0.99, 0.15, "open")  # opens
+        assert st["frames_per_estimate"] == 4
         assert st["last_opened"] is None  # it starts open: it never opened
 
 

@@ -275,7 +275,7 @@ def test_openapi_documents_the_error_responses_and_the_bodies_match_them(server)
         responses = spec["paths"][path][method]["responses"]
         for code in ("400", "401", "403", "404", "408", "409", "413", "415", "422"):
             assert "schema" in responses[code]["content"]["application/json"], (path, code)
-    for path, method in (("/loop", "put"), ("/gains", "put"), ("/loop/reset", "post")):
+    for path, method in (("/loop", "put"), ("/gains", "put"), ("/averaging", "put"), ("/loop/reset", "post")):
         assert {"401", "403", "413", "415"} <= set(spec["paths"][path][method]["responses"]), path
     assert "400" in spec["paths"]["/status"]["get"]["responses"]
 

@@ -33,7 +33,7 @@ def test_openapi_names_the_schema_of_every_document(client):
     spec = client.get("/openapi.json").json()
     assert _ref(spec, "/status") == "Status" and _ref(spec, "/models") == "ModelList"
     assert _ref(spec, "/health") == "Health" and _ref(spec, "/health", code="503") == "Health"
-    for path, method in (("/loop", "put"), ("/loop/reset", "post"), ("/gains", "put"), ("/estimator", "put"),
+    for path, method in (("/loop", "put"), ("/loop/reset", "post"), ("/gains", "put"), ("/averaging", "put"), ("/estimator", "put"),
                          ("/models/load", "post")):
         assert _ref(spec, path, method) == "Status", path
     status = spec["components"]["schemas"]["Status"]

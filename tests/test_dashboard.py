@@ -122,6 +122,10 @@ def test_the_dashboard_shows_the_loop_and_steers_it(stack, tmp_path):
             page.wait_for_function("document.getElementById('v-opened').textContent.startsWith('operator')",
                                    timeout=10_000)  # why the loop last opened
             assert page.input_value("#leak") == "0.995"  # a gain sent keeps the leak (PUT /gains with both)
+            page.fill("#frames-per-estimate", "4")
+            page.click("#btn-averaging")
+            page.wait_for_function("document.getElementById('v-averaging').textContent.startsWith('4')", timeout=10_000)
+            assert httpx.get(base + "/status").json()["frames_per_estimate"] == 4
             assert page.locator("#events li").count() >= 2
             page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
             shot = os.environ.get("LOWFC_DASHBOARD_SCREENSHOT")

@@ -76,6 +76,15 @@ class GainsBody(BaseModel):
         return self
 
 
+class AveragingBody(BaseModel):
+    """Frames averaged per estimate (speckle and photon noise fall as its square root; the loop runs that much
+    slower)."""
+
+    model_config = ConfigDict(extra="forbid")
+    frames_per_estimate: int = Field(ge=1, le=1000, description="frames under one DM command averaged into each "
+                                                                "estimate")
+
+
 class ModelBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str = Field(..., description="a directory of the models directory", **MODEL_NAME)
@@ -160,6 +169,11 @@ def post_reset(svc: Service):
 @loop.put("/gains", dependencies=[Auth], responses=_errors(*MUTATING), response_model=Status)
 def put_gains(body: GainsBody, svc: Service):
     return svc.set_gains(body.gain, body.leak, body.first_step_gain)
+
+
+@loop.put("/averaging", dependencies=[Auth], responses=_errors(*MUTATING), response_model=Status)
+def put_averaging(body: AveragingBody, svc: Service):
+    return svc.set_averaging(body.frames_per_estimate)
 
 
 def _load(svc, name: str):

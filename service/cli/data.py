@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Optional
 
 import typer
@@ -126,3 +127,52 @@ def _score_table(doc: dict, title: str):
         cells = [str(r["pairs"])] + [("-" if r.get(c) is None else f"{r[c]:.3f}") for c in cols[1:]]
         table.add_row(r["regime"], *cells)
     return table
+
+
+@data_app.command("screens")
+def data_screens(
+    directory: Annotated[str, typer.Argument(help="library directory (shards and library.json); never committed")],
+    preset: PresetOpt = "keck-l-night", set_: SetOpt = None,
+    exposures: Annotated[int, typer.Option(help="exposures (science frames) in all")] = 5000,
+    shard_exposures: Annotated[int, typer.Option(help="exposures per shard (one AO run each)")] = 250,
+    seed: Annotated[int, typer.Option(help="base seed; shard k is its AO run with seed + 1000 k")] = 0,
+    workers: WorkersOpt = 2,
+):
+    """Make a library of AO residual screens for an instrument's night conditions (conditions.ao), resumable: the
+    intact shards on disk are kept."""
+    from rich.console import Console
+
+    from ..optics.ao_residuals import single_threaded
+
+    single_threaded()  # before OOPAO's numba is imported: one AO loop per worker and core
+    from ..files import resolve_instrument_config
+    from ..files.screen_library import make_library
+    from ..optics.instrument import build_optical_system
+    from ..progress import ProgressReport
+
+    try:
+        cfg = resolve_instrument_config(preset, set_)
+        if cfg.conditions is None or cfg.conditions.ao is None:
+            _fail(f"instrument {cfg.name!r} has no conditions.ao (the AO set-up): use a night preset (keck-l-night, "
+                  "scexao-night) or set conditions.ao")
+        ao = cfg.conditions.ao
+        if ao.simulator == "oopao":
+            from ..optics.ao_residuals import oopao_available
+
+            if not oopao_available():
+                _fail("conditions.ao.simulator oopao needs OOPAO: pip install 'lowfc[ao]' (GPL-3.0-or-later), or "
+                      "--set conditions.ao.simulator=ideal")
+        pupil = build_optical_system(cfg).pupil
+        shards = -(-exposures // max(shard_exposures, 1))
+        t0 = time.perf_counter()
+        with ProgressReport(f"data screens ({ao.simulator}, {ao.subapertures} subapertures)", shards,
+                            unit="shards") as bar:
+            m = make_library(directory, ao, cfg.telescope_diameter_m, pupil, exposures=exposures,
+                             shard_exposures=shard_exposures, seed=seed, workers=workers,
+                             progress=lambda k: bar.advance())
+    except typer.Exit:
+        raise
+    except (ValueError, RuntimeError, ImportError) as e:
+        _fail(str(e))
+    Console().print(f"{m['exposures']} exposures ({len(m['shards'])} shards) in {directory}, "
+                    f"{time.perf_counter() - t0:.0f} s")

@@ -14,7 +14,7 @@ TD_CAMPAIGNS = "td, td-robust, td-modes, model-based"  # the campaigns of a Toky
 def evaluate(
     name: Annotated[str, typer.Argument(help="campaign: td, td-robust, td-modes, td-single-mode, model-based, 2f2f-vs-rms, "
                                              "2f2f-vs-mask, "
-                                             "2f2f-variants, ff-vs-rms, first-step")],
+                                             "2f2f-variants, ff-vs-rms, first-step, night")],
     trials: Annotated[Optional[int], typer.Option(help="trials per point (default: the campaign's)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the initial states and the noise")] = 0,
     photons: Annotated[Optional[float], typer.Option(help="photons per frame: adds the preset's detector noise")] = None,
@@ -44,11 +44,30 @@ def evaluate(
              "files get a -half-turn or -single suffix")] = None,
     record: Annotated[bool, typer.Option(help="td, td-robust: record the rows in the model card's metrics")] = False,
     out: Annotated[str, typer.Option(help="folder for the JSON table and the PNG plot")] = "out/evaluation",
+    preset: Annotated[Optional[str], typer.Option(help="night: the night preset (keck-l-night, keck-k-night, "
+                                                       "scexao-night)")] = None,
+    frames: Annotated[Optional[int], typer.Option(help="night: frames in the night")] = None,
+    screens: Annotated[Optional[str], typer.Option(help="night: the AO residual screen library (lowfc data "
+                                                        "screens)")] = None,
+    screens_seed: Annotated[int, typer.Option(help="night: the seed the screen library was made with")] = 0,
+    average: Annotated[int, typer.Option(help="night: frames averaged per estimate")] = 1,
+    gain: Annotated[float, typer.Option(help="night: the loop gain")] = 0.5,
 ):
-    """Closed-loop campaigns that reproduce the paper's figures (JSON table + PNG plot)."""
+    """Closed-loop campaigns that reproduce the paper's figures (JSON table + PNG plot), and a night."""
     from threadpoolctl import threadpool_limits
 
     from ..evaluation import run_campaign
+
+    if name == "night":
+        if trials is not None or iterations is not None or record or any(
+                v is not None for v in (higher_order, bandwidth, lyot_shift, render_set, td_precision, td_views)):
+            _fail("night takes --preset, --frames, --screens, --screens-seed, --average, --gain, --photons, "
+                  "--algorithm, --model, --set, --seed and --out")
+        return _night(out, preset or "keck-l-night", frames or 5000, photons, seed, screens, screens_seed, average,
+                      gain, algorithm, model, set_)
+    if (preset, frames, screens) != (None, None, None) or average != 1 or gain != 0.5 or screens_seed != 0:
+        _fail(f"--preset, --frames, --screens, --screens-seed, --average and --gain are the night's: campaign {name} "
+              "does not take them")
 
     _check_positive(iterations=iterations, photons=photons, higher_order=higher_order, bandwidth=bandwidth,
                     lyot_shift=lyot_shift)
@@ -71,6 +90,36 @@ def evaluate(
         _fail(str(e))
     if record:
         _record_into_card(model, doc)
+
+
+def _night(out, preset, frames, photons, seed, screens, screens_seed, average, gain, algorithm, model, set_):
+    from rich.console import Console
+
+    from threadpoolctl import threadpool_limits
+
+    from ..evaluation.night import night_tables, run_night
+    from ..progress import ProgressReport
+
+    if photons is not None and photons <= 0:
+        _fail(f"--photons must be positive, got {photons}")
+    if not 0 < gain <= 1:
+        _fail(f"--gain must be in (0, 1], got {gain}")
+    if not 1 <= average <= 1000:
+        _fail(f"--average must be in 1-1000, got {average}")
+    algs = ("td", "model", "hybrid", "2f2f", "ff") if algorithm is None else tuple(
+        a.strip() for a in algorithm.split(",") if a.strip())
+    try:
+        with threadpool_limits(limits=1, user_api="blas"), ProgressReport(f"night ({preset})", frames,
+                                                                          unit="frames") as bar:
+            doc = run_night(out, preset, algs, frames=frames, photons=photons, seed=seed, screens=screens,
+                            frames_per_estimate=average, model=model, overrides=tuple(set_ or ()), gain=gain,
+                            progress=bar.advance, screens_seed=screens_seed)
+    except (ValueError, FileNotFoundError, ImportError) as e:
+        _fail(str(e))
+    console = Console()
+    for table in night_tables(doc):
+        console.print(table)
+    console.print(f"wrote {out}/night.json and {out}/night.png")
 
 
 def _check_positive(iterations, photons, higher_order, bandwidth, lyot_shift) -> None:

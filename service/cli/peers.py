@@ -31,17 +31,32 @@ def sim(
     seed: Annotated[int, typer.Option()] = 0,
     connect: ConnectOpt = None,
     zenoh_config: ZenohConfigOpt = None,
+    screens: Annotated[Optional[str], typer.Option(
+        help="a night preset's AO residual screen library (lowfc data screens)")] = None,
+    screens_seed: Annotated[int, typer.Option(help="the seed the screen library was made with")] = 0,
 ):
     """Run the instrument simulator: DM commands in, camera frames out over Zenoh.
 
     It renders the daemon's instrument configuration unless --preset names another (the daemon then
-    refuses its frames: instrument-mismatch)."""
+    refuses its frames: instrument-mismatch). A night preset (keck-l-night, scexao-night: an instrument with
+    conditions) renders the night: its AO residuals (--screens), drifting NCPA (in place of --rms and
+    --drift), jitter, band, Lyot-stop shift and flux; its frames carry the nominal instrument's identity."""
     import math
 
     import numpy as np
 
     from ..files import instrument_from_spec
     from ..simulator import Simulator
+
+    if preset is not None:
+        night = _night_world(preset, set_, seed, screens, screens_seed)
+        if night is not None:
+            if rms != 0.5 or drift or burst_rate:
+                _fail("a night preset brings its own NCPA and drift: leave out --rms, --drift and --burst-rate")
+            return _serve(lambda conf: Simulator(None, instrument, conf, rate, seed=seed, night=night), instrument,
+                          rate, connect, zenoh_config, f"{preset} (night)")
+    if screens is not None:
+        _fail("--screens is for a night preset (an instrument with conditions)")
 
     for name, value, low in (("--rate", rate, 0.0), ("--rms", rms, None), ("--drift", drift, None),
                              ("--burst-rate", burst_rate, None), ("--burst-rms", burst_rms, None)):
@@ -53,11 +68,43 @@ def sim(
     except ValueError as e:
         _fail(str(e))
     inst.set_aberration(inst.random_aberration(rms, np.random.default_rng(seed)))
-    done = _until_signalled()
-    simulator = _opened(lambda conf: Simulator(inst, instrument, conf, rate, drift, seed, burst_rate_hz=burst_rate,
-                                               burst_rms_rad=burst_rms), Simulator.start, connect, zenoh_config)
+    _serve(lambda conf: Simulator(inst, instrument, conf, rate, drift, seed, burst_rate_hz=burst_rate,
+                                  burst_rms_rad=burst_rms), instrument, rate, connect, zenoh_config, inst.config.name)
+
+
+def _night_world(preset, set_, seed, screens, screens_seed):
+    """The NightWorld of a night preset, or None for an instrument without conditions."""
+    from ..files import resolve_instrument_config
+
     try:
-        typer.echo(f"lowfc sim: {inst.config.name} at {rate} Hz on lowfc/{instrument}/camera/frame")
+        cfg = resolve_instrument_config(preset, set_)
+        if cfg.conditions is None:
+            return None
+        from ..files.screen_library import LibraryMismatch, ScreenLibrary, library_identity
+        from ..optics.instrument import Instrument
+        from ..optics.night import NightWorld
+
+        library = None
+        if cfg.conditions.ao is not None:
+            if screens is None:
+                _fail(f"{cfg.name} has AO residuals (conditions.ao): give --screens, a library made by lowfc data "
+                      f"screens --preset {preset}")
+            pupil = Instrument(cfg.observed()).system.pupil
+            library = ScreenLibrary(screens, expect=library_identity(cfg.conditions.ao, cfg.telescope_diameter_m,
+                                                                     pupil, screens_seed))
+        return NightWorld(cfg, library, seed)
+    except (ValueError, FileNotFoundError, LibraryMismatch) as e:
+        _fail(str(e))
+
+
+def _serve(make, instrument, rate, connect, zenoh_config, what) -> None:
+    """Run a simulator until SIGTERM or Ctrl-C, a line a second."""
+    from ..simulator import Simulator
+
+    done = _until_signalled()
+    simulator = _opened(make, Simulator.start, connect, zenoh_config)
+    try:
+        typer.echo(f"lowfc sim: {what} at {rate} Hz on lowfc/{instrument}/camera/frame")
         refused = 0
         while not done.wait(1.0):
             typer.echo(f"frame {simulator.frame_id}  command {simulator.command_id}  "

@@ -51,7 +51,7 @@ from .limits import (
     Refusal,
     check_time_window,
 )
-from .pairing import FramePairing
+from .pairing import FrameAverager, FramePairing
 
 __all__ = ["LoopState", "Pipeline", "PipelineEvent", "StepResult"]
 
@@ -107,13 +107,17 @@ class Pipeline:
     instrument_config : (preset name, config_id) or None
         The instrument configuration the estimators model: a frame that names another
         ``instrument_config`` (a simulator of another instrument) is refused.
+    frames_per_estimate : int
+        Frames under one DM command averaged into each estimate (``FrameAverager``); the frames
+        before the last are accepted without an estimate.
     """
 
     def __init__(self, estimators: dict[str, Estimator], algorithm: str, controller: IntegratorController,
                  calibration: FrameCalibration, accepted_dtypes=("uint16", "int32", "float32", "float64"),
                  max_saturated_fraction: float = 0.25, limits: LoopLimits | None = None,
                  instrument_config: tuple[str, str] | None = None, camera: CameraCalibration | None = None,
-                 raw_shape: tuple[int, int] | None = None, dm_response: np.ndarray | None = None):
+                 raw_shape: tuple[int, int] | None = None, dm_response: np.ndarray | None = None,
+                 frames_per_estimate: int = 1):
         if not estimators:
             raise ValueError("a pipeline needs at least one estimator")
         shapes = {e.frame_shape for e in estimators.values()}
@@ -160,6 +164,7 @@ class Pipeline:
         self._last_command_id: int | None = None
         self._restored: tuple[object, int | None, np.ndarray] | None = None  # (epoch, command_id, offset) taken over
         self.pairing = FramePairing()  # the earlier frame each frame is estimated with (control.pairing)
+        self.averager = FrameAverager(frames_per_estimate)  # frames averaged per estimate (control.pairing)
         # A camera that names the command in effect (dm_command_id) and restarts names none until it
         # has one again: its DM may have restarted too, so the command is unknown until then. (A
         # camera that never names one is assumed to see the last published command.)
@@ -215,6 +220,7 @@ class Pipeline:
         self._refusals = 0
         if new is LoopState.PAUSED:
             self.pairing.forget()  # no stale pairing across a pause
+            self.averager.forget()
             self.gate.forget()
         return PipelineEvent("loop", f"loop {old.value} -> {new.value}", {"state": new.value})
 
@@ -237,6 +243,7 @@ class Pipeline:
         references and the refusal count."""
         self.controller.reset()
         self.pairing.forget()
+        self.averager.forget()
         self._restored = None
         self.sequence.forget()
         self._forget_references()
@@ -378,6 +385,7 @@ class Pipeline:
             return ()
         self.camera_stalled = True
         self.pairing.forget()
+        self.averager.forget()
         self.gate.forget()
         self.response.forget()
         return (PipelineEvent("camera-stalled", f"no frame for {age_s:.1f} s (timeout {timeout:g} s, "
@@ -427,6 +435,10 @@ class Pipeline:
         in_effect = self._command_in_effect(dm_command_id, dm_command_epoch)
         if self.state is LoopState.PAUSED:
             return self._accept(frame_id, stats, events)
+        averaged = self.averager.add(power, in_effect, mask)
+        if averaged is None:  # more frames to average under this command
+            return self._accept(frame_id, stats, events)
+        power, mask = averaged
         est = self._estimate(power, in_effect, mask, frame_id, what)
         if isinstance(est, tuple):  # (refusal, the events it brings)
             return self._refuse(frame_id, est[0], events + est[1])
@@ -455,6 +467,7 @@ class Pipeline:
                 {"residual_rms_rad": est.residual_rms_rad}))
             return self._accept(frame_id, stats, events, est)
         cid = self._register(step.command_rad, mono_ns)
+        self.averager.consumed(in_effect)  # late frames under the estimate's command are not averaged again
         return self._accept(frame_id, stats, events, est, cid, step.command_rad.copy())
 
     def _other_instrument(self, config_id: str | None, what: str) -> Refusal | None:
@@ -517,6 +530,7 @@ class Pipeline:
             return Refusal(e.reason, str(e)), ()
         except Exception as e:  # an estimator bug must not take the daemon down
             self.pairing.forget()
+            self.averager.forget()
             message = f"{self._algorithm} failed on {what}: {e!r}; loop opened"
             fault = PipelineEvent("estimator-error", message, {"algorithm": self._algorithm})
             return Refusal("estimator-fault", message), (self._open(fault) if self.state is LoopState.CLOSED
@@ -552,6 +566,7 @@ class Pipeline:
         if restart is None:
             return ()
         self.pairing.forget()
+        self.averager.forget()
         self._restarted = True
         self.gate.forget()
         self.response.forget()
@@ -571,6 +586,7 @@ class Pipeline:
         age = None if mono_ns is None or self._last_arrival_ns is None else (mono_ns - self._last_arrival_ns) / 1e9
         camera = "waiting" if self._last_arrival_ns is None else ("stalled" if self.camera_stalled else "ok")
         return {"state": self.state.value, "algorithm": self._algorithm, "gain": self.controller.gain,
+                "frames_per_estimate": self.averager.frames, "frames_averaging": self.averager.held,
                 "first_step_gain": self.controller.first_step_gain,
                 "model": getattr(td, "model_name", None), "td_precision": getattr(td, "precision", None),
                 "td_views": getattr(td, "views_used", None),

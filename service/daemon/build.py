@@ -26,13 +26,16 @@ def selectable_algorithms(pipeline: Pipeline, instrument: Instrument) -> list[st
 
 def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: float = 0.5, leak: float = 1.0,
                    first_step_gain: float = 0.2, extra_estimators: dict | None = None,
-                   limits: LoopLimits | None = None, camera=None, raw_shape=None) -> Pipeline:
-    """The loop for an instrument: its training-free estimators plus ``extra_estimators`` (a loaded TD), with
-    the plausibility limits and watchdogs ``limits`` (default: the safe defaults); ``camera`` and
-    ``raw_shape``: a raw camera's calibration (``lowfc.files.camera_files``), None where the camera's
-    frames are the estimators' already."""
-    algs = available_algorithms(instrument)
-    estimators = {a: make_estimator(a, instrument) for a in algs}
+                   limits: LoopLimits | None = None, camera=None, raw_shape=None, estimators: dict | None = None,
+                   frames_per_estimate: int = 1) -> Pipeline:
+    """The loop for an instrument: its training-free estimators plus ``extra_estimators`` (a loaded TD), or
+    exactly ``estimators`` where given, with the plausibility limits and watchdogs ``limits`` (default: the
+    safe defaults); ``camera`` and ``raw_shape``: a raw camera's calibration (``lowfc.files.camera_files``),
+    None where the camera's frames are the estimators' already; ``frames_per_estimate``: frames averaged per
+    estimate."""
+    if estimators is None:
+        estimators = {a: make_estimator(a, instrument) for a in available_algorithms(instrument)}
+    estimators = dict(estimators)
     estimators.update(extra_estimators or {})
     if not estimators:
         raise ValueError(f"no training-free estimator for a {instrument.system.coronagraph!r} coronagraph; "
@@ -44,7 +47,7 @@ def build_pipeline(instrument: Instrument, algorithm: str | None = None, gain: f
     return Pipeline(estimators, algorithm or algs[0], ctl, FrameCalibration.from_detector_config(instrument.config.detector),
                     accepted_dtypes=("uint16", "int32", "float32", "float64"), limits=limits,
                     instrument_config=(instrument.config.name, instrument.config.config_id), camera=camera,
-                    raw_shape=raw_shape, dm_response=instrument.dm_response)
+                    raw_shape=raw_shape, dm_response=instrument.dm_response, frames_per_estimate=frames_per_estimate)
 
 
 def build_daemon(instrument_name: str, instrument: Instrument, zenoh_config, heartbeat_timeout_s: float = 5.0,

@@ -179,6 +179,13 @@ class Estimator(ABC):
             raise FrameError("dm-change", "the DM change contains NaN or infinite coefficients")
         return d
 
+    def memory(self):
+        """What the estimator remembers from frame to frame (picklable, for a checkpoint), None when nothing."""
+        return None
+
+    def restore_memory(self, memory) -> None:
+        """Take back what ``memory`` returned (a run resumed from its checkpoint)."""
+
     @abstractmethod
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
         """Estimate the residual in ``frame`` (pixel power).

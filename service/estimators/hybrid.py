@@ -42,6 +42,13 @@ class Hybrid(Estimator):
     def model_name(self):
         return getattr(self.td, "model_name", None)
 
+    def memory(self):
+        return {"td": self.td.memory(), "model": self.model.memory()}
+
+    def restore_memory(self, memory) -> None:
+        self.td.restore_memory(memory["td"])
+        self.model.restore_memory(memory["model"])
+
     def estimate(self, frame, previous=None, dm_change_rad=None, mask=None) -> ModalEstimate:
         t = self.td.estimate(frame, previous, dm_change_rad, mask)
         td_rms = t.residual_rms_rad

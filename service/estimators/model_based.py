@@ -496,9 +496,17 @@ class ModelBased(Estimator):
         return cls(op, **options)
 
     # -- streams -------------------------------------------------------------------------
+    def memory(self):
+        return {"streams": OrderedDict(self._streams), "rng": self._rng.bit_generator.state}
+
+    def restore_memory(self, memory) -> None:
+        self._streams = OrderedDict(memory["streams"])
+        self._rng.bit_generator.state = memory["rng"]
+
     @staticmethod
-    def _key(frame) -> int:
-        return hash(np.ascontiguousarray(frame, dtype=np.float64).tobytes())
+    def _key(frame) -> bytes:
+        # a digest, not hash(): the same in every process, so that a checkpoint's streams are found again
+        return hashlib.blake2b(np.ascontiguousarray(frame, dtype=np.float64).tobytes(), digest_size=16).digest()
 
     def _take(self, previous) -> _Stream | None:
         """The stream whose last frame is ``previous`` (by content: a loop may pass a copy)."""

@@ -229,8 +229,9 @@ def instrument_from_spec(spec: str, overrides: list[str] | None = None, *, seed:
 def instrument_from_config(config: InstrumentConfig, overrides: list[str] | None = None, *,
                            seed: int | None = None) -> Instrument:
     """Build an ``Instrument`` from a configuration (e.g. a daemon's), reading a user pupil and a user
-    basis if it has them."""
-    config = apply_overrides(config, overrides)
+    basis if it has them; of a night's configuration (``conditions``), its nominal instrument (what the
+    loop models: ``InstrumentConfig.nominal``)."""
+    config = apply_overrides(config, overrides).nominal()
     user = read_pupil_file(config.pupil.path) if config.pupil.kind == "user" else None
     modes = read_basis_file(config.dm.basis_path) if config.dm.basis == "user" else None
     try:

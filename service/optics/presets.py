@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = [
     "PupilConfig", "LyotStopConfig", "CoronagraphConfig", "BandConfig", "DetectorConfig", "DMConfig",
-    "GeometryConfig", "InstrumentConfig", "PRESETS", "get_preset", "list_presets", "RAD_TO_MAS",
+    "GeometryConfig", "AtmosphereLayer", "AOResidualConfig", "ConditionsConfig", "InstrumentConfig", "PRESETS", "get_preset", "list_presets", "RAD_TO_MAS",
     "NIRC2_FOCAL_PLANE_MASKS_MAS", "NIRC2_FILTERS_UM", "VAMPIRES_FILTERS_UM", "legacy_instrument_doc",
 ]
 
@@ -244,6 +244,86 @@ class GeometryConfig(_Strict):
         return self == GeometryConfig()
 
 
+class AtmosphereLayer(_Strict):
+    """One frozen-flow turbulent layer."""
+
+    altitude_m: float = Field(0.0, ge=0.0, le=30e3)
+    fractional_r0: float = Field(1.0, gt=0.0, le=1.0, description="fraction of the turbulence (Cn2) in this layer")
+    wind_speed_m_s: float = Field(10.0, ge=0.0, le=100.0)
+    wind_direction_deg: float = Field(0.0, ge=-360.0, le=360.0)
+
+
+class AOResidualConfig(_Strict):
+    """The AO system whose residual turbulence fills every frame (``lowfc.optics.ao_residuals``).
+
+    ``oopao``: OOPAO's closed AO loop (multi-layer atmosphere, Shack-Hartmann of ``subapertures`` across,
+    a Fried-geometry DM of subapertures + 1 actuators across, an integrator at ``loop_rate_hz``).
+    ``ideal``: hcipy's frozen-flow layers with every spatial frequency the DM controls removed (the
+    fitting error alone, no servo lag or noise): the fast fallback without OOPAO.
+    A frame integrates ``exposure_steps`` AO steps, of which ``samples_per_exposure`` evenly spaced
+    residual screens are rendered and their images averaged.
+    """
+
+    simulator: Literal["oopao", "ideal"] = "oopao"
+    r0_m: float = Field(0.16, gt=0.01, le=2.0, description="Fried parameter at 500 nm, m")
+    L0_m: float = Field(25.0, gt=1.0, le=1000.0, description="outer scale, m")
+    layers: tuple[AtmosphereLayer, ...] = Field(
+        (AtmosphereLayer(altitude_m=0.0, fractional_r0=0.5, wind_speed_m_s=10.0, wind_direction_deg=0.0),
+         AtmosphereLayer(altitude_m=4e3, fractional_r0=0.3, wind_speed_m_s=10.0, wind_direction_deg=60.0),
+         AtmosphereLayer(altitude_m=10e3, fractional_r0=0.2, wind_speed_m_s=10.0, wind_direction_deg=150.0)),
+        min_length=1, max_length=10)
+    subapertures: int = Field(20, ge=4, le=64, description="Shack-Hartmann lenslets across D")
+    px_per_subaperture: int = Field(6, ge=2, le=16, description="OOPAO's pupil samples per lenslet")
+    loop_rate_hz: float = Field(1000.0, gt=0.0, le=10e3)
+    loop_gain: float = Field(0.4, gt=0.0, le=1.0, description="AO integrator gain")
+    loop_leak: float = Field(0.999, gt=0.9, le=1.0, description="AO integrator leak (1: none)")
+    wfs_band: str = Field("I", description="OOPAO's band of the AO guide star")
+    guide_star_magnitude: float = Field(8.0, ge=-2.0, le=20.0)
+    exposure_steps: int = Field(50, ge=1, le=10000, description="AO steps a science frame integrates")
+    samples_per_exposure: int = Field(8, ge=1, le=64, description="residual screens rendered per frame")
+    warmup_steps: int = Field(200, ge=0, le=10000, description="AO steps run before the first screen is kept")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.samples_per_exposure > self.exposure_steps:
+            raise ValueError(f"samples_per_exposure {self.samples_per_exposure} exceeds exposure_steps "
+                             f"{self.exposure_steps}")
+        total = sum(layer.fractional_r0 for layer in self.layers)
+        if abs(total - 1.0) > 1e-6:
+            raise ValueError(f"the layers' fractional_r0 sum to {total:g}, not 1")
+        return self
+
+    @property
+    def control_radius_lod(self) -> float:
+        """The DM's control radius, lambda/D: half its actuators across (subapertures / 2)."""
+        return self.subapertures / 2.0
+
+
+class ConditionsConfig(_Strict):
+    """A night at the telescope: what the world adds to the nominal instrument (``lowfc evaluate night``,
+    ``lowfc sim``). The estimators keep modelling the nominal instrument; the frames carry its config_id."""
+
+    instrument: str = Field("", description="the nominal instrument's name (the preset its estimators and models "
+                            "are made for); empty: this configuration's own")
+    ao: AOResidualConfig | None = Field(AOResidualConfig(), description="AO residual turbulence; None: none")
+    ncpa_rms_rad: float = Field(0.5, ge=0.0, le=3.0, description="static NCPA over the corrected modes, rad rms")
+    ncpa_beyond_rms_rad: float = Field(0.1, ge=0.0, le=1.0, description="static NCPA over the "
+                                       "ncpa_beyond_modes Zernike modes after the corrected ones, rad rms")
+    ncpa_beyond_modes: int = Field(24, ge=0, le=100)
+    drift_rad_per_min: float = Field(0.05, ge=0.0, le=2.0, description="random walk of the NCPA in the "
+                                     "corrected modes: rms change over one minute of wall time, rad")
+    jitter_lod_rms: float = Field(0.05, ge=0.0, le=2.0, description="pointing jitter per axis, lambda_0/D rms, "
+                                  "drawn for every rendered AO sample")
+    frame_period_s: float = Field(1.0, gt=0.0, le=3600.0, description="wall time between frames (the drift's "
+                                  "clock); the AO residuals of a frame span exposure_steps / loop_rate_hz")
+    photons_per_frame: float | None = Field(None, gt=0.0, description="the exposure's flux; None: the detector's")
+    num_wavelengths: int | None = Field(None, ge=1, le=21, description="wavelengths rendered across the band; "
+                                        "None: the band's")
+    lyot_shift_x_fraction: float = Field(0.0, gt=-0.2, lt=0.2, description="Lyot-stop misalignment the "
+                                         "nominal instrument does not know, fraction of D")
+    lyot_shift_y_fraction: float = Field(0.0, gt=-0.2, lt=0.2)
+
+
 class InstrumentConfig(_Strict):
     """One instrument: telescope pupil, coronagraph, band, camera and DM."""
 
@@ -261,6 +341,9 @@ class InstrumentConfig(_Strict):
     fpm_catalogue_source: str = ""
     filter_catalogue_um: dict[str, tuple[float, float]] = Field(default_factory=dict,
                                                                   description="filter -> (centre, FWHM), um")
+    conditions: ConditionsConfig | None = Field(None, description="a night's conditions (the sky, drifts and "
+                                                "misalignments the estimators are not told); not the instrument's "
+                                                "identity: left out of config_id")
 
     @model_validator(mode="after")
     def _check(self):
@@ -317,6 +400,34 @@ class InstrumentConfig(_Strict):
     def frame_shape(self) -> tuple[int, int]:
         return (self.detector.num_px, self.detector.num_px)
 
+    def nominal(self) -> "InstrumentConfig":
+        """The instrument its estimators model: this configuration under the name of the instrument they are of
+        (``conditions.instrument``), with the night's flux (``conditions.photons_per_frame``: the loop's frame
+        calibration is told the star's flux) and no conditions."""
+        c = self.conditions
+        if c is None:
+            return self
+        doc = self.model_dump()
+        doc.update(conditions=None, name=c.instrument or self.name)
+        if c.photons_per_frame is not None:
+            doc["detector"]["photons_per_frame"] = c.photons_per_frame
+        return InstrumentConfig.model_validate(doc)
+
+    def observed(self) -> "InstrumentConfig":
+        """The instrument as its night renders it: the nominal one with the conditions' wavelengths and Lyot-stop
+        shift (added to the stop's own), which the estimators are not told."""
+        c = self.conditions
+        nominal = self.nominal()
+        if c is None:
+            return nominal
+        doc = nominal.model_dump()
+        if c.num_wavelengths is not None:
+            doc["band"]["num_wavelengths"] = c.num_wavelengths
+        stop = doc["coronagraph"]["lyot_stop"]
+        stop["shift_x_fraction"] += c.lyot_shift_x_fraction
+        stop["shift_y_fraction"] += c.lyot_shift_y_fraction
+        return InstrumentConfig.model_validate(doc)
+
     @property
     def config_id(self) -> str:
         """A short hash (16 hex digits) of every field but the name and description: the identity that a
@@ -324,7 +435,7 @@ class InstrumentConfig(_Strict):
         instrument, or of the same preset with other settings, are refused."""
         # the identity geometry, point-sampled rendering and centre-sampled binning are left out: the ids of
         # configurations written before those fields existed stay theirs
-        exclude = {"name", "description"} | ({"geometry"} if self.geometry.is_identity else set())
+        exclude = {"name", "description", "conditions"} | ({"geometry"} if self.geometry.is_identity else set())
         doc = self.model_dump(mode="json", exclude=exclude)
         if doc["pupil"]["rendering"] == "sampled":
             del doc["pupil"]["rendering"]
@@ -432,6 +543,33 @@ PRESETS["subaru-vampires-vvc-35"] = _variant(
     description="Subaru / SCExAO VAMPIRES, F750, vector vortex of charge 4 (0.5 % leakage), 35 Zernike modes",
     band={"name": "F750", "num_wavelengths": 1}, dm={**PRESETS["subaru-vampires-vvc"].dm.model_dump(), "num_modes": 35},
 )
+
+# Nights (``lowfc evaluate night``): the nominal instrument, what its estimators model, with a night's conditions.
+# Keck: r0 = 16 cm at 500 nm, three layers at 10 m/s, a Keck-AO-like 20 x 20 Shack-Hartmann at 1 kHz;
+# 0.5 rad rms of static NCPA over the 20 corrected modes and 0.1 rad over the 24 after them, a drift of 0.05
+# rad rms a minute, 0.05 lambda/D rms jitter per axis, 1e6 photons a frame over 3 wavelengths of the band, the
+# Lyot stop shifted by 0.01 D. A frame integrates 50 ms of AO residuals (50 steps, 8 rendered).
+_KECK_NIGHT = dict(photons_per_frame=1e6, num_wavelengths=3, lyot_shift_x_fraction=0.01)
+PRESETS["keck-l-night"] = _variant(
+    PRESETS["keck-nirc2-lp-vortex"], name="keck-l-night",
+    description="A night with Keck II / NIRC2 L' and the charge-2 vortex: Keck AO residuals (OOPAO), drifting NCPA, "
+                "jitter, 1e6 photons a frame, 3 wavelengths, the Lyot stop shifted by 0.01 D",
+    conditions=ConditionsConfig(instrument="keck-nirc2-lp-vortex", **_KECK_NIGHT))
+PRESETS["keck-k-night"] = _variant(
+    PRESETS["keck-nirc2-k"], name="keck-k-night",
+    description="The keck-l-night conditions on Keck II / NIRC2 K with corona100 (2F2F; coronagraph.kind=none: "
+                "F&F)",
+    conditions=ConditionsConfig(instrument="keck-nirc2-k", **_KECK_NIGHT))
+# SCExAO: extreme AO (the closest OOPAO set-up that runs on 2 cores: a 32 x 32 Shack-Hartmann at 2 kHz, 1089
+# actuators, for the real 2000-actuator pyramid loop), r0 = 16 cm; VAMPIRES' vector vortex at 760 nm.
+PRESETS["scexao-night"] = _variant(
+    PRESETS["subaru-vampires-vvc"], name="scexao-night",
+    description="A night with Subaru / SCExAO VAMPIRES' vector vortex: extreme-AO residuals (OOPAO, 32 x 32 "
+                "Shack-Hartmann at 2 kHz), drifting NCPA, jitter, 3 wavelengths",
+    conditions=ConditionsConfig(instrument="subaru-vampires-vvc", ao=AOResidualConfig(subapertures=32, px_per_subaperture=4, loop_rate_hz=2000.0,
+                                                    exposure_steps=100, guide_star_magnitude=6.0),
+                                ncpa_rms_rad=0.3, ncpa_beyond_rms_rad=0.05, ncpa_beyond_modes=26,
+                                num_wavelengths=3, photons_per_frame=1e6))
 
 
 def list_presets() -> list[str]:

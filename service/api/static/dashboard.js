@@ -238,7 +238,9 @@ function showStatus(st) {
   $("v-model").textContent = st.model || "none";
   $("v-gains").textContent = `${st.gain} / ${st.leak}`;
   // the controls show what the service runs, except a field the operator is editing
-  for (const [id, value] of [["gain", st.gain], ["leak", st.leak]]) live($(id), String(value));
+  const n = st.frames_per_estimate || 1;
+  $("v-averaging").textContent = n > 1 ? `${n} (${st.frames_averaging || 0} averaged)` : "1";
+  for (const [id, value] of [["gain", st.gain], ["leak", st.leak], ["frames-per-estimate", n]]) live($(id), String(value));
   if (st.model) live($("model"), st.model);
   $("v-counts").textContent = `${st.frames_in} / ${st.commands_out}`;
   const cam = st.camera || {};
@@ -354,12 +356,15 @@ function wire() {
   }
   $("btn-reset").addEventListener("click", () => send("POST", "/loop/reset"));
   $("btn-algorithm").addEventListener("click", () => send("PUT", "/estimator", { algorithm: $("algorithm").value }));
-  for (const id of ["gain", "leak", "model"]) $(id).addEventListener("input", (e) => { e.target.dataset.edited = "true"; });
+  for (const id of ["gain", "leak", "model", "frames-per-estimate"]) $(id).addEventListener("input", (e) => { e.target.dataset.edited = "true"; });
   // a field set is live again; one refused keeps what the operator typed
   const sent = (...ids) => (doc) => { if (doc) ids.forEach((id) => { $(id).dataset.edited = ""; }); };
   $("btn-gains").addEventListener("click", () =>
     send("PUT", "/gains", { gain: parseFloat($("gain").value), leak: parseFloat($("leak").value) })
       .then(sent("gain", "leak")));
+  $("btn-averaging").addEventListener("click", () =>
+    send("PUT", "/averaging", { frames_per_estimate: parseInt($("frames-per-estimate").value, 10) })
+      .then(sent("frames-per-estimate")));
   $("btn-model").addEventListener("click", () => {
     const name = $("model").value;
     if (name) send("POST", "/models/load", { name }).then(sent("model"));
