@@ -165,3 +165,36 @@ def test_bench_build_times_the_operator_built_then_read_from_the_cache(tmp_path)
     assert fits_80_columns(res.stdout) and "same" in res.stdout and "bench build (keck-nirc2-k" in res.stderr
     res = lowfc("bench", "build", "--presets", "keck-nirc2-nothing")
     assert res.returncode == 2 and res.stderr.startswith("error: ") and len(res.stderr.splitlines()) == 1
+
+
+def test_a_night_from_its_screens_to_its_table(tmp_path):
+    small = ["pupil_px=48", "detector.num_px=32", "conditions.ao.simulator=ideal", "conditions.ao.exposure_steps=4",
+             "conditions.ao.samples_per_exposure=2", "conditions.ao.warmup_steps=0"]
+    sets = [a for s in small for a in ("--set", s)]
+    lib = tmp_path / "screens"
+    res = lowfc("data", "screens", str(lib), "--preset", "keck-k-night", *sets, "--exposures", "6",
+                "--shard-exposures", "3", "--workers", "1")
+    assert res.returncode == 0, res.stderr
+    assert "6 exposures (2 shards)" in res.stdout and (lib / "library.json").exists()
+    res = lowfc("data", "screens-stats", str(lib), "--preset", "keck-k-night", *sets, "--json",
+                str(tmp_path / "stats.json"))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "stats.json").read_text())["rms_nm"] > 0
+    res = lowfc("evaluate", "night", "--preset", "keck-k-night", *sets, "--screens", str(lib), "--frames", "12",
+                "--algorithm", "2f2f,ff", "--average", "2", "--out", str(tmp_path / "night"), columns=80)
+    assert res.returncode == 0, res.stderr
+    assert fits_80_columns(res.stdout), res.stdout
+    doc = json.loads((tmp_path / "night" / "night.json").read_text())
+    assert doc["header"]["frames_per_estimate"] == 2 and len(doc["rows"]) == 6
+    for args, message in [
+        (("evaluate", "night", "--preset", "keck-k-night", "--frames", "12"), "give --screens"),
+        (("evaluate", "night", "--preset", "keck-k-night", *sets, "--screens", str(lib), "--set",
+          "conditions.ao.r0_m=0.1"), "ao.r0_m"),
+        (("evaluate", "td", "--frames", "5"), "are the night's"),
+        (("evaluate", "night", "--trials", "5"), "night takes"),
+        (("data", "screens", str(tmp_path / "x"), "--preset", "keck-nirc2-k"), "no conditions.ao"),
+        (("sim", "--preset", "keck-k-night", "--screens", str(tmp_path / "nowhere")), "not a screen library"),
+    ]:
+        res = lowfc(*args)
+        assert res.returncode == 2 and message in res.stderr, (args, res.stderr)
+        assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr

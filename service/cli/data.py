@@ -176,3 +176,40 @@ def data_screens(
         _fail(str(e))
     Console().print(f"{m['exposures']} exposures ({len(m['shards'])} shards) in {directory}, "
                     f"{time.perf_counter() - t0:.0f} s")
+
+
+@data_app.command("screens-stats")
+def data_screens_stats(
+    directory: Annotated[str, typer.Argument(help="a screen library (lowfc data screens)")],
+    preset: PresetOpt = "keck-l-night", set_: SetOpt = None,
+    exposures: Annotated[int, typer.Option(help="the first exposures to read")] = 1000,
+    seed: Annotated[int, typer.Option(help="the seed the library was made with")] = 0,
+    json_path: Annotated[Optional[str], typer.Option("--json", help="write the statistics to this JSON file")] = None,
+):
+    """A screen library's residual for a night's instrument: rms, its low-order part a frame and how it
+    correlates from frame to frame, the spatial PSD against von Karman's inside and beyond the control radius."""
+    import json
+
+    from ..evaluation.night import library_statistics
+    from ..files import resolve_instrument_config
+    from ..files.screen_library import LibraryMismatch, ScreenLibrary, library_identity
+    from ..optics.instrument import Instrument
+
+    try:
+        cfg = resolve_instrument_config(preset, set_)
+        if cfg.conditions is None or cfg.conditions.ao is None:
+            _fail(f"instrument {cfg.name!r} has no conditions.ao")
+        pupil = Instrument(cfg.observed()).system.pupil
+        lib = ScreenLibrary(directory, expect=library_identity(cfg.conditions.ao, cfg.telescope_diameter_m, pupil,
+                                                               seed))
+        doc = library_statistics(cfg, lib, exposures)
+    except typer.Exit:
+        raise
+    except (ValueError, FileNotFoundError, LibraryMismatch) as e:
+        _fail(str(e))
+    text = json.dumps(doc, indent=1)
+    typer.echo(text)
+    if json_path:
+        from pathlib import Path
+
+        Path(json_path).write_text(text)

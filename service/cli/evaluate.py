@@ -97,7 +97,7 @@ def _night(out, preset, frames, photons, seed, screens, screens_seed, average, g
 
     from threadpoolctl import threadpool_limits
 
-    from ..evaluation.night import night_tables, run_night
+    from ..evaluation.night import Night, night_tables
     from ..progress import ProgressReport
 
     if photons is not None and photons <= 0:
@@ -109,11 +109,13 @@ def _night(out, preset, frames, photons, seed, screens, screens_seed, average, g
     algs = ("td", "model", "hybrid", "2f2f", "ff") if algorithm is None else tuple(
         a.strip() for a in algorithm.split(",") if a.strip())
     try:
-        with threadpool_limits(limits=1, user_api="blas"), ProgressReport(f"night ({preset})", frames,
-                                                                          unit="frames") as bar:
-            doc = run_night(out, preset, algs, frames=frames, photons=photons, seed=seed, screens=screens,
-                            frames_per_estimate=average, model=model, overrides=tuple(set_ or ()), gain=gain,
-                            progress=bar.advance, screens_seed=screens_seed)
+        with threadpool_limits(limits=1, user_api="blas"):
+            night = Night(out, preset, algs, frames=frames, photons=photons, seed=seed, screens=screens,
+                          frames_per_estimate=average, model=model, overrides=tuple(set_ or ()), gain=gain,
+                          screens_seed=screens_seed)
+            resumed = f", resumed at frame {night.start}" if night.start else ""
+            with ProgressReport(f"night ({preset}{resumed})", frames - night.start, unit="frames") as bar:
+                doc = night.run(bar.advance)
     except (ValueError, FileNotFoundError, ImportError) as e:
         _fail(str(e))
     console = Console()

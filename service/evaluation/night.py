@@ -38,7 +38,7 @@ from ..optics.presets import InstrumentConfig, get_preset
 from ..optics.zernike import modal_rms_rad
 from .closed_loop import CONVERGED_RMS_RAD
 
-__all__ = ["NightWorld", "NightSettings", "run_night", "night_groups", "NIGHT_SIBLINGS", "DIVERGED_RMS_RAD"]
+__all__ = ["Night", "NightWorld", "NightSettings", "run_night", "night_groups", "NIGHT_SIBLINGS", "DIVERGED_RMS_RAD"]
 
 DIVERGED_RMS_RAD = 0.5  # a converged loop whose true low-order residual passes this has diverged
 CHECKPOINT = "night.checkpoint.pkl"
@@ -107,6 +107,7 @@ class _Row:
         self.command_rad: np.ndarray | None = None
         self.command_id: int | None = None
         self.residual: list[float] = []
+        self.total: list[float] = []  # with the AO residual's and the jitter's low-order part
         self.contrast: list[float] = []
         self.peak: list[float] = []
         self.estimate_ms: list[float] = []
@@ -150,10 +151,12 @@ class _Group:
         lo = w.low_order_rad()
         self.rows[1].command_rad = -lo  # the oracle: the true low-order NCPA removed before the frame
         other = w.other_phase(i)
+        seen = w.low_order_of(other)
         commands = np.stack([r.command_rad for r in self.rows])
         images = w.images(lo[None, :] + commands, other)
         for r, img, c in zip(self.rows, images, commands):
             r.residual.append(float(modal_rms_rad(lo + c)))
+            r.total.append(float(modal_rms_rad(lo + c + seen)))
             r.contrast.append(float(img[self.annulus].mean() / self.peak))
             r.peak.append(float(img.max() / self.peak))
             if i >= half:
@@ -220,7 +223,9 @@ def _summary(group: _Group, row: _Row, oracle: _Row, opened: _Row, frames: int) 
     half = frames // 2
     below = np.nonzero(res <= CONVERGED_RMS_RAD)[0]
     converge = int(below[0]) if below.size and row.name != "open" else None
-    after = res[converge:] if converge is not None else res[half:]
+    window = slice(converge, None) if converge is not None else slice(half, None)
+    after = res[window]
+    total = np.asarray(row.total)[window]
     divergences = 0
     if converge is not None:
         up = after > DIVERGED_RMS_RAD
@@ -231,6 +236,7 @@ def _summary(group: _Group, row: _Row, oracle: _Row, opened: _Row, frames: int) 
            "contrast_vs_oracle": contrast / float(np.mean(oracle.contrast[half:])),
            "contrast_vs_open": contrast / float(np.mean(opened.contrast[half:])),
            "lo_residual_median_rad": float(np.median(after)), "lo_residual_p95_rad": float(np.percentile(after, 95)),
+           "lo_total_median_rad": float(np.median(total)),
            "frames_to_converge": converge, "divergences": divergences, "interlock_trips": row.trips,
            "refused_frames": row.refused,
            "estimate_ms_median": float(np.median(row.estimate_ms)) if row.estimate_ms else None}
@@ -240,80 +246,94 @@ def _summary(group: _Group, row: _Row, oracle: _Row, opened: _Row, frames: int) 
     return out
 
 
-def run_night(out_dir, preset: str = "keck-l-night", algorithms=("td", "model", "hybrid", "2f2f", "ff"),
-              frames: int = 5000, photons: float | None = None, seed: int = 0, screens: str | None = None,
-              frames_per_estimate: int = 1, model: str | None = None, overrides=(), gain: float = 0.5,
-              progress=None, stop_after: int | None = None, checkpoint_every: int = 250, screens_seed: int = 0) -> dict:
-    """Run (or resume from ``out_dir``'s checkpoint) a night; writes ``night.json`` and ``night.png`` in
-    ``out_dir`` and returns the document. ``screens``: the library of the AO residuals, made with
-    ``screens_seed``. ``stop_after``: stop, checkpointed, after that many frames of this call (an interruption)."""
-    from .campaigns import DEFAULT_TD_MODEL
+class Night:
+    """A night ready to run (or to resume from ``out_dir``'s checkpoint): its configuration checked, its screen
+    library opened, its estimators built. ``run`` goes through its frames; ``start`` is the first of them."""
 
-    if frames < 10:
-        raise ValueError(f"--frames must be at least 10, got {frames}")
-    base = apply_overrides(get_preset(preset), list(overrides))
-    if photons is not None:
+    def __init__(self, out_dir, preset: str = "keck-l-night", algorithms=("td", "model", "hybrid", "2f2f", "ff"),
+                 frames: int = 5000, photons: float | None = None, seed: int = 0, screens: str | None = None,
+                 frames_per_estimate: int = 1, model: str | None = None, overrides=(), gain: float = 0.5,
+                 checkpoint_every: int = 250, screens_seed: int = 0):
+        from .campaigns import DEFAULT_TD_MODEL
+
+        if frames < 10:
+            raise ValueError(f"--frames must be at least 10, got {frames}")
+        base = apply_overrides(get_preset(preset), list(overrides))
         if base.conditions is None:
-            raise ValueError(f"{preset!r} has no conditions")
-        base = base.model_copy(update={"conditions": base.conditions.model_copy(update={"photons_per_frame": photons})})
-    if base.conditions is None:
-        raise ValueError(f"instrument {preset!r} has no conditions: use a night preset (keck-l-night, keck-k-night, "
-                         "scexao-night)")
-    settings = NightSettings(frames=frames, gain=gain, frames_per_estimate=frames_per_estimate,
-                             checkpoint_every=checkpoint_every, seed=seed)
-    library = None
-    if base.conditions.ao is not None:
-        if screens is None:
-            raise ValueError(f"{preset} has AO residuals (conditions.ao): give --screens, a library made by lowfc data "
-                             f"screens --preset {preset}")
-        probe = Instrument(base.observed())
-        library = ScreenLibrary(screens, expect=library_identity(base.conditions.ao, base.telescope_diameter_m,
-                                                                 probe.system.pupil, screens_seed))
-    models = {"td": model or DEFAULT_TD_MODEL}
-    groups = []
-    for label, sibling, over, algs in night_groups(base, algorithms):  # the siblings share the conditions
-        cfg = base if sibling == base.name else apply_overrides(get_preset(sibling), list(overrides))
-        if sibling != base.name:
-            cfg = cfg.model_copy(update={"conditions": base.conditions.model_copy(
-                update={"instrument": get_preset(sibling).conditions.instrument})})
-        cfg = apply_overrides(cfg, over)
-        groups.append(_Group(label, cfg, algs, library, settings, models))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ident = _identity(base.name, frames, seed, photons, algorithms, frames_per_estimate, library)
-    ident.update(gain=gain, overrides=list(overrides), model=models["td"])
-    start = 0
-    ck = out / CHECKPOINT
-    if ck.exists():
-        with open(ck, "rb") as f:
-            saved = pickle.load(f)
-        if saved.get("identity") != ident:
-            diff = [k for k in ident if saved.get("identity", {}).get(k) != ident[k]]
-            raise ValueError(f"{ck} is the checkpoint of another night ({', '.join(diff)} differ): delete it or "
-                             "use another --out")
-        for g, st in zip(groups, saved["groups"]):
-            g.restore(st)
-        start = int(saved["frame"])
-    half = frames // 2
-    t0 = time.perf_counter()
-    done = 0
-    for i in range(start, frames):
-        for g in groups:
-            g.step(i, half)
-        done += 1
-        if progress is not None:
-            progress()
-        last = i + 1 == frames
-        if not last and ((i + 1) % checkpoint_every == 0 or (stop_after is not None and done >= stop_after)):
-            _save(ck, ident, i + 1, groups)
-        if stop_after is not None and done >= stop_after and not last:
-            return {"stopped_at": i + 1}
-    doc = _document(groups, base, settings, library, photons, time.perf_counter() - t0, start, models)
-    (out / "night.json").write_text(json.dumps(doc, indent=2))
-    _plot_night(groups, doc, out / "night.png")
-    if ck.exists():
-        ck.unlink()
-    return doc
+            raise ValueError(f"instrument {preset!r} has no conditions: use a night preset (keck-l-night, "
+                             "keck-k-night, scexao-night)")
+        if photons is not None:
+            base = base.model_copy(update={"conditions": base.conditions.model_copy(
+                update={"photons_per_frame": photons})})
+        self.base, self.photons = base, photons
+        self.settings = settings = NightSettings(frames=frames, gain=gain, frames_per_estimate=frames_per_estimate,
+                                                 checkpoint_every=checkpoint_every, seed=seed)
+        self.library = library = None
+        if base.conditions.ao is not None:
+            if screens is None:
+                raise ValueError(f"{preset} has AO residuals (conditions.ao): give --screens, a library made by lowfc "
+                                 f"data screens --preset {preset}")
+            probe = Instrument(base.observed())
+            self.library = library = ScreenLibrary(screens, expect=library_identity(
+                base.conditions.ao, base.telescope_diameter_m, probe.system.pupil, screens_seed))
+        self.models = {"td": model or DEFAULT_TD_MODEL}
+        self.out = Path(out_dir)
+        self.checkpoint = self.out / CHECKPOINT
+        self.identity = _identity(base.name, frames, seed, photons, algorithms, frames_per_estimate, library)
+        self.identity.update(gain=gain, overrides=list(overrides), model=self.models["td"])
+        saved = None
+        if self.checkpoint.exists():  # checked before the estimators are built
+            with open(self.checkpoint, "rb") as f:
+                saved = pickle.load(f)
+            if saved.get("identity") != self.identity:
+                diff = [k for k in self.identity if saved.get("identity", {}).get(k) != self.identity[k]]
+                raise ValueError(f"{self.checkpoint} is the checkpoint of another night ({', '.join(diff)} differ): "
+                                 "delete it or use another --out")
+        self.groups = []
+        for label, sibling, over, algs in night_groups(base, algorithms):  # the siblings share the conditions
+            cfg = base if sibling == base.name else apply_overrides(get_preset(sibling), list(overrides))
+            if sibling != base.name:
+                cfg = cfg.model_copy(update={"conditions": base.conditions.model_copy(
+                    update={"instrument": get_preset(sibling).conditions.instrument})})
+            self.groups.append(_Group(label, apply_overrides(cfg, over), algs, library, settings, self.models))
+        self.start = 0
+        if saved is not None:
+            for g, st in zip(self.groups, saved["groups"]):
+                g.restore(st)
+            self.start = int(saved["frame"])
+
+    def run(self, progress=None, stop_after: int | None = None) -> dict:
+        """Writes ``night.json`` and ``night.png`` in the output folder and returns the document. ``stop_after``:
+        stop, checkpointed, after that many frames of this call (an interruption): returns ``{"stopped_at"}``."""
+        frames, every = self.settings.frames, self.settings.checkpoint_every
+        self.out.mkdir(parents=True, exist_ok=True)
+        half = frames // 2
+        t0 = time.perf_counter()
+        done = 0
+        for i in range(self.start, frames):
+            for g in self.groups:
+                g.step(i, half)
+            done += 1
+            if progress is not None:
+                progress()
+            last = i + 1 == frames
+            if not last and ((i + 1) % every == 0 or (stop_after is not None and done >= stop_after)):
+                _save(self.checkpoint, self.identity, i + 1, self.groups)
+            if stop_after is not None and done >= stop_after and not last:
+                return {"stopped_at": i + 1}
+        doc = _document(self.groups, self.base, self.settings, self.library, self.photons, time.perf_counter() - t0,
+                        self.start, self.models)
+        (self.out / "night.json").write_text(json.dumps(doc, indent=2))
+        _plot_night(self.groups, doc, self.out / "night.png")
+        if self.checkpoint.exists():
+            self.checkpoint.unlink()
+        return doc
+
+
+def run_night(out_dir, preset: str = "keck-l-night", algorithms=("td", "model", "hybrid", "2f2f", "ff"),
+              progress=None, stop_after: int | None = None, **options) -> dict:
+    """Run (or resume) a night (``Night``'s options); returns its document."""
+    return Night(out_dir, preset, algorithms, **options).run(progress, stop_after)
 
 
 def _save(path: Path, ident: dict, frame: int, groups) -> None:
@@ -343,6 +363,8 @@ def _document(groups, base: InstrumentConfig, settings: NightSettings, library, 
                           "annulus over the unocculted, unaberrated peak",
               "lo_residual": "rms over the corrected modes of the true NCPA + drift + DM, from the frame the row "
                              "first reaches the converged threshold (the second half for open loop)",
+              "lo_total": "the same with the exposure's AO residual and jitter projected on the corrected modes "
+                          "(all the low-order phase of the frame)",
               "library": None if library is None else {"directory": str(library.directory),
                                                       "exposures": library.exposures,
                                                       "replays": library.wraps(settings.frames)},
@@ -404,12 +426,91 @@ def night_tables(doc: dict) -> list:
             cells.append([r["algorithm"], f(r["contrast_2_6_lod"], "{:.1e}"), f(r["contrast_vs_oracle"], "{:.2f}"),
                           *([f(r.get("strehl_vs_oracle"), "{:.3f}")] if strehl else []),
                           f(r["lo_residual_median_rad"], "{:.3f}"), f(r["lo_residual_p95_rad"], "{:.3f}"),
-                          f(r["frames_to_converge"], "{}"), str(r["divergences"]), str(r["interlock_trips"]),
+                          f(r["lo_total_median_rad"], "{:.3f}"),
+                          f(r["frames_to_converge"], "{}"), f"{r['divergences']}/{r['interlock_trips']}",
                           f(r["estimate_ms_median"], "{:.1f}")])
-        heads = ["row", "C 2-6", "C/orc", *(["S/orc"] if strehl else []), "LO med", "LO p95", "conv", "div",
-                 "trips", "ms"]
+        heads = ["row", "C 2-6", "C/orc", *(["S/orc"] if strehl else []), "LO med", "LO p95", "tot",
+                 "conv", "div/ trip", "ms"]
         tables.append(fitted_table(f"night {label}: {h['frames']} frames, {h['photons_per_frame']:.0e} photons, "
                                    f"{h['frames_per_estimate']} frame(s) an estimate. C: raw contrast 2-6 lambda/D, "
                                    "/orc: over the oracle's, S: Strehl, LO: true low-order residual (rad), conv: "
-                                   "frames to converge, ms: estimate", heads, cells, left=(0,)))
+                                   "frames to converge, div/trip: divergences and interlock trips, tot: with the AO residual's low orders, ms: "
+                                   "estimate", heads, cells, left=(0,)))
     return tables
+
+
+def markdown_table(doc: dict) -> str:
+    """A night's rows as a markdown table (``lowfc report``)."""
+    h = doc["header"]
+    c = h["conditions"]
+    ao = c.get("ao") or {}
+
+    def f(v, fmt):
+        return "-" if v is None else fmt.format(v)
+
+    lines = [f"`night` ({h['preset']}; {h['frames']} frames of {c['frame_period_s']:g} s; "
+             f"{h['photons_per_frame']:.0e} photons a frame; {h['frames_per_estimate']} frame(s) an estimate; gain "
+             f"{h['gain']}; AO {ao.get('simulator', 'none')} r0 {ao.get('r0_m', '-')} m, {ao.get('subapertures', '-')} "
+             f"subapertures, {ao.get('samples_per_exposure', '-')} samples of {ao.get('exposure_steps', '-')} steps a "
+             f"frame; seed {h['seed']}; {h['elapsed_s']} s)", "",
+             "| instrument | row | contrast 2-6 l/D | / oracle | / open | Strehl / oracle | LO median (rad) | "
+             "LO p95 (rad) | LO total median (rad) | frames to converge | divergences | interlock trips | estimate ms |",
+             "|" + "---|" * 13]
+    for r in doc["rows"]:
+        lines.append("| " + " | ".join([
+            r["instrument"], r["algorithm"], f(r["contrast_2_6_lod"], "{:.2e}"), f(r["contrast_vs_oracle"], "{:.2f}"),
+            f(r["contrast_vs_open"], "{:.2f}"), f(r.get("strehl_vs_oracle"), "{:.3f}"),
+            f(r["lo_residual_median_rad"], "{:.3f}"), f(r["lo_residual_p95_rad"], "{:.3f}"),
+            f(r["lo_total_median_rad"], "{:.3f}"), f(r["frames_to_converge"], "{}"), str(r["divergences"]), str(r["interlock_trips"]),
+            f(r["estimate_ms_median"], "{:.1f}")]) + " |")
+    return "\n".join(lines)
+
+
+def statistics_table(doc: dict) -> str:
+    """``library_statistics`` as a markdown table (``lowfc report``)."""
+    p, c = doc["psd_over_von_karman"], doc["low_order_correlation"]
+    ao = doc["ao"]
+    head = (f"AO residual screens of `{doc['preset']}` ({ao['simulator']}, {ao['subapertures']} subapertures at "
+            f"{ao['loop_rate_hz']:g} Hz, r0 {ao['r0_m']} m; the first {doc['exposures']} exposures)")
+    rows = [("residual rms", f"{doc['rms_nm']:.1f} nm = {doc['rms_rad']:.3f} rad at {doc['wavelength_um']} um"),
+            ("low-order part a frame (corrected modes)", f"{doc['low_order_rms_rad']:.3f} rad rms"),
+            ("its correlation 1, 2, 4, 8 frames apart", ", ".join(f"{c[k]:.2f}" for k in ("1", "2", "4", "8") if k in c)),
+            ("PSD / von Karman below 0.5 f_c", f"{p['below_0.5_fc']:.3g}"),
+            ("PSD / von Karman 0.5 to 1 f_c", f"{p['0.5_to_1_fc']:.3g}"),
+            ("PSD / von Karman 1.5 to 4 f_c", f"{p['1.5_to_4_fc']:.3g}")]
+    return "\n".join([head, "", "| quantity | value |", "|---|---|", *(f"| {a} | {b} |" for a, b in rows)])
+
+
+def library_statistics(config: InstrumentConfig, library: ScreenLibrary, exposures: int = 1000) -> dict:
+    """What a screen library holds for a night's instrument, over its first ``exposures``: the residual's rms
+    (nm, and rad at lambda_0), its low-order part a frame (the exposure's mean projected on the corrected
+    modes, rad), that part's correlation from frame to frame, and the spatial PSD over the von Karman PSD
+    inside and beyond the control radius."""
+    from ..optics.ao_residuals import residual_psd, von_karman_psd
+
+    world = NightWorld(config, library, 0)
+    ao = config.conditions.ao
+    n = min(int(exposures), library.exposures)
+    inside = world.truth.system.pupil > 0
+    lo, sq, psd = [], 0.0, []
+    for i in range(n):
+        e = library.exposure(i).astype(np.float64)
+        sq += float(np.mean(e[:, inside] ** 2))
+        lo.append(world.low_order_of(e * world._to_rad))
+        if i % max(1, n // 20) == 0:
+            psd.append(e)
+    lo = np.asarray(lo)
+    f, p = residual_psd(np.concatenate(psd), world.truth.system.pupil, config.telescope_diameter_m)
+    x = f / (ao.subapertures / (2 * config.telescope_diameter_m))
+    ratio = p / von_karman_psd(f, ao.r0_m, ao.L0_m)
+    rms_nm = float(np.sqrt(sq / n))
+    power = float(np.mean(np.sum(lo ** 2, axis=1)))
+    corr = {str(k): float(np.mean(np.sum(lo[:-k] * lo[k:], axis=1)) / power) for k in (1, 2, 4, 8) if k < n}
+    return {"kind": "screen-statistics", "preset": config.name, "library": str(library.directory),
+            "ao": ao.model_dump(mode="json"), "exposures": n, "rms_nm": rms_nm, "rms_rad": rms_nm * world._to_rad,
+            "wavelength_um": config.wavelength_um, "low_order_rms_rad": float(np.sqrt(power)),
+            "low_order_mode_rms_rad": np.sqrt(np.mean(lo ** 2, axis=0)).round(4).tolist(),
+            "low_order_correlation": corr,
+            "psd_over_von_karman": {"below_0.5_fc": float(np.median(ratio[x < 0.5])),
+                                    "0.5_to_1_fc": float(np.median(ratio[(x >= 0.5) & (x < 1.0)])),
+                                    "1.5_to_4_fc": float(np.median(ratio[(x > 1.5) & (x < 4.0)]))}}

@@ -59,6 +59,14 @@ def markdown_table(doc: dict) -> str:
         from .replay import markdown_table as replay_table
 
         return replay_table(doc)
+    if doc.get("kind") == "screen-statistics":
+        from .night import statistics_table
+
+        return statistics_table(doc)
+    if doc.get("header", {}).get("campaign") == "night":
+        from .night import markdown_table as night_table
+
+        return night_table(doc)
     if doc.get("header", {}).get("kind") == "geometry-fit":
         from .geometry_fit import markdown_table as geometry_table
 

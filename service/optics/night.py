@@ -56,6 +56,9 @@ class NightWorld:
         self._x, self._y = np.asarray(grid.x), np.asarray(grid.y)
         self._to_rad = 2 * np.pi / (1e3 * config.wavelength_um)  # nm of OPD -> rad at lambda_0
         self.samples = 1 if c.ao is None else c.ao.samples_per_exposure
+        # the least-squares projection of a pupil phase on the corrected modes, over the pupil's transmission
+        m, p = t.modes, np.asarray(t.system.pupil, dtype=np.float64)
+        self._projector = np.linalg.solve((m * p) @ m.T, m * p)
         self.drift_rad = np.zeros(n)
 
     def advance_drift(self, i: int) -> None:
@@ -78,6 +81,11 @@ class NightWorld:
             j = np.random.default_rng([self.seed, 8, i]).normal(0.0, self.conditions.jitter_lod_rms, (k, 2))
             out = out + 2 * np.pi * (j[:, :1] * self._x[None, :] + j[:, 1:] * self._y[None, :])
         return out
+
+    def low_order_of(self, other: np.ndarray) -> np.ndarray:
+        """The corrected-mode coefficients of the exposure's mean other phase (the AO residual's and the jitter's
+        low-order part: what a loop sees beside the NCPA and cannot tell from it)."""
+        return self._projector @ np.asarray(other, dtype=np.float64).mean(axis=0)
 
     def images(self, low_order_rad: np.ndarray, other: np.ndarray) -> np.ndarray:
         """Noise-free frames (rows, ny, nx) of rows of corrected-mode coefficients (rows, modes) seen through the
