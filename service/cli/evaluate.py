@@ -52,6 +52,9 @@ def evaluate(
     screens_seed: Annotated[int, typer.Option(help="night: the seed the screen library was made with")] = 0,
     average: Annotated[int, typer.Option(help="night: frames averaged per estimate")] = 1,
     gain: Annotated[float, typer.Option(help="night: the loop gain")] = 0.5,
+    model_extra_modes: Annotated[int, typer.Option(
+        help="night: Zernike modes after the corrected ones that the model-based fit (and the hybrid's) fits beside "
+             "them (0: none; 24 fits Noll 22-45 beside 20 modes)")] = 0,
 ):
     """Closed-loop campaigns that reproduce the paper's figures (JSON table + PNG plot), and a night."""
     from threadpoolctl import threadpool_limits
@@ -61,13 +64,14 @@ def evaluate(
     if name == "night":
         if trials is not None or iterations is not None or record or any(
                 v is not None for v in (higher_order, bandwidth, lyot_shift, render_set, td_precision, td_views)):
-            _fail("night takes --preset, --frames, --screens, --screens-seed, --average, --gain, --photons, "
-                  "--algorithm, --model, --set, --seed and --out")
+            _fail("night takes --preset, --frames, --screens, --screens-seed, --average, --gain, "
+                  "--model-extra-modes, --photons, --algorithm, --model, --set, --seed and --out")
         return _night(out, preset or "keck-l-night", frames or 5000, photons, seed, screens, screens_seed, average,
-                      gain, algorithm, model, set_)
-    if (preset, frames, screens) != (None, None, None) or average != 1 or gain != 0.5 or screens_seed != 0:
-        _fail(f"--preset, --frames, --screens, --screens-seed, --average and --gain are the night's: campaign {name} "
-              "does not take them")
+                      gain, algorithm, model, set_, model_extra_modes)
+    if (preset, frames, screens) != (None, None, None) or average != 1 or gain != 0.5 or screens_seed != 0 \
+            or model_extra_modes != 0:
+        _fail(f"--preset, --frames, --screens, --screens-seed, --average, --gain and --model-extra-modes are the "
+              f"night's: campaign {name} does not take them")
 
     _check_positive(iterations=iterations, photons=photons, higher_order=higher_order, bandwidth=bandwidth,
                     lyot_shift=lyot_shift)
@@ -92,7 +96,8 @@ def evaluate(
         _record_into_card(model, doc)
 
 
-def _night(out, preset, frames, photons, seed, screens, screens_seed, average, gain, algorithm, model, set_):
+def _night(out, preset, frames, photons, seed, screens, screens_seed, average, gain, algorithm, model, set_,
+           model_extra_modes=0):
     from rich.console import Console
 
     from threadpoolctl import threadpool_limits
@@ -112,7 +117,7 @@ def _night(out, preset, frames, photons, seed, screens, screens_seed, average, g
         with threadpool_limits(limits=1, user_api="blas"):
             night = Night(out, preset, algs, frames=frames, photons=photons, seed=seed, screens=screens,
                           frames_per_estimate=average, model=model, overrides=tuple(set_ or ()), gain=gain,
-                          screens_seed=screens_seed)
+                          screens_seed=screens_seed, model_extra_modes=model_extra_modes)
             resumed = f", resumed at frame {night.start}" if night.start else ""
             with ProgressReport(f"night ({preset}{resumed})", frames - night.start, unit="frames") as bar:
                 doc = night.run(bar.advance)

@@ -57,6 +57,7 @@ class NightSettings:
     frames_per_estimate: int = 1
     checkpoint_every: int = 250
     seed: int = 0
+    model_extra_modes: int = 0  # Zernike modes after the corrected ones that the model-based fit fits beside them
 
 
 def night_groups(preset, algorithms) -> list[tuple[str, str, list[str], list[str]]]:
@@ -138,7 +139,8 @@ class _Group:
             # the daemon's loop and limits, but for the watchdogs of the wall clock (a night runs faster than one)
             limits = LoopLimits(camera_timeout_s=None, dm_timeout_s=None, frame_time_window_s=None)
             p = build_pipeline(w.nominal, algorithm=alg, gain=settings.gain, first_step_gain=settings.first_step_gain,
-                               estimators={alg: _estimator(alg, w.nominal, models)}, limits=limits,
+                               estimators={alg: _estimator(alg, w.nominal, models, settings.model_extra_modes)},
+                               limits=limits,
                                frames_per_estimate=settings.frames_per_estimate)
             p.set_state(LoopState.CLOSED)
             row = _Row(alg, p)
@@ -208,14 +210,20 @@ class _Group:
                     e.restore_memory(d["memory"][k])
 
 
-def _estimator(alg: str, inst: Instrument, models: dict):
+def _estimator(alg: str, inst: Instrument, models: dict, extra_modes: int = 0):
+    """The estimator of a row; the model-based fit (alone and the hybrid's) fits ``extra_modes`` Zernike modes
+    after the corrected ones beside them (as the campaigns do with higher orders), none for another basis."""
     from ..learning.model_dir import load_td
 
+    extra = {}
+    if alg in registry.on_request() and extra_modes > 0 and inst.config.dm.basis == "zernike":
+        lo = inst.first_noll + inst.num_modes
+        extra = {"extra_noll": (lo, lo + extra_modes - 1)}
     if alg == "td":
         return load_td(models["td"], inst)
     if alg == "hybrid":
-        return make_estimator(alg, inst, td=load_td(models["td"], inst))
-    return make_estimator(alg, inst)
+        return make_estimator(alg, inst, td=load_td(models["td"], inst), **extra)
+    return make_estimator(alg, inst, **extra)
 
 
 def _summary(group: _Group, row: _Row, oracle: _Row, opened: _Row, frames: int) -> dict:
@@ -253,7 +261,7 @@ class Night:
     def __init__(self, out_dir, preset: str = "keck-l-night", algorithms=("td", "model", "hybrid", "2f2f", "ff"),
                  frames: int = 5000, photons: float | None = None, seed: int = 0, screens: str | None = None,
                  frames_per_estimate: int = 1, model: str | None = None, overrides=(), gain: float = 0.5,
-                 checkpoint_every: int = 250, screens_seed: int = 0):
+                 checkpoint_every: int = 250, screens_seed: int = 0, model_extra_modes: int = 0):
         from .campaigns import DEFAULT_TD_MODEL
 
         if frames < 10:
@@ -266,8 +274,11 @@ class Night:
             base = base.model_copy(update={"conditions": base.conditions.model_copy(
                 update={"photons_per_frame": photons})})
         self.base, self.photons = base, photons
+        if not 0 <= model_extra_modes <= 100:
+            raise ValueError(f"--model-extra-modes must be in 0-100, got {model_extra_modes}")
         self.settings = settings = NightSettings(frames=frames, gain=gain, frames_per_estimate=frames_per_estimate,
-                                                 checkpoint_every=checkpoint_every, seed=seed)
+                                                 checkpoint_every=checkpoint_every, seed=seed,
+                                                 model_extra_modes=model_extra_modes)
         self.library = library = None
         if base.conditions.ao is not None:
             if screens is None:
@@ -280,7 +291,8 @@ class Night:
         self.out = Path(out_dir)
         self.checkpoint = self.out / CHECKPOINT
         self.identity = _identity(base.name, frames, seed, photons, algorithms, frames_per_estimate, library)
-        self.identity.update(gain=gain, overrides=list(overrides), model=self.models["td"])
+        self.identity.update(gain=gain, overrides=list(overrides), model=self.models["td"],
+                             model_extra_modes=model_extra_modes)
         saved = None
         if self.checkpoint.exists():  # checked before the estimators are built
             with open(self.checkpoint, "rb") as f:
@@ -352,6 +364,7 @@ def _document(groups, base: InstrumentConfig, settings: NightSettings, library, 
     header = {"campaign": "night", "preset": base.name, "frames": settings.frames, "seed": settings.seed,
               "photons_per_frame": photons or c.photons_per_frame, "gain": settings.gain,
               "first_step_gain": settings.first_step_gain, "frames_per_estimate": settings.frames_per_estimate,
+              "model_extra_modes": settings.model_extra_modes,
               "td_model": models["td"], "conditions": c.model_dump(mode="json"),
               "instruments": {g.label: {"config_id": g.world.nominal.config.config_id,
                                         "wavelength_um": g.config.wavelength_um,

@@ -119,6 +119,9 @@ def test_a_night_needs_its_screens_and_conditions(tmp_path, screens):
         nt.run_night(tmp_path, "keck-k-night", ("2f2f",), frames=12, overrides=SMALL)
     with pytest.raises(ValueError, match="no conditions"):
         nt.run_night(tmp_path, "keck-nirc2-k", ("2f2f",), frames=12)
+    with pytest.raises(ValueError, match="model-extra-modes"):
+        nt.run_night(tmp_path, "keck-k-night", ("2f2f",), frames=12, screens=str(screens), overrides=SMALL,
+                     model_extra_modes=-1)
     with pytest.raises(ValueError, match="ao.subapertures"):  # a library of another AO set-up
         nt.run_night(tmp_path, "keck-k-night", ("2f2f",), frames=12, screens=str(screens),
                      overrides=[*SMALL, "conditions.ao.subapertures=10"])
@@ -160,3 +163,15 @@ def test_the_daemon_corrects_a_night_served_over_zenoh(tmp_path):
         st = daemon.status()
         assert st["rejected"] == {} and st["state"] == "closed", st["rejected"]
     assert start == pytest.approx(0.5, abs=0.05)
+
+
+@pytest.mark.parametrize("name", ["keck-l-night", "keck-k-night", "scexao-night"])
+def test_a_night_preset_is_its_nominal_instrument_with_the_nights_flux(name):
+    from lowfc.optics.presets import list_presets
+
+    cfg = get_preset(name)
+    nominal = cfg.nominal()
+    assert nominal.name in list_presets() and nominal.conditions is None
+    base = apply_overrides(get_preset(nominal.name), [f"detector.photons_per_frame={cfg.conditions.photons_per_frame}"])
+    assert base.config_id == nominal.config_id  # nothing else of the instrument changes
+    assert cfg.observed().band.num_wavelengths == cfg.conditions.num_wavelengths
