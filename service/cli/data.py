@@ -174,6 +174,8 @@ def data_screens(
         raise
     except (ValueError, RuntimeError, ImportError) as e:
         _fail(str(e))
+    except OSError as e:
+        _fail(f"screen library {directory}: {e.strerror or e}")
     Console().print(f"{m['exposures']} exposures ({len(m['shards'])} shards) in {directory}, "
                     f"{time.perf_counter() - t0:.0f} s")
 
@@ -191,6 +193,9 @@ def data_screens_stats(
     import json
 
     from ..evaluation.night import library_statistics
+
+    if exposures < 1:
+        _fail(f"--exposures must be at least 1, got {exposures}")
     from ..files import resolve_instrument_config
     from ..files.screen_library import LibraryMismatch, ScreenLibrary, library_identity
     from ..optics.instrument import Instrument

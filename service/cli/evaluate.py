@@ -66,7 +66,7 @@ def evaluate(
                 v is not None for v in (higher_order, bandwidth, lyot_shift, render_set, td_precision, td_views)):
             _fail("night takes --preset, --frames, --screens, --screens-seed, --average, --gain, "
                   "--model-extra-modes, --photons, --algorithm, --model, --set, --seed and --out")
-        return _night(out, preset or "keck-l-night", frames or 5000, photons, seed, screens, screens_seed, average,
+        return _night(out, preset or "keck-l-night", 5000 if frames is None else frames, photons, seed, screens, screens_seed, average,
                       gain, algorithm, model, set_, model_extra_modes)
     if (preset, frames, screens) != (None, None, None) or average != 1 or gain != 0.5 or screens_seed != 0 \
             or model_extra_modes != 0:

@@ -40,7 +40,8 @@ def sim(
     It renders the daemon's instrument configuration unless --preset names another (the daemon then
     refuses its frames: instrument-mismatch). A night preset (keck-l-night, scexao-night: an instrument with
     conditions) renders the night: its AO residuals (--screens), drifting NCPA (in place of --rms and
-    --drift), jitter, band, Lyot-stop shift and flux; its frames carry the nominal instrument's identity."""
+    --drift, on the clock of --rate), jitter, band, Lyot-stop shift and flux; its frames carry the nominal
+    instrument's identity."""
     import math
 
     import numpy as np
@@ -48,8 +49,10 @@ def sim(
     from ..files import instrument_from_spec
     from ..simulator import Simulator
 
+    if not math.isfinite(rate) or rate <= 0:
+        _fail(f"--rate must be a finite number > 0, got {rate}")
     if preset is not None:
-        night = _night_world(preset, set_, seed, screens, screens_seed)
+        night = _night_world(preset, set_, seed, screens, screens_seed, rate)
         if night is not None:
             if rms != 0.5 or drift or burst_rate:
                 _fail("a night preset brings its own NCPA and drift: leave out --rms, --drift and --burst-rate")
@@ -72,14 +75,16 @@ def sim(
                                   burst_rms_rad=burst_rms), instrument, rate, connect, zenoh_config, inst.config.name)
 
 
-def _night_world(preset, set_, seed, screens, screens_seed):
-    """The NightWorld of a night preset, or None for an instrument without conditions."""
+def _night_world(preset, set_, seed, screens, screens_seed, rate):
+    """The NightWorld of a night preset, or None for an instrument without conditions; its drift on the clock of
+    the simulator's frames (a frame every 1 / rate s)."""
     from ..files import resolve_instrument_config
 
     try:
         cfg = resolve_instrument_config(preset, set_)
         if cfg.conditions is None:
             return None
+        cfg = cfg.model_copy(update={"conditions": cfg.conditions.model_copy(update={"frame_period_s": 1.0 / rate})})
         from ..files.screen_library import LibraryMismatch, ScreenLibrary, library_identity
         from ..optics.instrument import Instrument
         from ..optics.night import NightWorld

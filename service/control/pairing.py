@@ -51,13 +51,15 @@ class FrameAverager:
     skipped, not averaged into the next estimate."""
 
     def __init__(self, frames: int = 1):
+        self.forget()
         self.set_frames(frames)
 
     def set_frames(self, frames: int) -> None:
+        """A new count; the average in progress starts again (a late frame under a replaced command stays skipped)."""
         if not 1 <= int(frames) <= 1000:
             raise ValueError(f"frames_per_estimate must be in 1-1000, got {frames}")
         self.frames = int(frames)
-        self.forget()
+        self._sum, self._mask, self._command, self._count = None, None, None, 0
 
     def forget(self) -> None:
         self._sum: np.ndarray | None = None
@@ -74,6 +76,9 @@ class FrameAverager:
 
     def add(self, power: np.ndarray, in_effect: np.ndarray | None, mask: np.ndarray | None = None):
         if self.frames == 1:
+            return power, mask
+        if in_effect is None:  # the DM state is unknown: nothing to average with; the loop handles the frame
+            self._sum, self._mask, self._command, self._count = None, None, None, 0
             return power, mask
         if in_effect is not None and self._consumed is not None and np.array_equal(in_effect, self._consumed):
             self.skipped += 1

@@ -95,7 +95,9 @@ def night_groups(preset, algorithms) -> list[tuple[str, str, list[str], list[str
 
 def _identity(preset, frames, seed, photons, algorithms, average, library) -> dict:
     """What a checkpoint must match to be resumed."""
-    lib = None if library is None else {k: library.manifest[k] for k in ("pupil_digest", "seed", "exposures")}
+    lib = None if library is None else {
+        **{k: library.manifest[k] for k in ("pupil_digest", "seed", "exposures", "shard_exposures")},
+        "crc32": {name: rec["crc32"] for name, rec in library.manifest["shards"].items()}}
     return {"format": CHECKPOINT_FORMAT, "preset": preset, "frames": frames, "seed": seed, "photons": photons,
             "algorithms": list(algorithms), "frames_per_estimate": average, "library": lib}
 

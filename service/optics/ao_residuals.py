@@ -6,9 +6,10 @@ the instrument's pupil grid (``pupil_px`` across D, zero outside the pupil):
 * ``OopaoResiduals``: OOPAO (PyPI ``oopao``, GPL-3.0-or-later, the optional extra ``lowfc[ao]``),
   a closed AO loop: multi-layer frozen-flow von Karman atmosphere, a Shack-Hartmann of
   ``subapertures`` across, a Fried-geometry DM of ``subapertures + 1`` actuators across (Gaussian
-  influence functions, 35 % coupling), a zonal interaction matrix, an integrator whose command of
-  step k is computed from the measurement of step k - 1 (leaky: ``loop_leak``; the reconstructor a
-  truncated pseudo-inverse, condition number 10). OOPAO's pupil is the instrument's pupil
+  influence functions, 35 % coupling), a zonal interaction matrix, an integrator whose
+  measurement of step k moves the DM at the end of step k + 1 (two frames of delay, as OOPAO's
+  tutorial loop; leaky: ``loop_leak``; the reconstructor a truncated pseudo-inverse, condition
+  number 10). OOPAO's pupil is the instrument's pupil
   rendered at ``subapertures * px_per_subaperture`` across; its residual is resampled onto the
   instrument's grid (bilinear, the pupil's edge extended outward first).
 * ``IdealResiduals``: hcipy's infinite frozen-flow layers with an ideal AO: every spatial frequency
@@ -234,7 +235,7 @@ class OopaoResiduals(_Residuals):
                 self._atm.update()
                 self._ngs ** self._atm * self._tel * self._dm * self._wfs
                 opd = np.asarray(self._ngs.OPD, dtype=np.float64).copy()
-                # the command of the next step from this step's measurement (one frame of delay)
+                # the DM moves on the previous step's measurement: two frames of delay
                 self._dm.coefs = (self.ao.loop_leak * self._dm.coefs
                                   - self.ao.loop_gain * (self._reconstructor @ self._signal))
                 self._signal = np.asarray(self._wfs.signal, dtype=np.float64).copy()

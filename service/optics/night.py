@@ -33,6 +33,11 @@ class NightWorld:
         if config.conditions is None:
             raise ValueError(f"instrument {config.name!r} has no conditions: use a night preset (keck-l-night, "
                              "keck-k-night, scexao-night) or give conditions")
+        g = config.geometry
+        if g.dm_rotation_deg != 0 or g.dm_actuation_scale != 1:
+            raise ValueError("a night commands the DM's modes directly: geometry.dm_rotation_deg and "
+                             "geometry.dm_actuation_scale do not apply to it; leave them out (the camera's geometry "
+                             "applies)")
         self.config, self.conditions, self.seed = config, config.conditions, int(seed)
         self.nominal = Instrument(config.nominal(), seed=seed)  # what the estimators model
         self.truth = Instrument(config.observed(), seed=seed)  # what renders the frames

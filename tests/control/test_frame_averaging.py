@@ -88,3 +88,22 @@ def test_the_pipeline_estimates_once_every_n_frames_from_their_mean():
     assert published == [3, 6, 9] and len(est.frames) == 3
     np.testing.assert_allclose(est.frames[1], np.mean(raw[3:6], axis=0))
     assert p.status()["frames_per_estimate"] == 3
+
+
+def test_a_frame_under_an_unknown_command_is_not_held_back():
+    # a restarted camera that names no command yet: the loop must see the frame (it republishes the command)
+    a = FrameAverager(3)
+    a.add(np.ones((2, 2)), np.zeros(3))
+    f = np.full((2, 2), 5.0)
+    out, mask = a.add(f, None)
+    assert out is f and a.held == 0
+
+
+def test_changing_the_count_keeps_a_replaced_command_skipped():
+    a = FrameAverager(2)
+    c0 = np.zeros(3)
+    a.add(np.ones((2, 2)), c0)
+    a.add(np.ones((2, 2)), c0)
+    a.consumed(c0)
+    a.set_frames(3)
+    assert a.add(np.ones((2, 2)), c0) is None and a.skipped == 1
