@@ -235,8 +235,14 @@ def test_the_daemon_notifies_systemd_and_feeds_its_watchdog(tmp_path):
         while time.monotonic() - t0 < 2.0:
             got.append(sock.recv(256).decode())
         s.stop()
-        got.append(sock.recv(256).decode())
-    assert got[0] == "READY=1" and got[-1] == "STOPPING=1"
+        # every message sent until the process ended: pings sent while it was stopping come before STOPPING=1
+        sock.settimeout(1.0)
+        try:
+            while True:
+                got.append(sock.recv(256).decode())
+        except socket.timeout:
+            pass
+    assert got[0] == "READY=1" and got[-1] == "STOPPING=1", got[-3:]
     assert got[1:-1].count("WATCHDOG=1") >= 5, got  # every half watchdog period: about 10 in 2 s
 
 
