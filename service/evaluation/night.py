@@ -45,7 +45,6 @@ CHECKPOINT = "night.checkpoint.pkl"
 CHECKPOINT_FORMAT = 1
 # the classical-Lyot night beside a phase-mask night, for F&F and 2F2F
 NIGHT_SIBLINGS = {"keck-l-night": "keck-k-night"}
-LINEAR = ("ff", "2f2f")
 ANNULUS_LOD = (2.0, 6.0)
 
 
@@ -297,8 +296,12 @@ class Night:
                              model_extra_modes=model_extra_modes)
         saved = None
         if self.checkpoint.exists():  # checked before the estimators are built
-            with open(self.checkpoint, "rb") as f:
-                saved = pickle.load(f)
+            try:
+                with open(self.checkpoint, "rb") as f:
+                    saved = pickle.load(f)
+            except Exception as e:  # a truncated or foreign file: said, not a traceback
+                raise ValueError(f"{self.checkpoint} cannot be read ({type(e).__name__}: {e}): delete it to start "
+                                 "the night again") from None
             if saved.get("identity") != self.identity:
                 diff = [k for k in self.identity if saved.get("identity", {}).get(k) != self.identity[k]]
                 raise ValueError(f"{self.checkpoint} is the checkpoint of another night ({', '.join(diff)} differ): "

@@ -185,7 +185,6 @@ class ScreenLibrary:
         if missing:
             raise ValueError(f"screen library {d} is incomplete: {len(missing)} shard(s) not made ({missing[0]} "
                              "first); run lowfc data screens again to finish it")
-        self.pupil_px = int(m["pupil_px"])
         self._inside: np.ndarray | None = None
         self._cache: tuple[int, np.ndarray] | None = None
         self._checked: set[int] = set()

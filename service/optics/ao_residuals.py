@@ -226,7 +226,6 @@ class OopaoResiduals(_Residuals):
         self._tel, self._ngs, self._atm, self._dm, self._wfs = tel, ngs, atm, dm, wfs
         self._reconstructor = _truncated_inverse(np.asarray(calib.D, dtype=np.float64), _CONDITION)
         self._signal = np.asarray(wfs.signal, dtype=np.float64).copy()
-        self.valid_actuators = int(dm.nValidAct)
 
     def _advance(self, steps: int, keep: bool) -> np.ndarray | None:
         opd = None

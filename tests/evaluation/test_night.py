@@ -112,6 +112,9 @@ def test_a_checkpoint_of_another_night_is_refused(tmp_path, screens):
     nt.run_night(tmp_path, stop_after=3, **kw)
     with pytest.raises(ValueError, match="checkpoint of another night.*seed"):
         nt.run_night(tmp_path, seed=1, **kw)
+    (tmp_path / nt.CHECKPOINT).write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot be read"):
+        nt.run_night(tmp_path, **kw)
 
 
 def test_a_night_needs_its_screens_and_conditions(tmp_path, screens):
